@@ -2,7 +2,8 @@
 
 Frames are sent as they are (a folder's JPEG/PNG bytes, raw RGB8 for video and cameras, float
 pixels for .npz arrays); the model-input image that colours the outputs is computed here with
-the same `preprocess_image` the server applies, so colours line up with the predictions.
+the same `xstreamvggt.images.to_model_input` the server applies (numpy + Pillow, no torch), so
+colours line up with the predictions, pixel for pixel.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from xstreamvggt.images import to_model_input
 from xstreamvggt_client.export import ExportOptions, auto_voxel_size, frame_points, write_outputs
 from xstreamvggt_client.recording import Recording
 from xstreamvggt_client.sinks.pointcloud import confidence_mask, select_points, to_uint8_rgb, voxel_downsample
@@ -35,12 +37,8 @@ def latency_summary(latencies_s) -> dict:
 
 def model_input_image(frame: SourceFrame, resize: str, target: int) -> np.ndarray:
     """[H, W, 3] float32 in [0, 1]: what the server feeds the model for this frame."""
-    if resize == "none":
-        return frame.as_float()
-    from xstreamvggt.preprocess import preprocess_image
-
-    tensor, _ = preprocess_image(frame.rgb if frame.rgb is not None else frame.pixels, target=target, mode=resize)
-    return tensor.numpy().transpose(1, 2, 0)
+    image, _mapping = to_model_input(frame.rgb if frame.rgb is not None else frame.pixels, target, resize)
+    return image
 
 
 @dataclass

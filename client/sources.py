@@ -2,6 +2,8 @@
 
 Unlike `xstreamvggt.io` (which yields preprocessed model input for in-process runs), these yield
 frames as a camera would send them: original pixels, the file's own JPEG/PNG bytes, timestamps.
+Files are read with `xstreamvggt.images`, the readers `xstreamvggt.io` uses and the server decodes
+with (numpy + Pillow, no torch), so a streamed folder gives the model exactly what `reconstruct` gives.
 
 Every source yields `SourceFrame`s of one size (a session's frames all have the frame size it
 was opened with). `paced(frames, fps)` releases them no faster than a camera running at `fps`.
@@ -11,7 +13,6 @@ frame), and `index / fps` for folders and arrays (`fps` = the target FPS, else 3
 
 from __future__ import annotations
 
-import re
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -19,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from xstreamvggt.io import IMAGE_SUFFIXES, VIDEO_SUFFIXES  # one list of file types for every reader
+from xstreamvggt.images import (IMAGE_SUFFIXES, VIDEO_SUFFIXES, ImageReadError, list_image_files, open_image,
+                                read_npz_images, rgb_array)
 
 DEFAULT_FPS = 30.0
 
@@ -30,15 +32,15 @@ class SourceError(ValueError):
 
 @dataclass
 class SourceFrame:
-    """One frame. Exactly one of `rgb` / `pixels` is set; `encoded` is the file's bytes when a
-    JPEG/PNG can be sent as it is."""
+    """One frame. Exactly one of `rgb` (8-bit images) / `pixels` (16-bit and float images) is set;
+    `encoded` is the file's bytes when a JPEG/PNG decodes (on the server) to exactly these pixels."""
 
     index: int
     name: str  # file-system friendly, e.g. "0.jpg" or "frame_000003"
     timestamp: float  # seconds
     rgb: np.ndarray | None = None  # [H, W, 3] uint8
     pixels: np.ndarray | None = None  # [H, W, 3] float32 in [0, 1]
-    encoded: bytes | None = None  # JPEG or PNG file bytes decoding to `rgb`
+    encoded: bytes | None = None  # JPEG or PNG file bytes decoding to `rgb` / `pixels`
 
     @property
     def size(self) -> tuple[int, int]:
@@ -49,10 +51,6 @@ class SourceFrame:
     def as_float(self) -> np.ndarray:
         """[H, W, 3] float32 in [0, 1] (uint8 / 255, the same conversion the model input uses)."""
         return self.pixels if self.pixels is not None else self.rgb.astype(np.float32) / 255.0
-
-
-def _natural_key(name: str) -> list:
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
 class Source:
@@ -138,10 +136,7 @@ class FolderSource(Source):
         super().__init__(max_frames)
         self.folder = Path(folder)
         self.fps = fps or DEFAULT_FPS
-        self.files = sorted(
-            (p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()),
-            key=lambda p: _natural_key(p.name),
-        )
+        self.files = list_image_files(self.folder)
         if not self.files:
             raise SourceError(f"{self.folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
 
@@ -152,20 +147,19 @@ class FolderSource(Source):
         return len(self.files)
 
     def _frames(self) -> Iterator[SourceFrame]:
-        from PIL import Image, UnidentifiedImageError
-
         for i, path in enumerate(self.files):
-            data = path.read_bytes()
             try:
-                img = Image.open(path)
-                img.load()
-            except (UnidentifiedImageError, OSError) as e:
+                file = open_image(path)
+                pixels = rgb_array(file.image)
+            except (ImageReadError, ValueError) as e:
                 raise SourceError(f"{path}: cannot read image: {e}") from None
-            fmt = img.format
-            rgb = np.asarray(img.convert("RGB"), dtype=np.uint8)
-            # JPEG/PNG in RGB go over the wire as they are; other formats or modes are sent raw.
-            encoded = data if fmt in ("JPEG", "PNG") and img.mode == "RGB" else None
-            yield SourceFrame(i, path.name, i / self.fps, rgb=rgb, encoded=encoded)
+            # JPEG/PNG go over the wire as they are when the server's decoding of the bytes gives these
+            # pixels (it reads them with the same rgb_array); an EXIF-rotated photo is sent as pixels.
+            encoded = file.data if file.format in ("JPEG", "PNG") and not file.rotated else None
+            if pixels.dtype == np.uint8:
+                yield SourceFrame(i, path.name, i / self.fps, rgb=pixels, encoded=encoded)
+            else:
+                yield SourceFrame(i, path.name, i / self.fps, pixels=pixels, encoded=encoded)
 
 
 class NpzSource(Source):
@@ -178,16 +172,9 @@ class NpzSource(Source):
         self.path = Path(path)
         self.fps = fps or DEFAULT_FPS
         try:
-            with np.load(self.path) as data:
-                if key not in data:
-                    raise SourceError(f"{self.path}: no array '{key}' (has: {', '.join(data.files)})")
-                self.images = np.asarray(data[key])
-        except (OSError, ValueError) as e:
-            if isinstance(e, SourceError):
-                raise
-            raise SourceError(f"{self.path}: not a readable .npz: {e}") from None
-        if self.images.ndim != 4 or self.images.shape[1] != 3:
-            raise SourceError(f"{self.path}: '{key}' must be [S, 3, H, W], got {list(self.images.shape)}")
+            self.images = read_npz_images(self.path, key)
+        except ImageReadError as e:
+            raise SourceError(str(e)) from None
 
     def describe(self) -> str:
         return f"npz {self.path}"
@@ -202,10 +189,7 @@ class NpzSource(Source):
             if hwc.dtype == np.uint8:
                 yield SourceFrame(i, name, i / self.fps, rgb=hwc)
                 continue
-            pixels = hwc.astype(np.float32)
-            if not np.isfinite(pixels).all() or pixels.min() < 0 or pixels.max() > 1:
-                raise SourceError(f"{self.path}: frame {i} has values outside [0, 1]")
-            yield SourceFrame(i, name, i / self.fps, pixels=pixels)
+            yield SourceFrame(i, name, i / self.fps, pixels=hwc.astype(np.float32))
 
 
 def _cv2():

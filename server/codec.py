@@ -12,9 +12,8 @@ import warnings
 import grpc
 import numpy as np
 
+from xstreamvggt import images
 from xstreamvggt.v1 import reconstruction_pb2 as pb
-
-PATCH = 14
 
 _NUMPY_OF = {
     pb.DTYPE_FLOAT16: np.dtype("<f2"),
@@ -58,8 +57,10 @@ def decode_tensor(tensor: pb.Tensor) -> np.ndarray:
 
 # ---- frames ----
 def decode_frame(frame: pb.Frame, width: int, height: int, max_pixels: int) -> np.ndarray:
-    """A `Frame` -> `[height, width, 3]` uint8 RGB (float32 in [0, 1] for `pixels` frames). Raises FrameError (INVALID_ARGUMENT) for
-    empty, corrupt, oversized or wrongly sized images."""
+    """A `Frame` -> `[height, width, 3]` uint8 RGB for 8-bit images (raw, 8-bit JPEG/PNG), float32 in
+    [0, 1] for `pixels` frames and 16-bit PNGs: read as `xstreamvggt.images.rgb_array` reads them (the
+    client's and `reconstruct`'s readers). Raises FrameError (INVALID_ARGUMENT) for empty, corrupt,
+    oversized or wrongly sized images."""
     kind = frame.WhichOneof("image")
     if kind == "raw":
         return _decode_raw(frame.sequence_number, frame.raw, width, height, max_pixels)
@@ -124,9 +125,7 @@ def _decode_encoded(seq: int, data: bytes, width: int, height: int, max_pixels: 
             w, h = img.size  # header only: sizes are checked before decoding pixels
             _check_size(seq, w, h, width, height, max_pixels)
             img.load()
-            if img.mode != "RGB":
-                img = img.convert("RGB")
-            return np.asarray(img, dtype=np.uint8)
+            return images.rgb_array(img)  # only RGBA composited onto white, as the official loader does
     except FrameError:
         raise
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError, Image.DecompressionBombError,
@@ -134,32 +133,17 @@ def _decode_encoded(seq: int, data: bytes, width: int, height: int, max_pixels: 
         raise FrameError(grpc.StatusCode.INVALID_ARGUMENT, f"frame {seq}: corrupt {fmt} image: {e}") from None
 
 
-def model_input_size(height: int, width: int, mode: str, target: int) -> tuple[int, int]:
-    """(H, W) of the model input for frames of `height` x `width` (same rule as
-    `xstreamvggt.preprocess.preprocess_image`; `none` keeps the frame as it is)."""
-    if mode == "none":
-        return height, width
-
-    def rnd(x: float) -> int:
-        return max(PATCH, int(round(x / PATCH)) * PATCH)
-
-    if mode == "crop":
-        return min(target, rnd(height * target / width)), target
-    return target, target  # pad: always a target x target square
+model_input_size = images.model_input_size  # (H, W) of the model input for frames of H x W; the one size rule
 
 
 def to_model_input(rgb: np.ndarray, mode: str, target: int):
-    """`[H, W, 3]` uint8 (or float32 in [0, 1]) -> `[3, H', W']` float32 torch tensor in [0, 1]."""
-    import torch
+    """`[H, W, 3]` uint8 (or float32 in [0, 1]) -> `[3, H', W']` float32 torch tensor in [0, 1]
+    (`xstreamvggt.images.to_model_input`: bit-identical to the official loader for 8-bit frames;
+    `none` keeps the frame, uint8 / 255)."""
+    from xstreamvggt.preprocess import to_tensor
 
-    if mode == "none":
-        # the same uint8 conversion preprocess_image uses; float pixels pass unchanged
-        arr = rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float32)
-        return torch.from_numpy(np.ascontiguousarray(arr.transpose(2, 0, 1)))
-    from xstreamvggt.preprocess import preprocess_image
-
-    tensor, _mapping = preprocess_image(rgb, target=target, mode=mode)
-    return tensor
+    hwc, _mapping = images.to_model_input(rgb, target, mode)
+    return to_tensor(hwc)
 
 
 # ---- helpers for clients and tests ----

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
 from PIL import Image
 
+from conftest import SHARED
+from xstreamvggt import images
 from xstreamvggt.preprocess import preprocess_image
 
 
@@ -43,10 +47,16 @@ def test_pad_mode_is_square_and_white_padded(h, w):
     assert torch.all(x[:, 0, 0] == 1.0) and torch.all(x[:, 259, 259] == 0.0)
 
 
+@pytest.mark.parametrize("path", ["8-bit", "float"])
 @pytest.mark.parametrize("mode", ["crop", "pad"])
 @pytest.mark.parametrize("h,w,centre", [(384, 512, (130.0, 200.0)), (900, 400, (300.0, 450.0)), (200, 700, (500.0, 60.0))])
-def test_mapping_follows_a_marker(mode, h, w, centre):
+def test_mapping_follows_a_marker(mode, h, w, centre, path):
     img = _marker_image(h, w, centre, radius=max(h, w) / 40)
+    if path == "8-bit":
+        img = np.rint(img * 255).astype(np.uint8)
+    else:
+        img[img > 0] += 1e-4  # not an 8-bit level: the float path
+        assert images.rgb_array(img).dtype == np.float32
     x, m = preprocess_image(img, mode=mode)
     found = _centroid(x)
     np.testing.assert_allclose(m.to_model(centre), found, atol=0.6)
@@ -116,7 +126,12 @@ def test_sixteen_bit_and_other_pil_modes_keep_their_range(tmp_path):
         assert torch.allclose(x, want, atol=1e-6), type(img)
     x, _ = preprocess_image(Image.fromarray(np.full((28, 42), 0.25, np.float32)), target=42)  # mode F
     assert torch.allclose(x, torch.full_like(x, 0.25))
-    x, _ = preprocess_image(Image.new("PA", (42, 28)), target=42)  # palette + alpha, transparent
+    # Only RGBA is composited onto white (as the official loader does); palette + alpha and grey + alpha
+    # lose their alpha in convert("RGB"): a transparent PA image shows its palette colour, black.
+    for img in (Image.new("PA", (42, 28)), Image.new("LA", (42, 28), (0, 0))):
+        x, _ = preprocess_image(img, target=42)
+        assert torch.all(x == 0.0), img.mode
+    x, _ = preprocess_image(Image.new("RGBA", (42, 28), (0, 0, 0, 0)), target=42)  # transparent RGBA: white
     assert torch.all(x == 1.0)
     x, _ = preprocess_image(torch.full((3, 28, 42), 51, dtype=torch.uint8), target=42)  # uint8 tensor
     assert torch.allclose(x, torch.full_like(x, 0.2))
@@ -125,15 +140,111 @@ def test_sixteen_bit_and_other_pil_modes_keep_their_range(tmp_path):
 
 
 def test_tall_crop_resizes_only_the_kept_rows():
-    from xstreamvggt import preprocess
 
     rng = np.random.default_rng(0)
     img = rng.random((777, 301, 3)).astype(np.float32)
     x, m = preprocess_image(img, target=140)
     new_h = int(round(777 * 140 / 301 / 14)) * 14
-    full = preprocess._resize(img, new_h, 140)  # resize everything, then centre-crop: the official order
+    full = images._resize_float(img, new_h, 140)  # resize everything, then centre-crop: the official order
     top = (new_h - 140) // 2
     np.testing.assert_allclose(x.numpy().transpose(1, 2, 0), full[top:top + 140], atol=1e-5)
     # a 1-pixel-wide strip 100000 rows tall: the full resize would be 518 x 51.8M x 3 floats (322 GB)
     x, m = preprocess_image(np.zeros((100_000, 1, 3), np.uint8))
     assert x.shape == (3, 518, 518) and m.orig_size == (100_000, 1)
+
+
+# ---------------------------------------------------------------- the official loader, bit for bit
+
+OFFICIAL = SHARED / "reference" / "preprocess"
+
+
+def _official_cases() -> list[dict]:
+    index = OFFICIAL / "index.json"
+    return json.loads(index.read_text()) if index.exists() else []
+
+
+@pytest.fixture(scope="module")
+def official() -> dict[str, np.ndarray]:
+    if not (OFFICIAL / "official_loader.npz").exists():
+        pytest.skip("../shared/reference/preprocess is not here")
+    with np.load(OFFICIAL / "official_loader.npz") as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_every_official_key_is_covered(official):
+    assert sorted(c["key"] for c in _official_cases()) == sorted(official) and len(official) == 14
+
+
+@pytest.mark.parametrize("case", _official_cases(), ids=lambda c: c["key"])
+def test_8bit_files_are_bit_identical_to_the_official_loader(case, official):
+    want = official[case["key"]]
+    path = SHARED / case["input"]
+    assert list(want.shape) == case["shape"]
+    # the file as every path reads it (reconstruct, the client), a PIL image, and its uint8 array
+    x, m = preprocess_image(images.read_image_file(path), mode=case["mode"])
+    assert x.dtype == torch.float32 and tuple(x.shape) == want.shape
+    assert np.abs(x.numpy() - want).max() == 0.0
+    y, _ = preprocess_image(Image.open(path), mode=case["mode"])
+    assert np.abs(y.numpy() - want).max() == 0.0
+    assert m.model_size == want.shape[1:]
+
+
+def test_float_8bit_levels_take_the_8bit_path_and_other_floats_the_float_path():
+    rng = np.random.default_rng(3)
+    u8 = rng.integers(0, 256, size=(37, 53, 3), dtype=np.uint8)
+    a, _ = preprocess_image(u8, target=140)
+    b, _ = preprocess_image(u8.astype(np.float32) / 255, target=140)
+    assert torch.equal(a, b)
+    assert torch.equal(a * 255, torch.round(a * 255))  # 8-bit levels only
+    # 16-bit and other float input keep their precision: no rounding to 8-bit levels
+    u16 = np.clip(u8.astype(np.int64) * 257 + rng.integers(-100, 100, size=u8.shape), 0, 65535).astype(np.uint16)
+    c, _ = preprocess_image(u16, target=140)
+    off_levels = (c * 255 - torch.round(c * 255)).abs()
+    assert off_levels.max() > 0.1
+    # float resize of the same picture stays close to the 8-bit one (differences are PIL's 8-bit rounding)
+    assert (c - a).abs().max() < 24 / 255  # (random noise: PIL clips the overshoot of each 8-bit pass)
+
+
+def test_8bit_path_differs_from_a_float_resize():
+    """The reason for the 8-bit path: resizing in float gives other values than the official loader."""
+    rng = np.random.default_rng(4)
+    u8 = rng.integers(0, 256, size=(64, 80, 3), dtype=np.uint8)
+    eight, _ = images.to_model_input(u8, target=112)
+    flt = images._resize_float(u8.astype(np.float32) / 255, 84, 112)
+    assert np.abs(eight - flt).max() > 1 / 255
+
+
+def test_tall_8bit_crop_without_the_full_intermediate_is_within_one_level(monkeypatch):
+    rng = np.random.default_rng(5)
+    u8 = rng.integers(0, 256, size=(900, 384, 3), dtype=np.uint8)
+    exact, _ = images.to_model_input(u8, mode="crop")
+    monkeypatch.setattr(images, "_FULL_RESIZE_MAX_PIXELS", 0)
+    banded, _ = images.to_model_input(u8, mode="crop")
+    assert banded.shape == exact.shape == (518, 518, 3)
+    assert np.abs(banded - exact).max() <= 1 / 255 + 1e-7
+
+
+def test_size_rule_is_one_function():
+    for h, w in [(384, 512), (512, 384), (900, 384), (37, 53), (3, 4), (100_000, 1)]:
+        for mode in ("crop", "pad"):
+            x, m = preprocess_image(np.zeros((h, w, 3), np.uint8), mode=mode)
+            assert tuple(x.shape[1:]) == images.model_input_size(h, w, mode, 518) == m.model_size
+    assert images.model_input_size(3, 4, "crop") == (392, 518)  # the default session size for 4:3 frames
+    assert images.model_input_size(42, 56, "none") == (42, 56)
+    assert images.model_input_size(300, 400, "crop", 224, patch_size=16) == (160, 224)  # round(10.5) = 10
+    assert images.model_input_size(310, 400, "crop", 224, patch_size=16) == (176, 224)
+    with pytest.raises(ValueError, match="multiple of 16"):
+        images.model_input_size(300, 400, "crop", 518, patch_size=16)
+    from xstreamvggt.config import ModelConfig
+
+    assert images.PATCH_SIZE == ModelConfig().patch_size
+
+
+def test_image_module_is_torch_free():
+    import subprocess
+    import sys
+
+    # the readers and the 8-bit resize a robot needs to stream (client/sinks still use torch for poses)
+    code = ("import sys, xstreamvggt.images, xstreamvggt_client.sources; "
+            "assert 'torch' not in sys.modules, 'torch was imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -7,7 +7,6 @@ so long videos never sit in memory whole.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
@@ -15,10 +14,11 @@ from typing import Callable, Iterator
 import numpy as np
 import torch
 
-from .preprocess import PATCH, PixelMapping, preprocess_image
+from .images import (IMAGE_SUFFIXES, PATCH_SIZE, VIDEO_SUFFIXES, ImageReadError, PixelMapping, list_image_files,
+                     read_image_file, read_npz_images, to_model_input)
+from .preprocess import preprocess_image, to_tensor
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
-VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".gif")
+__all__ = ["IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "Frame", "FrameSequence", "InputError", "open_sequence"]
 
 
 class InputError(ValueError):
@@ -49,15 +49,12 @@ class FrameSequence:
         return self._frames()
 
 
-def _natural_key(p: Path) -> list:
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", p.name)]
-
-
 def open_sequence(path: str | Path, target: int = 518, mode: str = "crop",
                   max_frames: int | None = None) -> FrameSequence:
     """Open a folder of images (natural sort order), a video, or an ``.npz`` with ``images``
-    ``[S, 3, H, W]`` float in [0, 1] (used as model input as is when H and W are multiples of 14,
-    else preprocessed). Images and video frames are preprocessed with (target, mode)."""
+    ``[S, 3, H, W]`` uint8 or float in [0, 1] (used as model input as is, uint8 / 255, when H and W
+    are multiples of the patch size, else preprocessed). Images and video frames are preprocessed
+    with (target, mode); files are read with `xstreamvggt.images`, the readers the client uses."""
     path = Path(path)
     if max_frames is not None and max_frames < 1:
         raise InputError(f"max_frames must be >= 1, got {max_frames}")
@@ -78,24 +75,8 @@ def open_sequence(path: str | Path, target: int = 518, mode: str = "crop",
 
 # ---------------------------------------------------------------- image folders
 
-def _read_image(path: Path):
-    """The image as it is meant to be seen: EXIF orientation applied (phone photos store portrait
-    shots as landscape pixels plus a rotation tag)."""
-    from PIL import Image, ImageOps, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            im.load()
-            return ImageOps.exif_transpose(im)
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
-        raise InputError(f"cannot read image {path}: {e}") from None
-
-
 def _image_folder(path: Path, target: int, mode: str, max_frames: int | None) -> FrameSequence:
-    # hidden files are skipped: macOS leaves "._0.jpg" resource forks next to copied photos
-    files = sorted((p for p in path.iterdir()
-                    if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")),
-                   key=_natural_key)
+    files = list_image_files(path)
     if not files:
         raise InputError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in folder {path}")
     files = files[:max_frames] if max_frames else files
@@ -103,7 +84,11 @@ def _image_folder(path: Path, target: int, mode: str, max_frames: int | None) ->
     def frames() -> Iterator[Frame]:
         size = None
         for f in files:
-            image, mapping = preprocess_image(_read_image(f), target, mode)
+            try:
+                pixels = read_image_file(f)
+            except ImageReadError as e:
+                raise InputError(str(e)) from None
+            image, mapping = preprocess_image(pixels, target, mode)
             size = _same_size(size, image, f.name)
             yield Frame(image, f.name, mapping)
 
@@ -170,32 +155,17 @@ def _video(path: Path, target: int, mode: str, max_frames: int | None) -> FrameS
 
 def _npz(path: Path, target: int, mode: str, max_frames: int | None) -> FrameSequence:
     try:
-        with np.load(path, allow_pickle=False) as data:
-            if "images" not in data.files:
-                raise InputError(f"{path} has no 'images' array (found: {', '.join(data.files) or 'nothing'})")
-            images = data["images"]
-    except InputError:
-        raise
-    except (OSError, ValueError, EOFError) as e:
-        raise InputError(f"cannot read {path}: {e}") from None
-    if images.ndim != 4 or images.shape[1] != 3 or 0 in images.shape:
-        raise InputError(f"{path}: 'images' must be [S, 3, H, W], got shape {list(images.shape)}")
-    if not np.issubdtype(images.dtype, np.floating):
-        raise InputError(f"{path}: 'images' must be float in [0, 1], got {images.dtype}")
+        images = read_npz_images(path)
+    except ImageReadError as e:
+        raise InputError(str(e)) from None
     if max_frames:
         images = images[:max_frames]
-    if not np.isfinite(images).all() or images.min() < 0.0 or images.max() > 1.0:
-        raise InputError(f"{path}: 'images' must be finite and lie in [0, 1] "
-                         f"(got [{np.nanmin(images):.3g}, {np.nanmax(images):.3g}])")
     h, w = images.shape[2:]
-    as_is = h % PATCH == 0 and w % PATCH == 0
+    as_is = h % PATCH_SIZE == 0 and w % PATCH_SIZE == 0
 
     def frames() -> Iterator[Frame]:
         for i, img in enumerate(images):
-            if as_is:
-                yield Frame(torch.from_numpy(np.ascontiguousarray(img, dtype=np.float32)), f"{path.name}[{i}]", None)
-            else:
-                image, mapping = preprocess_image(img.transpose(1, 2, 0), target, mode)
-                yield Frame(image, f"{path.name}[{i}]", mapping)
+            hwc, mapping = to_model_input(img.transpose(1, 2, 0), target, "none" if as_is else mode)
+            yield Frame(to_tensor(hwc), f"{path.name}[{i}]", None if as_is else mapping)
 
     return FrameSequence("npz", path, len(images), frames)
