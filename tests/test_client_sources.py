@@ -63,10 +63,10 @@ def test_npz_float_frames_become_lossless_pixels(tmp_path):
     np.testing.assert_array_equal(np.frombuffer(msg.pixels.data, "<f4").reshape(14, 28, 3),
                                   images[1].transpose(1, 2, 0))
     np.savez(tmp_path / "bad.npz", images=images * 2)
-    with pytest.raises(SourceError, match="outside"):
+    with pytest.raises(SourceError, match=r"lie in \[0, 1\]"):
         list(open_source(str(tmp_path / "bad.npz")))
     np.savez(tmp_path / "other.npz", frames=images)
-    with pytest.raises(SourceError, match="no array 'images'"):
+    with pytest.raises(SourceError, match="no 'images' array"):
         open_source(str(tmp_path / "other.npz"))
 
 

@@ -103,7 +103,7 @@ def _bad_inputs(tmp_path):
         (tmp_path / "nokey.npz", "no 'images' array"),
         (tmp_path / "shape.npz", r"must be \[S, 3, H, W\]"),
         (tmp_path / "range.npz", r"lie in \[0, 1\]"),
-        (tmp_path / "ints.npz", "must be float"),
+        (tmp_path / "ints.npz", "must be uint8 or float"),
         (tmp_path / "garbage.npz", "cannot read"),
     ]
 

@@ -358,7 +358,7 @@ def read_npz_images(path: Path, key: str = "images") -> np.ndarray:
     try:
         with np.load(path, allow_pickle=False) as data:
             if key not in data.files:
-                raise ImageReadError(f"{path} has no array '{key}' (found: {', '.join(data.files) or 'nothing'})")
+                raise ImageReadError(f"{path} has no '{key}' array (found: {', '.join(data.files) or 'nothing'})")
             images = data[key]
     except ImageReadError:
         raise
@@ -371,6 +371,6 @@ def read_npz_images(path: Path, key: str = "images") -> np.ndarray:
     if not np.issubdtype(images.dtype, np.floating):
         raise ImageReadError(f"{path}: '{key}' must be uint8 or float in [0, 1], got {images.dtype}")
     if not np.isfinite(images).all() or images.min() < 0.0 or images.max() > 1.0:
-        raise ImageReadError(f"{path}: '{key}' has values outside [0, 1] (must be finite, in [0, 1]; got "
-                             f"[{np.nanmin(images):.3g}, {np.nanmax(images):.3g}])")
+        raise ImageReadError(f"{path}: '{key}' must be finite and lie in [0, 1] "
+                             f"(got [{np.nanmin(images):.3g}, {np.nanmax(images):.3g}])")
     return images
