@@ -10,6 +10,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from xstreamvggt.cache.config import CacheConfig
+from xstreamvggt.images import PATCH_SIZE
 from xstreamvggt.weights import ModelSource  # ServerConfig.model (importable from here, as before)
 
 MiB = 1 << 20
@@ -110,8 +111,8 @@ class ServerConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.capacity_bytes is not None and self.capacity_bytes < 1:
             raise ValueError(f"--capacity-bytes must be >= 1, got {self.capacity_bytes}")
-        if self.default_target_size % 14:
-            raise ValueError(f"--size must be a multiple of 14, got {self.default_target_size}")
+        if self.default_target_size % PATCH_SIZE:
+            raise ValueError(f"--size must be a multiple of {PATCH_SIZE}, got {self.default_target_size}")
         if self.default_resize_mode not in ("crop", "pad", "none"):
             raise ValueError(f"--resize must be crop, pad or none, got {self.default_resize_mode!r}")
         if self.default_cache.bounded and self.default_cache.max_tokens > self.max_cache_tokens:

@@ -24,6 +24,7 @@ from grpc_reflection.v1alpha import reflection
 
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+from xstreamvggt.images import model_input_size
 from xstreamvggt.weights import UNTRAINED_WARNING, resolve_device
 
 from .admission import AdmissionController, Ledger
@@ -140,9 +141,9 @@ class XsvServer:
         """Measure aggregate frames/s at the default session config (for the compute limit)."""
         from xstreamvggt.session import StreamingSession, step_sessions
 
-        h = w = self.cfg.default_target_size
-        if self.cfg.default_resize_mode == "crop":
-            h = (h * 3 // 4) // 14 * 14  # a typical 4:3 landscape camera
+        # the documented default session: a 4:3 landscape camera (518 x 392 in crop mode; none: a square)
+        mode = self.cfg.default_resize_mode if self.cfg.default_resize_mode != "none" else "pad"
+        h, w = model_input_size(3, 4, mode, self.cfg.default_target_size, self.model.cfg.patch_size)
         n = max(1, min(4, self.cfg.max_sessions, self.cfg.max_batch_size if self.cfg.batching else 1))
         sessions = [StreamingSession(self.model, cache_config=self.cfg.default_cache, dtype=self.cfg.dtype)
                      for _ in range(n)]

@@ -115,3 +115,28 @@ def test_streamed_photos_give_exactly_what_reconstruct_gives(tmp_path, tiny_dir)
     for key in OUTPUTS:
         assert got[key].dtype == rec[key].dtype == np.float32, key
         assert np.array_equal(got[key], rec[key]), f"{key}: max diff {np.abs(got[key] - rec[key]).max():.3g}"
+
+
+# ---------------------------------------------------------------- the server's calibration size
+
+@pytest.mark.parametrize("mode,want", [("crop", (3, 392, 518)), ("pad", (3, 518, 518))])
+def test_calibration_measures_the_default_session_size(tiny_dir, monkeypatch, mode, want):
+    from server_helpers import server_config
+    from xstreamvggt import session
+    from xstreamvggt.weights import load_model
+    from xstreamvggt_server.main import XsvServer
+
+    model = load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
+    seen: list[tuple[int, ...]] = []
+    real = session.step_sessions
+
+    def step(model, sessions, frames):
+        seen.extend(tuple(f.shape) for f in frames)
+        return real(model, sessions, frames)
+
+    monkeypatch.setattr(session, "step_sessions", step)
+    srv = XsvServer(server_config(calibrate_frames=1, default_resize_mode=mode, default_target_size=518,
+                                  max_sessions=1), model=model)
+    assert srv.calibrate() > 0
+    # the documented default session: a 4:3 camera at --size 518 is 518 x 392 in crop mode
+    assert seen and set(seen) == {want}

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..images import PATCH_SIZE
 from . import CLIError
 from .options import HelpFormatter, add_cache_options, cache_config_from_args, cache_defaults
 
@@ -20,8 +21,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     m = p.add_mutually_exclusive_group()
     m.add_argument("--preset", default=None, help="model preset (streamvggt-1b, tiny); default streamvggt-1b")
     m.add_argument("--model-config", metavar="FILE.json", help="model config file instead of a preset")
-    p.add_argument("--height", type=int, default=392, help="model input height in pixels (multiple of 14)")
-    p.add_argument("--width", type=int, default=518, help="model input width in pixels (multiple of 14)")
+    p.add_argument("--height", type=int, default=392, help=f"model input height in pixels (multiple of {PATCH_SIZE})")
+    p.add_argument("--width", type=int, default=518, help=f"model input width in pixels (multiple of {PATCH_SIZE})")
     add_cache_options(p.add_argument_group("KV cache (--pool-size does not change the bytes)"), CACHE_DEFAULTS)
     p.add_argument("--dtype-bytes", type=int, default=2, choices=(2, 4),
                    help="bytes per value of the model dtype (2: fp16/bf16, 4: float32)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 
+from ..images import PATCH_SIZE, model_input_size
 from . import CLIError
 from .options import (HelpFormatter, add_cache_options, add_model_options, add_resize_options, add_size_option,
                       cache_config_from_args, cache_defaults, load_model_from_args, model_source_from_args,
@@ -62,8 +63,9 @@ def register(subparsers) -> None:
     e.add_argument("--configs", default="full,xstream:2048:4",
                    help="comma-separated POLICY[:TOKENS[:BITS]] entries, e.g. full,xstream:2048:16,xstream:2048:4")
     e.add_argument("--lengths", default=DEFAULT_LENGTHS, help="sequence lengths to report (frames)")
-    add_size_option(e, help="frame width, pixels (a multiple of 14); the height is 3/4 of it unless --height")
-    e.add_argument("--height", type=int, default=None, help="frame height (default: 3/4 of --size, rounded to 14)")
+    add_size_option(e, help=f"frame width, pixels (a multiple of {PATCH_SIZE}); the height is 3/4 of it unless --height")
+    e.add_argument("--height", type=int, default=None,
+                   help=f"frame height (default: 3/4 of --size, rounded to a multiple of {PATCH_SIZE})")
     e.add_argument("--memory-limit-gb", type=float, default=None,
                    help="mark OOM once peak memory (CUDA: allocated; CPU: process RSS) exceeds this; emulates a smaller device")
     e.add_argument("--out", required=True, help="folder for NAME.json, NAME.md and NAME.png")
@@ -166,9 +168,9 @@ def run_efficiency(args) -> int:
         raise CLIError("--lengths must be positive frame counts")
     _require_positive(args, "height", "memory_limit_gb")
     width = size_from_args(args)
-    height = args.height or max(14, int(round(width * 0.75 / 14)) * 14)
-    if height % 14:
-        raise CLIError(f"--height must be a multiple of 14, got {height}")
+    height = args.height or model_input_size(3, 4, "crop", width)[0]  # a 4:3 camera in crop mode
+    if height % PATCH_SIZE:
+        raise CLIError(f"--height must be a multiple of {PATCH_SIZE}, got {height}")
     model_name = args.checkpoint or args.model_config or args.random_model or "streamvggt-1b"
     if not (args.checkpoint or args.weights or args.random_model):  # timing only: random weights will do
         args.random_model, args.model_config = args.model_config or "streamvggt-1b", None

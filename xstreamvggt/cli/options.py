@@ -16,6 +16,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ..images import PATCH_SIZE
 from . import CLIError
 
 if TYPE_CHECKING:
@@ -194,7 +195,7 @@ CACHE_FLAGS = {"max_tokens": "--cache-tokens", "pool_size": "--pool-size", "kv_b
 
 # ---------------------------------------------------------------- model input size
 
-SIZE_HELP = "model input width in crop mode, long side in pad mode; pixels, a multiple of 14"
+SIZE_HELP = f"model input width in crop mode, long side in pad mode; pixels, a multiple of {PATCH_SIZE}"
 
 
 def add_size_option(group, default: int = 518, add: ArgparseAdder = ADD, help: str = SIZE_HELP) -> None:
@@ -210,15 +211,15 @@ def add_resize_options(group, default_size: int = 518, allow_none: bool = False,
     add(group, "--resize", default=default_resize, choices=modes,
         help=resize_help or ("how frames become model input: crop (width to --size, centre-crop the height) or "
                              "pad (long side to --size, pad to a square)"
-                             + ("; none: frames are model input already (sides multiples of 14)" if allow_none
+                             + (f"; none: frames are model input already (sides multiples of {PATCH_SIZE})" if allow_none
                                 else "")))
 
 
 def size_from_args(args: argparse.Namespace, flag: str = "--size") -> int:
-    """--size, checked: a positive multiple of the 14-pixel patch."""
+    """--size, checked: a positive multiple of the patch size."""
     size = args.size
-    if size < 14 or size % 14:
-        raise CLIError(f"{flag} must be a positive multiple of 14, got {size}")
+    if size < PATCH_SIZE or size % PATCH_SIZE:
+        raise CLIError(f"{flag} must be a positive multiple of {PATCH_SIZE}, got {size}")
     return size
 
 

@@ -13,6 +13,7 @@ import os
 import sys
 from pathlib import Path
 
+from ..images import PATCH_SIZE
 from . import CLIError
 from .options import (HelpFormatter, add_cache_options, add_resize_options, cache_config_from_args,
                       bearer_token, cache_settings_from_args, size_from_args)
@@ -44,7 +45,7 @@ def add_session_args(p: argparse.ArgumentParser) -> None:
     c.add_argument("--precision", choices=("float16", "float32"), default="float32", help="output array precision")
     add_resize_options(c, allow_none=True, default_resize=None,
                        resize_help="how frames become model input: crop, pad or none (default: crop; none for "
-                                   "an .npz of model input whose sides are multiples of 14)")
+                                   f"an .npz of model input whose sides are multiples of {PATCH_SIZE})")
     c.add_argument("--backpressure", choices=("wait", "drop_oldest"), default=None,
                    help="server queue policy (drop_oldest for live cameras)")
     c.add_argument("--wait", action="store_true", help="wait in the server's admission queue when it is full")
@@ -110,7 +111,7 @@ def session_config(args: argparse.Namespace, source_kind: str, frame_count: int 
     cache = cache_settings_from_args(args)  # only what was given: the server fills in the rest
     resize = args.resize
     if resize is None:
-        fits = frame_size is not None and frame_size[0] % 14 == 0 and frame_size[1] % 14 == 0
+        fits = frame_size is not None and frame_size[0] % PATCH_SIZE == 0 and frame_size[1] % PATCH_SIZE == 0
         resize = "none" if source_kind == "npz" and fits else "crop"
     max_frames = args.cache_frames or (frame_count or 0)
     if args.admission_timeout < 0:
