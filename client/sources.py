@@ -46,11 +46,15 @@ class SourceFrame:
     def size(self) -> tuple[int, int]:
         """(H, W) in pixels."""
         a = self.rgb if self.rgb is not None else self.pixels
+        assert a is not None, "a SourceFrame has rgb or pixels"
         return int(a.shape[0]), int(a.shape[1])
 
     def as_float(self) -> np.ndarray:
         """[H, W, 3] float32 in [0, 1] (uint8 / 255, the same conversion the model input uses)."""
-        return self.pixels if self.pixels is not None else self.rgb.astype(np.float32) / 255.0
+        if self.pixels is not None:
+            return self.pixels
+        assert self.rgb is not None, "a SourceFrame has rgb or pixels"
+        return self.rgb.astype(np.float32) / np.float32(255)
 
 
 class Source:
@@ -314,7 +318,8 @@ def open_source(spec: str, *, fps: float | None = None, max_frames: int | None =
         return VideoSource(path, max_frames=max_frames)
     if suffix in IMAGE_SUFFIXES:
         raise SourceError(f"{spec}: a single image; pass its folder to stream every image in it")
-    raise SourceError(f"{spec}: unknown source type '{suffix}' (folder, video {', '.join(VIDEO_SUFFIXES)}, .npz, or a webcam index)")
+    raise SourceError(f"{spec}: unknown source type '{suffix}' "
+                      f"(folder, video {', '.join(VIDEO_SUFFIXES)}, .npz, or a webcam index)")
 
 
 def paced(frames, fps: float | None, clock=time.monotonic, sleep=time.sleep) -> Iterator:

@@ -88,11 +88,12 @@ def test_uint8_and_float_npz_agree_on_every_path(tmp_path):
             assert torch.equal(ours[1].image, torch.from_numpy(u8[1].astype(np.float32) / 255))
             frames = list(NpzSource(tmp_path / f"{name}.npz"))
             assert torch.equal(_server_input(frames[1], "none", target), ours[1].image)
-            assert np.array_equal(model_input_image(frames[1], "none", target).transpose(2, 0, 1), ours[1].image.numpy())
+            shown = model_input_image(frames[1], "none", target)
+            assert np.array_equal(shown.transpose(2, 0, 1), ours[1].image.numpy())
         # resized on the server: the uint8 and the exact-level float frames give the same tensor
-        frames = list(NpzSource(tmp_path / f"{name}.npz"))
-        assert torch.equal(_server_input(frames[0], "pad", 56), _server_input(list(NpzSource(tmp_path / "u8.npz"))[0],
-                                                                              "pad", 56))
+        first = next(iter(NpzSource(tmp_path / f"{name}.npz")))
+        first_u8 = next(iter(NpzSource(tmp_path / "u8.npz")))
+        assert torch.equal(_server_input(first, "pad", 56), _server_input(first_u8, "pad", 56))
 
 
 # ---------------------------------------------------------------- the photos, streamed vs reconstructed
@@ -105,7 +106,8 @@ def test_streamed_photos_give_exactly_what_reconstruct_gives(tmp_path, tiny_dir)
     from test_client_e2e import start_server
 
     model = ["--model-config", str(tiny_dir / "config.json"), "--weights", str(tiny_dir / "weights.safetensors")]
-    assert cli(["reconstruct", str(EXAMPLE_BUILDING), *model, "--size", str(SIZE), "--out", str(tmp_path / "r.npz")]) == 0
+    assert cli(["reconstruct", str(EXAMPLE_BUILDING), *model, "--size", str(SIZE),
+                "--out", str(tmp_path / "r.npz")]) == 0
     with start_server("--dtype", "float32") as proc:
         assert cli(["stream", str(EXAMPLE_BUILDING), "--server", proc.address, "--out", str(tmp_path / "s"),
                     "--size", str(SIZE), "--cache", "full", "--kv-bits", "16", "--precision", "float32",

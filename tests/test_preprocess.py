@@ -49,7 +49,8 @@ def test_pad_mode_is_square_and_white_padded(h, w):
 
 @pytest.mark.parametrize("path", ["8-bit", "float"])
 @pytest.mark.parametrize("mode", ["crop", "pad"])
-@pytest.mark.parametrize("h,w,centre", [(384, 512, (130.0, 200.0)), (900, 400, (300.0, 450.0)), (200, 700, (500.0, 60.0))])
+@pytest.mark.parametrize("h,w,centre", [(384, 512, (130.0, 200.0)), (900, 400, (300.0, 450.0)),
+                                        (200, 700, (500.0, 60.0))])
 def test_mapping_follows_a_marker(mode, h, w, centre, path):
     img = _marker_image(h, w, centre, radius=max(h, w) / 40)
     if path == "8-bit":

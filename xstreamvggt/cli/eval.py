@@ -63,7 +63,8 @@ def register(subparsers) -> None:
     e.add_argument("--configs", default="full,xstream:2048:4",
                    help="comma-separated POLICY[:TOKENS[:BITS]] entries, e.g. full,xstream:2048:16,xstream:2048:4")
     e.add_argument("--lengths", default=DEFAULT_LENGTHS, help="sequence lengths to report (frames)")
-    add_size_option(e, help=f"frame width, pixels (a multiple of {PATCH_SIZE}); the height is 3/4 of it unless --height")
+    add_size_option(e, help=f"frame width, pixels (a multiple of {PATCH_SIZE}); the height is 3/4 of it unless "
+                            "--height")
     e.add_argument("--height", type=int, default=None,
                    help=f"frame height (default: 3/4 of --size, rounded to a multiple of {PATCH_SIZE})")
     e.add_argument("--memory-limit-gb", type=float, default=None,
