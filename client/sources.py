@@ -237,7 +237,8 @@ class VideoSource(Source):
             raise SourceError(f"{self.path}: cannot open video: {e}") from None
         self._reader = reader
         for i, frame in enumerate(reader):
-            yield SourceFrame(i, f"frame_{i:06d}", i / fps, rgb=np.ascontiguousarray(frame[..., :3], dtype=np.uint8))
+            # grey and RGBA frames (GIFs) as `reconstruct` reads them: replicated, composited onto white
+            yield SourceFrame(i, f"frame_{i:06d}", i / fps, rgb=rgb_array(np.asarray(frame, dtype=np.uint8)))
 
     def _frames_cv2(self, cv2) -> Iterator[SourceFrame]:
         cap = cv2.VideoCapture(str(self.path))
