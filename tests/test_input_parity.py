@@ -96,6 +96,32 @@ def test_uint8_and_float_npz_agree_on_every_path(tmp_path):
         assert torch.equal(_server_input(first, "pad", 56), _server_input(first_u8, "pad", 56))
 
 
+def test_video_frames_agree_on_every_path(tmp_path):
+    """GIFs (palette, transparency) and an mp4: `reconstruct`'s frames equal what the server makes of
+    the client's (without OpenCV both read through imageio)."""
+    iio = pytest.importorskip("imageio.v2")
+    pytest.importorskip("imageio_ffmpeg")
+    from xstreamvggt_client.sources import VideoSource, _cv2
+
+    if _cv2() is not None:
+        pytest.skip("OpenCV decodes videos on the client here")
+    rng = np.random.default_rng(1)
+    grey = [Image.fromarray(rng.integers(0, 256, (28, 42), dtype=np.uint8)).convert("P") for _ in range(3)]
+    grey[0].save(tmp_path / "palette.gif", save_all=True, append_images=grey[1:])
+    rgba = [np.dstack([rng.integers(0, 256, (28, 42, 3)), np.where(rng.random((28, 42)) > 0.5, 255, 0)])
+            for _ in range(3)]
+    alpha = [Image.fromarray(a.astype(np.uint8), "RGBA") for a in rgba]
+    alpha[0].save(tmp_path / "alpha.gif", save_all=True, append_images=alpha[1:])
+    with iio.get_writer(tmp_path / "clip.mp4", fps=10, macro_block_size=1) as w:
+        for i in range(3):
+            w.append_data(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8))
+    for name in ("palette.gif", "alpha.gif", "clip.mp4"):
+        ours = [f.image for f in open_sequence(tmp_path / name, target=42, mode="pad")]
+        served = [_server_input(f, "pad", 42) for f in VideoSource(tmp_path / name)]
+        assert len(ours) == len(served) == 3, name
+        assert all(torch.equal(a, b) for a, b in zip(ours, served)), name
+
+
 # ---------------------------------------------------------------- the photos, streamed vs reconstructed
 
 SIZE = 126
