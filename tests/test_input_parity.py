@@ -113,13 +113,13 @@ def test_video_frames_agree_on_every_path(tmp_path):
     alpha = [Image.fromarray(a.astype(np.uint8), "RGBA") for a in rgba]
     alpha[0].save(tmp_path / "alpha.gif", save_all=True, append_images=alpha[1:])
     with iio.get_writer(tmp_path / "clip.mp4", fps=10, macro_block_size=1) as w:
-        for i in range(3):
+        for _ in range(3):
             w.append_data(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8))
     for name in ("palette.gif", "alpha.gif", "clip.mp4"):
         ours = [f.image for f in open_sequence(tmp_path / name, target=42, mode="pad")]
         served = [_server_input(f, "pad", 42) for f in VideoSource(tmp_path / name)]
         assert len(ours) == len(served) == 3, name
-        assert all(torch.equal(a, b) for a, b in zip(ours, served)), name
+        assert all(torch.equal(a, b) for a, b in zip(ours, served, strict=True)), name
 
 
 # ---------------------------------------------------------------- the photos, streamed vs reconstructed
