@@ -7,6 +7,7 @@ Kubernetes gRPC probes (which send no metadata) can check the server.
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 
 import grpc
@@ -61,3 +62,15 @@ class BearerTokenInterceptor(grpc.ServerInterceptor):
         return grpc.unary_unary_rpc_method_handler(
             deny, request_deserializer=handler.request_deserializer,
             response_serializer=handler.response_serializer)
+
+
+def client_identity(metadata, peer: str) -> str:
+    """Who a call is from, for per-client quotas: its bearer token (hashed: never kept in clear),
+    else its peer address without the port ('ipv4:10.0.0.7', 'ipv6:[::1]', 'unix:...')."""
+    for key, value in metadata or ():
+        if key == "authorization" and value:
+            return "token:" + hashlib.sha256(str(value).encode()).hexdigest()[:16]
+    kind, _, address = (peer or "").partition(":")
+    if kind in ("ipv4", "ipv6") and address.rfind(":") > address.rfind("]"):
+        address = address[:address.rfind(":")]
+    return f"{kind}:{address}" if address else kind or "unknown"

@@ -15,6 +15,11 @@ from xstreamvggt.weights import ModelSource  # ServerConfig.model (importable fr
 MiB = 1 << 20
 GiB = 1 << 30
 
+# Default --max-session-bytes: this fraction of the session capacity (no session takes the whole device).
+MAX_SESSION_FRACTION = 0.25
+# gRPC handler threads kept for unary calls (GetServerInfo, health, refusals): streams never take them.
+UNARY_THREADS = 8
+
 DTYPES = {"float32": 4, "float16": 2, "bfloat16": 2}  # compute dtype -> bytes per element
 
 
@@ -44,6 +49,7 @@ class ServerConfig:
     port: int = 50051
     metrics_host: str = "0.0.0.0"
     metrics_port: int | None = 9100  # None: no metrics HTTP server
+    health_port: int | None = None  # a separate gRPC server for health probes only; None: main port only
 
     # capacity
     capacity_bytes: int | None = None  # CPU: required limit (default below); CUDA: overrides the measurement
@@ -57,6 +63,10 @@ class ServerConfig:
     admission_timeout_s: float = 30.0  # default wait when a client asks to wait
     max_admission_timeout_s: float = 300.0
     retry_after_s: float = 1.0  # RetryInfo hint on RESOURCE_EXHAUSTED
+
+    # caps
+    max_session_bytes: int | None = None  # largest reservation of one session; None: MAX_SESSION_FRACTION
+    max_sessions_per_client: int = 0  # sessions per bearer token (or peer address without auth); 0 = no quota
 
     # session defaults and limits
     default_cache: CacheConfig = field(default_factory=CacheConfig)
@@ -98,6 +108,18 @@ class ServerConfig:
                 raise ValueError(f"--{name} must be a TCP port (0-65535), got {v}")
         if self.metrics_port is not None and not 0 <= self.metrics_port <= 65535:
             raise ValueError(f"--metrics-port must be a TCP port, got {self.metrics_port}")
+        if self.health_port is not None and not 0 <= self.health_port <= 65535:
+            raise ValueError(f"--health-port must be a TCP port, got {self.health_port}")
+        if self.health_port and self.health_port == self.port:
+            raise ValueError(f"--health-port {self.health_port} is the gRPC --port; choose another or off")
+        if self.max_session_bytes is not None and self.max_session_bytes < 1:
+            raise ValueError(f"--max-session-bytes must be >= 1, got {self.max_session_bytes}")
+        if self.max_sessions_per_client < 0:
+            raise ValueError(f"--max-sessions-per-client must be >= 0 (0 = no quota), got "
+                             f"{self.max_sessions_per_client}")
+        if self.grpc_threads is not None and self.grpc_threads <= UNARY_THREADS:
+            raise ValueError(f"--grpc-threads must be > {UNARY_THREADS} (that many are kept for unary calls), "
+                             f"got {self.grpc_threads}")
         positive = ("max_sessions", "max_pending_frames", "max_batch_size", "max_message_bytes",
                     "max_frame_pixels", "max_cache_tokens", "max_full_frames", "default_target_size")
         for name in positive:
@@ -129,7 +151,13 @@ class ServerConfig:
 
     @property
     def handler_threads(self) -> int:
-        """gRPC handler pool: one thread per admitted or queued stream, plus unary calls."""
+        """gRPC handler pool: one thread per admitted or queued stream, plus UNARY_THREADS."""
         if self.grpc_threads:
             return self.grpc_threads
-        return self.max_sessions + self.admission_queue_size + 8
+        return self.max_sessions + self.admission_queue_size + UNARY_THREADS
+
+    @property
+    def stream_slots(self) -> int:
+        """Most Stream calls in flight at once (opened or not): the handler pool minus the threads
+        kept for unary calls. Beyond it a Stream is refused (reason grpc_concurrency)."""
+        return self.handler_threads - UNARY_THREADS

@@ -1,6 +1,6 @@
 """Assemble and run the server: model, capacity, admission, worker, gRPC, health, metrics, drain.
 
-    server = XsvServer(cfg).start()   # binds; `server.port`, `server.metrics_port`
+    server = XsvServer(cfg).start()   # binds; `server.port`, `server.metrics_port`, `server.health_port`
     server.wait()                      # until drained / stopped
     server.drain()                     # SIGTERM path: health NOT_SERVING, refuse, finish, exit
 
@@ -9,9 +9,10 @@
 
 from __future__ import annotations
 
+import gc
+import ipaddress
 import logging
 import math
-import gc
 import signal
 import threading
 import time
@@ -28,18 +29,20 @@ from xstreamvggt.weights import UNTRAINED_WARNING, resolve_device
 
 from .admission import AdmissionController, Ledger
 from .auth import BearerTokenInterceptor
-from .config import GiB, ServerConfig
+from .concurrency import StreamSlots
+from .config import MAX_SESSION_FRACTION, GiB, ServerConfig
 from .logs import event, setup_logging
-from .metrics import Metrics, start_metrics_http
+from .metrics import GRPC_CONCURRENCY, Metrics, start_metrics_http
 from .service import ReconstructionService
 from .sessions import SessionRegistry
-from .sizing import session_reservation
+from .sizing import BatchWorkspace, Sizer, estimate_batch_workspace, slot_size
 from .worker import BatchingWorker
 
 log = logging.getLogger("xstreamvggt.server")
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Reconstruction"].full_name
-CPU_DEFAULT_CAPACITY = 2 * GiB
+CPU_DEFAULT_SESSION_BYTES = 2 * GiB  # CPU without --capacity-bytes: this much for sessions, on top
+HEALTH_THREADS = 4  # the probe-only health server's pool: health calls return in microseconds
 
 
 def load_model_from(cfg: ServerConfig, device) -> Any:
@@ -60,16 +63,74 @@ def device_description(device) -> str:
     return platform.processor() or platform.machine()
 
 
-def measure_capacity(cfg: ServerConfig, device) -> int:
-    """Bytes available to sessions: CUDA free memory after the weights minus the reserve
-    (capped by --capacity-bytes if given); elsewhere --capacity-bytes (default 2 GiB)."""
+def weights_bytes(model) -> int:
+    """Bytes of the model's parameters and buffers."""
+    return sum(t.numel() * t.element_size() for t in (*model.parameters(), *model.buffers()))
+
+
+def measure_capacity(cfg: ServerConfig, device, weights: int, workspace: int) -> int:
+    """The server's device memory (weights + batch workspace + sessions), in bytes.
+
+    CUDA: what this process holds now (the weights) + the free memory - the reserve, capped by
+    --capacity-bytes. Elsewhere: --capacity-bytes, default weights + workspace + 2 GiB."""
     import torch
 
     if device.type == "cuda":
         free, _total = torch.cuda.mem_get_info(device)
-        measured = max(0, free - cfg.memory_reserve_bytes)
+        measured = max(0, free + int(torch.cuda.memory_allocated(device)) - cfg.memory_reserve_bytes)
         return min(measured, cfg.capacity_bytes) if cfg.capacity_bytes else measured
-    return cfg.capacity_bytes or CPU_DEFAULT_CAPACITY
+    return cfg.capacity_bytes or weights + workspace + CPU_DEFAULT_SESSION_BYTES
+
+
+def measure_batch_workspace(model, cfg: ServerConfig, device) -> BatchWorkspace:
+    """The batch workspace: on CUDA measured, elsewhere `sizing.estimate_batch_workspace`.
+
+    The CUDA pass streams a full batch of default sessions at the slot size until their caches
+    hold their bound (bounded policies; at most 8 frames) and takes the largest step's peak
+    `torch.cuda.max_memory_allocated` above what was allocated before it. The full policy is
+    not streamed to its `max_full_frames` at start: it keeps the estimate."""
+    import torch
+
+    estimate = estimate_batch_workspace(model.cfg, cfg)
+    if device.type != "cuda" or not cfg.default_cache.bounded:
+        return estimate
+    from xstreamvggt.cache.policy import max_stored_tokens
+    from xstreamvggt.session import StreamingSession, step_sessions
+
+    h, w = slot_size(cfg)
+    tpf = model.cfg.tokens_per_frame(h, w)
+    stored = max_stored_tokens(cfg.default_cache.policy, cfg.default_cache.max_tokens, tpf) or tpf
+    steps = min(8, 2 + -(-stored // tpf))
+    n = estimate.batch_size
+    sessions = [StreamingSession(model, cache_config=cfg.default_cache, dtype=cfg.dtype) for _ in range(n)]
+    frames = [torch.rand(3, h, w, device=device) for _ in range(n)]
+    peak = 0
+    try:
+        with torch.no_grad():
+            for _ in range(steps):
+                torch.cuda.synchronize(device)
+                before = torch.cuda.memory_allocated(device)
+                torch.cuda.reset_peak_memory_stats(device)
+                step_sessions(model, sessions, frames)
+                torch.cuda.synchronize(device)
+                peak = max(peak, torch.cuda.max_memory_allocated(device) - before)
+    finally:
+        for s in sessions:
+            s.close()
+        del frames
+        torch.cuda.empty_cache()
+    return BatchWorkspace(slot_hw=(h, w), cached_tokens=estimate.cached_tokens,
+                          slot_bytes=-(-peak // n), batch_size=n, measured=True)
+
+
+def is_loopback(host: str) -> bool:
+    """True for a loopback listen address (127.0.0.0/8, ::1, localhost)."""
+    if host.strip("[]").lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 class XsvServer:
@@ -86,14 +147,26 @@ class XsvServer:
         if self.device.type != "cuda" and cfg.dtype != "float32":
             raise ValueError(f"--dtype {cfg.dtype} needs a CUDA device; on {self.device.type} use float32")
         self.model = model if model is not None else load_model_from(cfg, self.device)
-        self.capacity = measure_capacity(cfg, self.device)
+        # Device memory: weights + one batch workspace (placed once) + the sessions' ledger.
+        self.weights_bytes = weights_bytes(self.model)
+        self.workspace = measure_batch_workspace(self.model, cfg, self.device)
+        self.device_bytes = measure_capacity(cfg, self.device, self.weights_bytes, self.workspace.total_bytes)
+        self.capacity = self.device_bytes - self.weights_bytes - self.workspace.total_bytes
+        if self.capacity <= 0:
+            raise ValueError(f"--capacity-bytes {self.device_bytes} leaves nothing for sessions: the weights take "
+                             f"{self.weights_bytes} and the batch workspace ({self.workspace.batch_size} x "
+                             f"{self.workspace.slot_bytes} at {self.workspace.slot_hw[1]}x{self.workspace.slot_hw[0]}) "
+                             f"{self.workspace.total_bytes} bytes; give more, or lower --max-batch-size / --size")
+        self.sizer = Sizer(self.model.cfg, cfg.dtype_bytes, cfg.max_pending_frames, self.workspace,
+                           host_buffers=self.device.type != "cuda")
         self.metrics = Metrics()
         self.registry = SessionRegistry()
         self.measured_fps = 0.0
-        self._weights_bytes = sum(p.numel() * p.element_size() for p in self.model.parameters())
+        max_session = cfg.max_session_bytes or int(self.capacity * MAX_SESSION_FRACTION)
         self.admission = AdmissionController(
             Ledger(self.capacity), cfg.max_sessions, cfg.admission_queue_size, cfg.retry_after_s,
-            compute_limit=self._compute_limit)
+            compute_limit=self._compute_limit, max_session_bytes=min(max_session, self.capacity),
+            max_per_client=cfg.max_sessions_per_client)
         self.worker = BatchingWorker(self.model, self.registry, self.metrics, batching=cfg.batching,
                                      max_batch_size=cfg.max_batch_size)
         self._description = device_description(self.device)
@@ -104,8 +177,10 @@ class XsvServer:
         self._drain_lock = threading.Lock()
         self._draining = False
         self.grpc_server: grpc.Server | None = None
+        self.health_server: grpc.Server | None = None
         self.health = health.HealthServicer()
         self.port = 0
+        self.health_port: int | None = None
         self.metrics_port: int | None = None
         self._metrics_http = None
         self._reaper = threading.Thread(target=self._reap, name="xsv-reaper", daemon=True)
@@ -120,13 +195,15 @@ class XsvServer:
     def device_memory_allocated(self) -> int:
         if self.device.type == "cuda":
             return int(self._torch.cuda.memory_allocated(self.device))
-        return self._weights_bytes + self.registry.cache_bytes_in_use()
+        return self.weights_bytes + self.registry.cache_bytes_in_use()
 
     def _wire_metrics(self) -> None:
         m = self.metrics
         m.sessions_active.set_function(lambda: self.admission.active)
         m.sessions_capacity.set_function(lambda: self.admission.session_limit)
         m.capacity_bytes.set(self.capacity)
+        m.batch_workspace_bytes.set(self.workspace.total_bytes)
+        m.weights_bytes.set(self.weights_bytes)
         m.cache_bytes_reserved.set_function(lambda: self.admission.ledger.reserved)
         m.cache_bytes_in_use.set_function(self.registry.cache_bytes_in_use)
         m.device_memory_allocated_bytes.set_function(self.device_memory_allocated)
@@ -134,7 +211,9 @@ class XsvServer:
 
     def info_extra(self) -> dict:
         return {"device_description": self._description, "measured_fps": self.measured_fps,
-                "device_memory_allocated": self.device_memory_allocated()}
+                "device_memory_allocated": self.device_memory_allocated(),
+                "weights_bytes": self.weights_bytes, "batch_workspace_bytes": self.workspace.total_bytes,
+                "device_bytes": self.device_bytes}
 
     def calibrate(self) -> float:
         """Measure aggregate frames/s at the default session config (for the compute limit)."""
@@ -163,15 +242,22 @@ class XsvServer:
         cfg = self.cfg
         if cfg.target_fps > 0:
             self.calibrate()
-        interceptors = [BearerTokenInterceptor(cfg.auth_token)] if cfg.auth_token else []
+        self.stream_slots = StreamSlots(cfg.stream_slots, cfg.retry_after_s,
+                                        on_refuse=lambda: self.metrics.reject(GRPC_CONCURRENCY))
+        interceptors: list[grpc.ServerInterceptor] = [self.stream_slots]
+        if cfg.auth_token:
+            interceptors.insert(0, BearerTokenInterceptor(cfg.auth_token))  # unauthenticated: no slot taken
         options = [("grpc.max_receive_message_length", cfg.max_message_bytes),
                    ("grpc.max_send_message_length", cfg.max_message_bytes),
                    ("grpc.so_reuseport", 0)]
         self._executor = futures.ThreadPoolExecutor(max_workers=cfg.handler_threads, thread_name_prefix="xsv-grpc")
+        # StreamSlots keeps streams below the pool size; gRPC's own limit is only a backstop (calls
+        # beyond the pool wait for a thread: unary calls take milliseconds).
         server = grpc.server(self._executor, interceptors=interceptors, options=options,
-                             maximum_concurrent_rpcs=cfg.handler_threads)
+                             maximum_concurrent_rpcs=2 * cfg.handler_threads)
         self.service = ReconstructionService(cfg, self.model, str(self.device), self.admission, self.registry,
-                                             self.metrics, self.registry.wake, info_extra=self.info_extra)
+                                             self.metrics, self.registry.wake, info_extra=self.info_extra,
+                                             sizer=self.sizer)
         pb_grpc.add_ReconstructionServicer_to_server(self.service, server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         reflection.enable_server_reflection(
@@ -188,6 +274,8 @@ class XsvServer:
             self.port = server.add_insecure_port(address)
         if self.port == 0:
             raise OSError(f"cannot bind {address}")
+        if cfg.health_port is not None:
+            self.health_server, self.health_port = self._start_health_server()
         if cfg.metrics_port is not None:
             self._metrics_http, self.metrics_port = start_metrics_http(self.metrics, cfg.metrics_host,
                                                                        cfg.metrics_port)
@@ -197,20 +285,54 @@ class XsvServer:
         self.grpc_server = server
         for name in ("", SERVICE_NAME):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        default_budget = self._default_budget()
         event("server_start", address=f"{cfg.host}:{self.port}", metrics_port=self.metrics_port,
+              health_port=self.health_port,
               device=str(self.device), device_description=self._description, model=cfg.model.name,
-              dtype=cfg.dtype, capacity_bytes=self.capacity, max_sessions=cfg.max_sessions,
+              dtype=cfg.dtype, capacity_bytes=self.capacity, device_bytes=self.device_bytes,
+              weights_bytes=self.weights_bytes, batch_workspace_bytes=self.workspace.total_bytes,
+              batch_workspace_measured=self.workspace.measured, max_session_bytes=self.admission.max_session_bytes,
+              max_sessions=cfg.max_sessions,
               session_limit=self.admission.session_limit, measured_fps=round(self.measured_fps, 2),
               tls=bool(cfg.tls), mtls=bool(cfg.tls and cfg.tls.client_ca), auth=bool(cfg.auth_token),
-              batching=cfg.batching, default_budget_bytes=self._default_budget())
+              batching=cfg.batching, default_budget_bytes=default_budget,
+              default_sessions_fit=self.admission.sessions_fit(default_budget) if default_budget else None)
+        self._warn_if_exposed()
         return self
 
+    def _start_health_server(self) -> tuple[grpc.Server, int]:
+        """The probe-only gRPC server: the same HealthServicer (so a drain shows there too) on its own
+        port and thread pool, never starved by streams. Plain text, no token: probes send neither."""
+        cfg = self.cfg
+        server = grpc.server(futures.ThreadPoolExecutor(max_workers=HEALTH_THREADS, thread_name_prefix="xsv-health"),
+                             options=[("grpc.so_reuseport", 0)])
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
+        address = f"{cfg.host}:{cfg.health_port}"
+        port = server.add_insecure_port(address)
+        if port == 0:
+            raise OSError(f"cannot bind the health port {address}")
+        server.start()
+        return server, port
+
+    def _warn_if_exposed(self) -> None:
+        """One warning when the service listens beyond loopback without TLS or a token (or /metrics
+        does: it carries no secrets but tells the load and the sizing to anyone)."""
+        cfg = self.cfg
+        open_grpc = not is_loopback(cfg.host) and not cfg.tls and not cfg.auth_token
+        open_metrics = self.metrics_port is not None and not is_loopback(cfg.metrics_host)
+        if open_grpc:
+            event("insecure_listen", level=logging.WARNING, address=f"{cfg.host}:{self.port}",
+                  metrics=f"{cfg.metrics_host}:{self.metrics_port}" if open_metrics else None,
+                  warning=f"serving on {cfg.host}, beyond loopback, with no TLS and no bearer token: anyone who "
+                          f"reaches this port can open sessions. Set --tls-cert/--tls-key and/or --auth-token[-file], "
+                          f"or --host 127.0.0.1 behind a proxy that authenticates")
+
     def _default_budget(self) -> int | None:
+        """The reservation of a default session at the slot size (None if it cannot be sized)."""
         try:
-            h = w = self.cfg.default_target_size
-            return session_reservation(self.model.cfg, self.cfg.default_cache, (h, w), self.cfg.dtype_bytes,
-                                       self.cfg.max_full_frames).total_bytes
-        except Exception:
+            return self.sizer.reservation(self.cfg.default_cache, slot_size(self.cfg),
+                                          self.cfg.max_full_frames).total_bytes
+        except ValueError:
             return None
 
     def _reap(self) -> None:
@@ -253,6 +375,8 @@ class XsvServer:
             return
         if self.grpc_server is not None:
             self.grpc_server.stop(grace_s).wait(grace_s + 5)
+        if self.health_server is not None:
+            self.health_server.stop(0).wait(5)
         self._stopped.set()
         self.worker.stop()
         if self._metrics_http is not None:

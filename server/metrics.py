@@ -1,6 +1,7 @@
 """Prometheus metrics of the server: one registry, base units, no per-session labels.
 
-The names are the project's contract with the dashboards and alerts (see COMMON.md).
+The names are the project's contract with the dashboards and alerts: docs/server.md (Metrics)
+lists them; deploy/grafana/dashboards/xstreamvggt.json and deploy/prometheus/alerts.yml use them.
 """
 
 from __future__ import annotations
@@ -14,7 +15,13 @@ try:  # `*_created` series are noise for dashboards; keep the exposition to the 
 except ImportError:  # prometheus-client < 0.18
     pass
 
-REJECTION_REASONS = ("memory", "compute", "draining", "queue_full", "queue_timeout", "invalid")
+from .admission import ADMISSION_REASONS
+
+# Why a session was refused: the admission rules, a bad SessionOpen, and the Stream-slot limit
+# in front of gRPC's handler pool (`concurrency.StreamSlots`).
+INVALID = "invalid"
+GRPC_CONCURRENCY = "grpc_concurrency"
+REJECTION_REASONS = (*ADMISSION_REASONS, INVALID, GRPC_CONCURRENCY)
 END_REASONS = ("client_end", "idle_timeout", "cancelled", "error", "drain")
 
 # Seconds: from sub-millisecond queueing to multi-second frames of the 1B model on a CPU.
@@ -32,9 +39,11 @@ class Metrics:
         self.sessions_active = Gauge(p + "sessions_active", "Sessions currently admitted.", registry=r)
         self.sessions_capacity = Gauge(
             p + "sessions_capacity", "Most sessions admitted at once (session and compute limits).", registry=r)
-        self.capacity_bytes = Gauge(p + "capacity_bytes", "Device memory available to sessions.", registry=r)
+        self.capacity_bytes = Gauge(
+            p + "capacity_bytes", "Device memory available to sessions (after weights and batch workspace).",
+            registry=r)
         self.cache_bytes_reserved = Gauge(
-            p + "cache_bytes_reserved", "Bytes reserved by admitted sessions (cache budget + workspace).",
+            p + "cache_bytes_reserved", "Bytes reserved by admitted sessions (cache budget + session buffers).",
             registry=r)
         self.cache_bytes_in_use = Gauge(
             p + "cache_bytes_in_use", "Bytes actually held by the sessions' KV caches.", registry=r)
@@ -61,6 +70,9 @@ class Metrics:
         self.batch_size = Histogram(
             p + "batch_size", "Frames per forward pass.", buckets=BATCH_BUCKETS, registry=r)
         self.pending_frames = Gauge(p + "pending_frames", "Frames queued for the model, all sessions.", registry=r)
+        self.batch_workspace_bytes = Gauge(
+            p + "batch_workspace_bytes", "Activation workspace reserved once for a full batch.", registry=r)
+        self.weights_bytes = Gauge(p + "weights_bytes", "Device memory held by the model weights.", registry=r)
         # Every labelled series exists from the start (alerts on rate() need the zero).
         for reason in REJECTION_REASONS:
             self.admission_rejections.labels(reason=reason)

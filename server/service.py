@@ -24,10 +24,11 @@ from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 
 from . import codec
 from .admission import AdmissionController, Cancelled, Refused
+from .auth import client_identity
 from .config import ServerConfig
 from .logs import event
 from .sessions import END_REASON_LABEL, Outcome, PendingFrame, Session, SessionRegistry, SessionSpec
-from .sizing import Reservation, session_reservation
+from .sizing import Reservation, Sizer, session_reservation
 from .status import rich_status
 
 log = logging.getLogger("xstreamvggt.server")
@@ -163,7 +164,7 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
     """Implements `xstreamvggt.v1.Reconstruction`."""
 
     def __init__(self, cfg: ServerConfig, model: Any, device_name: str, admission: AdmissionController,
-                 registry: SessionRegistry, metrics, wake_worker, info_extra=None) -> None:
+                 registry: SessionRegistry, metrics, wake_worker, info_extra=None, sizer: Sizer | None = None) -> None:
         self.cfg = cfg
         self.model = model
         self.model_cfg = model.cfg
@@ -173,6 +174,7 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         self.metrics = metrics
         self._wake_worker = wake_worker
         self._info_extra = info_extra or (lambda: {})
+        self._sizer = sizer
         self.model_info = pb.ModelInfo(
             name=cfg.model.name, num_parameters=sum(p.numel() for p in model.parameters()),
             dtype=cfg.dtype, img_size=self.model_cfg.img_size, patch_size=self.model_cfg.patch_size,
@@ -183,8 +185,8 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
     def _spec(self, req: pb.SessionOpen) -> tuple[SessionSpec, Reservation]:
         spec = parse_open(req, self.cfg, self.model_cfg.patch_size, self.model_cfg.img_size)
         try:
-            res = session_reservation(self.model_cfg, spec.cache, spec.input_hw, self.cfg.dtype_bytes,
-                                      spec.max_frames or None)
+            res = self._sizer.reservation(spec.cache, spec.input_hw, spec.max_frames or None) if self._sizer else \
+                session_reservation(self.model_cfg, spec.cache, spec.input_hw, self.cfg.dtype_bytes, spec.max_frames or None)
         except ValueError as e:
             raise InvalidRequest(f"cannot size the session: {e}") from None
         return spec, res
@@ -207,12 +209,16 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             sessions_capacity=self.admission.session_limit, sessions_free=self.admission.sessions_free(),
             admission_queue_length=self.admission.queue_length, draining=self.admission.draining,
             measured_fps=float(extra.get("measured_fps", 0.0)), target_fps_per_session=self.cfg.target_fps,
+            weights_bytes=int(extra.get("weights_bytes", 0)), batch_workspace_bytes=int(extra.get("batch_workspace_bytes", 0)),
+            device_bytes=int(extra.get("device_bytes", 0)),
             limits=pb.Limits(
                 max_frame_pixels=self.cfg.max_frame_pixels, max_receive_message_bytes=self.cfg.max_message_bytes,
                 max_send_message_bytes=self.cfg.max_message_bytes, max_cache_tokens=self.cfg.max_cache_tokens,
                 full_policy_allowed=self.cfg.allow_full_policy, max_full_frames=self.cfg.max_full_frames,
                 max_pending_frames=self.cfg.max_pending_frames,
-                default_cache=cache_settings_message(self.cfg.default_cache)))
+                default_cache=cache_settings_message(self.cfg.default_cache),
+                max_session_bytes=self.admission.max_session_bytes,
+                max_sessions_per_client=self.cfg.max_sessions_per_client))
         if request.HasField("session"):
             try:
                 _spec, res = self._spec(request.session)
@@ -220,6 +226,7 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                 context.abort(e.code, e.message)
             info.budget.CopyFrom(self._budget_message(res))
             info.sessions_free = self.admission.sessions_free(res.total_bytes)
+            info.sessions_fit = self.admission.sessions_fit(res.total_bytes)
         return info
 
     # ---- streaming ----
@@ -247,7 +254,8 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         context.add_callback(cancelled.set)
         try:
             waited = self.admission.admit(session_id, res.total_bytes, wait=spec.wait_for_admission,
-                                          timeout_s=spec.admission_timeout_s, cancelled=cancelled)
+                                          timeout_s=spec.admission_timeout_s, cancelled=cancelled,
+                                          identity=client_identity(context.invocation_metadata(), context.peer()))
         except Cancelled:
             return
         except Refused as r:

@@ -1,9 +1,19 @@
-"""What one session reserves: its KV-cache budget plus its share of activation workspace.
+"""What the server holds in device memory: weights + one batch workspace + one reservation per session.
 
-The cache part comes from `xstreamvggt.cache.budget.cache_budget` (the one source of truth the
-cache honours). The workspace part is this module's estimate of the activation memory one frame
-needs in a forward pass at the session's input size; since a batch holds at most one frame per
-session, the peak workspace of any batch is at most the sum of its sessions' shares.
+- The **batch workspace** is the activation memory of one forward pass of a full batch: the worker
+  runs at most `max_batch_size` frames at once, so it is needed once per batch slot, not once per
+  session. Each slot is sized for one frame at the server's default input (`default_target_size`
+  square, the largest input the crop and pad modes make from it) attending to the default cache's
+  bound. On CUDA the server measures it at start (`torch.cuda.max_memory_allocated`, see
+  `main.measure_batch_workspace`); elsewhere it is `frame_workspace_bytes` x `max_batch_size`.
+- A **session reservation** is its KV-cache budget (`xstreamvggt.cache.budget.cache_budget`, the one
+  source of truth the cache honours), plus its host staging buffers when the device is the host
+  (decoded frames waiting for the model, results waiting for gRPC), plus the part of its frame's
+  activation workspace that exceeds a batch slot (a session asking for a larger input or a longer
+  cache than the default; 0 for the default configuration).
+
+Invariant: a batch of n frames needs at most n slots + the excess its sessions reserved, so
+weights + batch workspace + reserved bytes bound the device memory at every instant.
 """
 
 from __future__ import annotations
@@ -13,25 +23,54 @@ from dataclasses import dataclass, field
 from xstreamvggt.cache.config import CacheConfig
 from xstreamvggt.config import ModelConfig
 
+from .config import ServerConfig
+
 # Headroom over the counted tensors for allocator rounding and temporaries not counted below.
 WORKSPACE_SAFETY = 1.5
 # float32 arrays of one FrameResult: depth, depth_conf, world_points (3), world_points_conf.
 RESULT_CHANNELS = 6
+FLOAT32 = 4
 
 
 @dataclass(frozen=True)
 class Reservation:
-    """Bytes one session holds in the capacity ledger."""
+    """Bytes one session holds in the capacity ledger.
+
+    `workspace_bytes` (the wire's `Budget.workspace_bytes`) is everything besides the cache:
+    `buffer_bytes` (host staging, CPU only) + `excess_workspace_bytes` (activation beyond a slot)."""
 
     cache_bytes: int
-    workspace_bytes: int
+    buffer_bytes: int
+    excess_workspace_bytes: int
     tokens_per_frame: int
     input_hw: tuple[int, int]
     cache_parts: dict[str, int] = field(default_factory=dict)
 
     @property
+    def workspace_bytes(self) -> int:
+        return self.buffer_bytes + self.excess_workspace_bytes
+
+    @property
     def total_bytes(self) -> int:
         return self.cache_bytes + self.workspace_bytes
+
+
+@dataclass(frozen=True)
+class BatchWorkspace:
+    """The activation workspace reserved once, at start: `batch_size` slots of `slot_bytes`.
+
+    slot_hw: (H, W) model input a slot is sized for; slot_bytes: one frame's activation peak
+    there (the estimate, or the measured batch peak / batch_size); measured: True on CUDA."""
+
+    slot_hw: tuple[int, int]
+    cached_tokens: int
+    slot_bytes: int
+    batch_size: int
+    measured: bool = False
+
+    @property
+    def total_bytes(self) -> int:
+        return self.slot_bytes * self.batch_size
 
 
 def attended_tokens(cache_cfg: CacheConfig, tokens_per_frame: int, max_frames: int | None) -> int:
@@ -43,8 +82,8 @@ def attended_tokens(cache_cfg: CacheConfig, tokens_per_frame: int, max_frames: i
     return max_frames * tokens_per_frame
 
 
-def workspace_bytes(model_cfg: ModelConfig, height: int, width: int, cached_tokens: int,
-                    dtype_bytes: int) -> int:
+def frame_workspace_bytes(model_cfg: ModelConfig, height: int, width: int, cached_tokens: int,
+                          dtype_bytes: int) -> int:
     """Estimated peak activation bytes of one frame at `height` x `width` model input.
 
     Counted: the DINO and aggregator blocks' live tensors (residual, norm, qkv, attention output,
@@ -76,17 +115,84 @@ def workspace_bytes(model_cfg: ModelConfig, height: int, width: int, cached_toke
     return int(counted * WORKSPACE_SAFETY) + results
 
 
+def session_buffer_bytes(input_hw: tuple[int, int], pending_frames: int) -> int:
+    """Host staging of one session at model input (H, W): its decoded frames `[3, H, W]` float32
+    (`pending_frames` queued + 1 in the batch) and its results waiting for gRPC (at most
+    `pending_frames` + 1 undelivered, RESULT_CHANNELS float32 planes each) plus the wire copy of
+    the one being encoded."""
+    h, w = input_hw
+    frames = (pending_frames + 1) * 3 * h * w * FLOAT32
+    results = (pending_frames + 2) * RESULT_CHANNELS * h * w * FLOAT32
+    return frames + results
+
+
+def slot_size(cfg: ServerConfig) -> tuple[int, int]:
+    """(H, W) a batch slot is sized for: the default target size, square (what pad makes of it;
+    crop makes no side longer)."""
+    return cfg.default_target_size, cfg.default_target_size
+
+
+def estimate_batch_workspace(model_cfg: ModelConfig, cfg: ServerConfig) -> BatchWorkspace:
+    """The CPU estimate of the batch workspace: `max_batch_size` x one frame's workspace at the
+    slot size, attending to the default cache's bound (the full policy: `max_full_frames` frames)."""
+    h, w = slot_size(cfg)
+    cached = attended_tokens(cfg.default_cache, model_cfg.tokens_per_frame(h, w), cfg.max_full_frames)
+    slot = frame_workspace_bytes(model_cfg, h, w, cached, cfg.dtype_bytes)
+    return BatchWorkspace(slot_hw=(h, w), cached_tokens=cached, slot_bytes=slot,
+                          batch_size=cfg.max_batch_size if cfg.batching else 1)
+
+
 def session_reservation(model_cfg: ModelConfig, cache_cfg: CacheConfig, input_hw: tuple[int, int],
-                        dtype_bytes: int, max_frames: int | None = None) -> Reservation:
+                        dtype_bytes: int, max_frames: int | None = None, *,
+                        pending_frames: int = ServerConfig.max_pending_frames, host_buffers: bool = True,
+                        slot: BatchWorkspace | None = None) -> Reservation:
     """The session's reservation at model input size `input_hw` = (H, W).
 
-    `dtype_bytes` is the compute dtype's size (the cache stores 16-bit entries in it)."""
+    `dtype_bytes` is the compute dtype's size (the cache stores 16-bit entries in it).
+    `host_buffers`: count the host staging (True when the device is the host, i.e. CPU).
+    `slot`: the server's batch workspace; the session reserves what its frame needs beyond one
+    slot (None: nothing beyond, e.g. for a bare cache + buffers figure)."""
     from xstreamvggt.cache.budget import cache_budget
 
     h, w = input_hw
     tpf = model_cfg.tokens_per_frame(h, w)
     budget = cache_budget(model_cfg, cache_cfg, tpf, dtype_bytes=dtype_bytes,
                           max_frames=max_frames or None)
-    ws = workspace_bytes(model_cfg, h, w, attended_tokens(cache_cfg, tpf, max_frames), dtype_bytes)
-    return Reservation(cache_bytes=int(budget.total_bytes), workspace_bytes=ws, tokens_per_frame=tpf,
-                       input_hw=(h, w), cache_parts={k: int(v) for k, v in budget.parts.items()})
+    excess = 0
+    if slot is not None:
+        need = frame_workspace_bytes(model_cfg, h, w, attended_tokens(cache_cfg, tpf, max_frames), dtype_bytes)
+        estimate_at_slot = frame_workspace_bytes(model_cfg, *slot.slot_hw, slot.cached_tokens, dtype_bytes)
+        excess = max(0, need - estimate_at_slot)
+    buffers = session_buffer_bytes((h, w), pending_frames) if host_buffers else 0
+    return Reservation(cache_bytes=int(budget.total_bytes), buffer_bytes=buffers, excess_workspace_bytes=excess,
+                       tokens_per_frame=tpf, input_hw=(h, w),
+                       cache_parts={k: int(v) for k, v in budget.parts.items()})
+
+
+def sessions_fit(capacity_bytes: int, weights_bytes: int, workspace: BatchWorkspace | int,
+                 reservation: Reservation | int) -> int:
+    """K = floor((capacity - weights - batch workspace) / session reservation), >= 0."""
+    ws = workspace.total_bytes if isinstance(workspace, BatchWorkspace) else int(workspace)
+    one = reservation.total_bytes if isinstance(reservation, Reservation) else int(reservation)
+    if one <= 0:
+        raise ValueError("a session reservation must be > 0 bytes")
+    return max(0, capacity_bytes - weights_bytes - ws) // one
+
+
+@dataclass(frozen=True)
+class Sizer:
+    """The server's one sizing rule: a session's reservation given the server's batch workspace.
+
+    host_buffers: True when the device is the host (CPU): the staging buffers count then."""
+
+    model_cfg: ModelConfig
+    dtype_bytes: int
+    pending_frames: int
+    workspace: BatchWorkspace
+    host_buffers: bool
+
+    def reservation(self, cache_cfg: CacheConfig, input_hw: tuple[int, int],
+                    max_frames: int | None = None) -> Reservation:
+        return session_reservation(self.model_cfg, cache_cfg, input_hw, self.dtype_bytes, max_frames,
+                                   pending_frames=self.pending_frames, host_buffers=self.host_buffers,
+                                   slot=self.workspace)

@@ -107,3 +107,12 @@ def array(tensor: pb.Tensor) -> np.ndarray:
     from xstreamvggt_server.codec import decode_tensor
 
     return decode_tensor(tensor)
+
+
+def server_fixed_bytes(model, **overrides) -> int:
+    """What a CPU server on `model` with these config overrides places before any session: the
+    weights + the (estimated) batch workspace. `capacity_bytes = this + room for sessions`."""
+    from xstreamvggt_server.main import weights_bytes
+    from xstreamvggt_server.sizing import estimate_batch_workspace
+
+    return weights_bytes(model) + estimate_batch_workspace(model.cfg, server_config(**overrides)).total_bytes

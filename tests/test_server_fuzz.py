@@ -17,7 +17,8 @@ import grpc
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from server_helpers import Requests, collect, open_msg, pixels_frame, running_server, stub_for, tiny_frames
+from server_helpers import (Requests, collect, open_msg, pixels_frame, running_server, server_fixed_bytes, stub_for,
+                            tiny_frames)
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 
 pytestmark = pytest.mark.timeout(120)
@@ -166,9 +167,11 @@ class LedgerWatch:
 def test_hostile_clients_never_harm_a_parallel_session(model):
     rng = random.Random(1234)
     # room for the good session and about two small ones, so memory refusals and waiters happen too
-    capacity = _budget(model, 500) + 2 * _budget(model, 3) + _budget(model, 3) // 2
+    room = _budget(model, 500) + 2 * _budget(model, 3) + _budget(model, 3) // 2
+    capacity = server_fixed_bytes(model) + room  # + the weights and the batch workspace
     with running_server(model, max_frame_pixels=200 * 200, max_message_bytes=256 << 10, max_sessions=8,
-                        admission_queue_size=4, idle_timeout_s=5.0, capacity_bytes=capacity) as srv:
+                        admission_queue_size=4, idle_timeout_s=5.0, capacity_bytes=capacity,
+                        max_session_bytes=room) as srv:
         watch = LedgerWatch(srv)
         stub, channel = stub_for(srv)
         raw = _raw_stream(channel)

@@ -16,7 +16,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from conftest import make_test_certificates
 from server_helpers import (FULL16, Requests, array, collect, kinds, open_msg, pixels_frame, running_server,
-                            stub_for, tiny_frames)
+                            server_fixed_bytes, stub_for, tiny_frames)
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 
 pytestmark = pytest.mark.timeout(120)
@@ -131,7 +131,9 @@ def test_capacity_for_k_sessions_refuses_the_next_with_retry_info(model):
 
     k = 2
     one = session_reservation(model.cfg, FULL16, (70, 98), 4, max_frames=6).total_bytes
-    with running_server(model, capacity_bytes=k * one + one // 2, retry_after_s=0.75) as srv:
+    room = k * one + one // 2  # for sessions, after the weights and the batch workspace
+    with running_server(model, capacity_bytes=server_fixed_bytes(model) + room, max_session_bytes=one,
+                        retry_after_s=0.75) as srv:
         stub, channel = stub_for(srv)
         holders = []
         for i in range(k):

@@ -65,7 +65,7 @@ def test_session_limit_and_compute_limit():
         adm.admit(k, 1)
     with pytest.raises(Refused) as e:
         adm.admit("d", 1)
-    assert e.value.reason == "compute"
+    assert e.value.reason == "sessions"  # --max-sessions, not compute: --target-fps is off
     adm.release("a")
     limit["n"] = 2  # compute limit below the session limit
     assert adm.session_limit == 2

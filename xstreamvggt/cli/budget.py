@@ -2,6 +2,7 @@
 
     xstreamvggt budget --preset streamvggt-1b --height 392 --width 518 \
         --cache xstream --cache-tokens 2048 --kv-bits 4 [--json]
+    xstreamvggt budget ... --capacity 80GiB   # + how many such sessions fit on an 80 GiB GPU
 """
 
 from __future__ import annotations
@@ -27,8 +28,44 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="bytes per value of the model dtype (2: fp16/bf16, 4: float32)")
     p.add_argument("--max-frames", type=int, default=None,
                    help="bytes after this many frames (required for --cache full)")
+    p.add_argument("--capacity", metavar="BYTES", default=None,
+                   help="device memory (e.g. 80GiB): also print how many such sessions fit (sessions_fit) next to "
+                        "the weights and the batch workspace of a CUDA server (--max-batch-size frames at "
+                        "--slot-size), as `xstreamvggt serve` reserves them")
+    p.add_argument("--max-batch-size", type=int, default=8, help="with --capacity: the server's --max-batch-size")
+    p.add_argument("--slot-size", type=int, default=518,
+                   help="with --capacity: the server's default --size (a batch slot holds one frame of size x size)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
+
+
+def _fit(args: argparse.Namespace, model_cfg, cache_cfg) -> dict:
+    """sessions_fit on a CUDA server of `--capacity` bytes serving sessions of this configuration
+    with this configuration as its default (imports torch and the server's sizing)."""
+    from xstreamvggt.model.streamvggt import build_model
+    from xstreamvggt_server.config import ServerConfig
+    from xstreamvggt_server.sizing import estimate_batch_workspace, session_reservation, sessions_fit
+
+    from .serve import parse_bytes
+
+    try:
+        capacity = parse_bytes(args.capacity)
+    except argparse.ArgumentTypeError as e:
+        raise CLIError(f"--capacity: {e}") from None
+    if args.max_batch_size < 1:
+        raise CLIError(f"--max-batch-size must be >= 1, got {args.max_batch_size}")
+    if args.slot_size < 1 or args.slot_size % model_cfg.patch_size:
+        raise CLIError(f"--slot-size must be a positive multiple of {model_cfg.patch_size}, got {args.slot_size}")
+    dtype = "float32" if args.dtype_bytes == 4 else "bfloat16"
+    server = ServerConfig(dtype=dtype, default_cache=cache_cfg, default_target_size=args.slot_size,
+                          max_batch_size=args.max_batch_size, max_full_frames=args.max_frames or 1)
+    model = build_model(model_cfg.with_(track_head=None), meta=True)  # shapes only: the serving model's bytes
+    weights = sum(t.numel() * t.element_size() for t in (*model.parameters(), *model.buffers()))
+    workspace = estimate_batch_workspace(model_cfg, server)
+    one = session_reservation(model_cfg, cache_cfg, (args.height, args.width), args.dtype_bytes, args.max_frames,
+                              host_buffers=False, slot=workspace)
+    return {"capacity_bytes": capacity, "weights_bytes": weights, "batch_workspace_bytes": workspace.total_bytes,
+            "session_bytes": one.total_bytes, "sessions_fit": sessions_fit(capacity, weights, workspace, one)}
 
 
 def _human(n: int) -> str:
@@ -60,8 +97,9 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CLIError(f"{e} (--max-frames)" if "max_frames" in str(e) else str(e)) from None
 
+    fit = _fit(args, model_cfg, cache_cfg) if args.capacity is not None else {}
     if args.json:
-        print(json.dumps({"total_bytes": b.total_bytes, "parts": b.parts, "tokens_per_frame": tpf,
+        print(json.dumps({**fit, "total_bytes": b.total_bytes, "parts": b.parts, "tokens_per_frame": tpf,
                           "stored_tokens_per_layer": b.tokens, "cache": cache_cfg.policy,
                           "cache_tokens": cache_cfg.max_tokens, "kv_bits": cache_cfg.kv_bits,
                           "group_size": cache_cfg.group_size, "quantize_camera": cache_cfg.quantize_camera,
@@ -79,4 +117,8 @@ def run(args: argparse.Namespace) -> int:
     width = max(len(k) for k in b.parts) if b.parts else 0
     for k, v in b.parts.items():
         print(f"  {k:<{width}}  {v:>14}  {_human(v)}")
+    if fit:
+        print(f"on {_human(fit['capacity_bytes'])}: weights {_human(fit['weights_bytes'])}, batch workspace "
+              f"{_human(fit['batch_workspace_bytes'])} ({args.max_batch_size} x {args.slot_size}x{args.slot_size}, "
+              f"estimated), {_human(fit['session_bytes'])} per session -> sessions_fit {fit['sessions_fit']}")
     return 0

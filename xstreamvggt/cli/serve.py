@@ -93,8 +93,13 @@ def register(subparsers) -> None:
     g = p.add_argument_group("network")
     add(g, "--host", default="0.0.0.0", help="gRPC listen address")
     add(g, "--port", type=int, default=50051, help="gRPC port (0 = any free port)")
-    add(g, "--metrics-host", default="0.0.0.0", help="Prometheus /metrics listen address")
+    add(g, "--metrics-host", default="0.0.0.0",
+        help="Prometheus /metrics listen address (all interfaces so that Prometheus in Docker/k8s reaches it; "
+             "127.0.0.1 keeps it local)")
     add(g, "--metrics-port", type=_port_or_off, default=9100, help="/metrics port (0 = any, off = none)")
+    add(g, "--health-port", type=_port_or_off, default=None,
+        help="also serve grpc.health.v1 alone on this port, with its own threads, for probes that must never "
+             "wait behind streams (off = the main port only, where health is served too)")
     add(g, "--max-message-bytes", type=parse_bytes, default=64 << 20,
         help="largest gRPC message in either direction")
     add(g, "--grpc-threads", type=int, help="gRPC handler threads (default: max sessions + queue + 8)")
@@ -106,7 +111,8 @@ def register(subparsers) -> None:
 
     g = p.add_argument_group("capacity and admission")
     add(g, "--capacity-bytes", type=parse_bytes,
-        help="memory for sessions (CPU: the limit, default 2GiB; CUDA: a cap on the measured free memory)")
+        help="the server's device memory: weights + batch workspace + sessions (CPU: default all that + "
+             "2GiB for sessions; CUDA: a cap on the measured memory)")
     add(g, "--memory-reserve-bytes", type=parse_bytes, default=1 << 30,
         help="CUDA memory kept free after loading the weights")
     add(g, "--max-sessions", type=int, default=16, help="most concurrent sessions")
@@ -117,6 +123,10 @@ def register(subparsers) -> None:
     add(g, "--admission-timeout", type=float, default=30.0, help="default admission wait, seconds")
     add(g, "--max-admission-timeout", type=float, default=300.0, help="longest admission wait, seconds")
     add(g, "--retry-after", type=float, default=1.0, help="RetryInfo hint on RESOURCE_EXHAUSTED, seconds")
+    add(g, "--max-session-bytes", type=parse_bytes,
+        help="largest reservation of one session (default: 25%% of the session capacity)")
+    add(g, "--max-sessions-per-client", type=int, default=0,
+        help="sessions one bearer token (or peer address without auth) may hold at once (0 = no quota)")
 
     g = p.add_argument_group("session defaults (for what a client leaves unset) and limits")
     add_cache_options(g, CACHE_DEFAULTS, add)
@@ -160,11 +170,12 @@ def config_from_args(args):
         cfg = ServerConfig(
             model=model,
             device=args.device, dtype=args.dtype, host=args.host, port=args.port,
-            metrics_host=args.metrics_host, metrics_port=args.metrics_port,
+            metrics_host=args.metrics_host, metrics_port=args.metrics_port, health_port=args.health_port,
             capacity_bytes=args.capacity_bytes, memory_reserve_bytes=args.memory_reserve_bytes,
             max_sessions=args.max_sessions, target_fps=args.target_fps, calibrate_frames=args.calibrate_frames,
             admission_queue_size=args.admission_queue_size, admission_timeout_s=args.admission_timeout,
             max_admission_timeout_s=args.max_admission_timeout, retry_after_s=args.retry_after,
+            max_session_bytes=args.max_session_bytes, max_sessions_per_client=args.max_sessions_per_client,
             default_cache=cache, max_cache_tokens=args.max_cache_tokens, allow_full_policy=args.allow_full,
             max_full_frames=args.max_full_frames, default_target_size=size,
             default_resize_mode=args.resize, max_frame_pixels=args.max_frame_pixels,

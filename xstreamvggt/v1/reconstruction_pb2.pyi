@@ -367,7 +367,7 @@ class Budget(_message.Message):
     def __init__(self, total_bytes: _Optional[int] = ..., cache_bytes: _Optional[int] = ..., workspace_bytes: _Optional[int] = ..., cache_parts: _Optional[_Mapping[str, int]] = ..., input_width: _Optional[int] = ..., input_height: _Optional[int] = ..., tokens_per_frame: _Optional[int] = ...) -> None: ...
 
 class Limits(_message.Message):
-    __slots__ = ("max_frame_pixels", "max_receive_message_bytes", "max_send_message_bytes", "max_cache_tokens", "full_policy_allowed", "max_full_frames", "max_pending_frames", "default_cache")
+    __slots__ = ("max_frame_pixels", "max_receive_message_bytes", "max_send_message_bytes", "max_cache_tokens", "full_policy_allowed", "max_full_frames", "max_pending_frames", "default_cache", "max_session_bytes", "max_sessions_per_client")
     MAX_FRAME_PIXELS_FIELD_NUMBER: _ClassVar[int]
     MAX_RECEIVE_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     MAX_SEND_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
@@ -376,6 +376,8 @@ class Limits(_message.Message):
     MAX_FULL_FRAMES_FIELD_NUMBER: _ClassVar[int]
     MAX_PENDING_FRAMES_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_CACHE_FIELD_NUMBER: _ClassVar[int]
+    MAX_SESSION_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MAX_SESSIONS_PER_CLIENT_FIELD_NUMBER: _ClassVar[int]
     max_frame_pixels: int
     max_receive_message_bytes: int
     max_send_message_bytes: int
@@ -384,10 +386,12 @@ class Limits(_message.Message):
     max_full_frames: int
     max_pending_frames: int
     default_cache: CacheSettings
-    def __init__(self, max_frame_pixels: _Optional[int] = ..., max_receive_message_bytes: _Optional[int] = ..., max_send_message_bytes: _Optional[int] = ..., max_cache_tokens: _Optional[int] = ..., full_policy_allowed: _Optional[bool] = ..., max_full_frames: _Optional[int] = ..., max_pending_frames: _Optional[int] = ..., default_cache: _Optional[_Union[CacheSettings, _Mapping]] = ...) -> None: ...
+    max_session_bytes: int
+    max_sessions_per_client: int
+    def __init__(self, max_frame_pixels: _Optional[int] = ..., max_receive_message_bytes: _Optional[int] = ..., max_send_message_bytes: _Optional[int] = ..., max_cache_tokens: _Optional[int] = ..., full_policy_allowed: _Optional[bool] = ..., max_full_frames: _Optional[int] = ..., max_pending_frames: _Optional[int] = ..., default_cache: _Optional[_Union[CacheSettings, _Mapping]] = ..., max_session_bytes: _Optional[int] = ..., max_sessions_per_client: _Optional[int] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("version", "model", "device", "capacity_bytes", "reserved_bytes", "cache_bytes_in_use", "sessions_active", "sessions_capacity", "sessions_free", "budget", "limits", "admission_queue_length", "draining", "measured_fps", "target_fps_per_session")
+    __slots__ = ("version", "model", "device", "capacity_bytes", "reserved_bytes", "cache_bytes_in_use", "sessions_active", "sessions_capacity", "sessions_free", "budget", "limits", "admission_queue_length", "draining", "measured_fps", "target_fps_per_session", "device_bytes", "weights_bytes", "batch_workspace_bytes", "sessions_fit")
     VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     DEVICE_FIELD_NUMBER: _ClassVar[int]
@@ -403,6 +407,10 @@ class ServerInfo(_message.Message):
     DRAINING_FIELD_NUMBER: _ClassVar[int]
     MEASURED_FPS_FIELD_NUMBER: _ClassVar[int]
     TARGET_FPS_PER_SESSION_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    WEIGHTS_BYTES_FIELD_NUMBER: _ClassVar[int]
+    BATCH_WORKSPACE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    SESSIONS_FIT_FIELD_NUMBER: _ClassVar[int]
     version: str
     model: ModelInfo
     device: DeviceInfo
@@ -418,4 +426,8 @@ class ServerInfo(_message.Message):
     draining: bool
     measured_fps: float
     target_fps_per_session: float
-    def __init__(self, version: _Optional[str] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., device: _Optional[_Union[DeviceInfo, _Mapping]] = ..., capacity_bytes: _Optional[int] = ..., reserved_bytes: _Optional[int] = ..., cache_bytes_in_use: _Optional[int] = ..., sessions_active: _Optional[int] = ..., sessions_capacity: _Optional[int] = ..., sessions_free: _Optional[int] = ..., budget: _Optional[_Union[Budget, _Mapping]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., admission_queue_length: _Optional[int] = ..., draining: _Optional[bool] = ..., measured_fps: _Optional[float] = ..., target_fps_per_session: _Optional[float] = ...) -> None: ...
+    device_bytes: int
+    weights_bytes: int
+    batch_workspace_bytes: int
+    sessions_fit: int
+    def __init__(self, version: _Optional[str] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., device: _Optional[_Union[DeviceInfo, _Mapping]] = ..., capacity_bytes: _Optional[int] = ..., reserved_bytes: _Optional[int] = ..., cache_bytes_in_use: _Optional[int] = ..., sessions_active: _Optional[int] = ..., sessions_capacity: _Optional[int] = ..., sessions_free: _Optional[int] = ..., budget: _Optional[_Union[Budget, _Mapping]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., admission_queue_length: _Optional[int] = ..., draining: _Optional[bool] = ..., measured_fps: _Optional[float] = ..., target_fps_per_session: _Optional[float] = ..., device_bytes: _Optional[int] = ..., weights_bytes: _Optional[int] = ..., batch_workspace_bytes: _Optional[int] = ..., sessions_fit: _Optional[int] = ...) -> None: ...

@@ -1,0 +1,86 @@
+"""A limit on Stream calls in flight, in front of gRPC's handler pool, with an honest refusal.
+
+Every Stream call holds a handler thread for its whole life (sync server). Left to gRPC, the
+pool's `maximum_concurrent_rpcs` refuses the call after the last one with a bare
+RESOURCE_EXHAUSTED "Concurrent RPC limit exceeded!": no RetryInfo, no metric, and health and
+GetServerInfo are refused with it. `StreamSlots` counts Stream calls itself and refuses the one
+beyond `slots` with RESOURCE_EXHAUSTED + RetryInfo (reason `grpc_concurrency`); `slots` is the pool
+size minus `config.UNARY_THREADS`, so unary calls and these refusals (which return at once) always
+find a thread. gRPC's own limit stays as a backstop above the pool size.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any, Callable, Iterator
+
+import grpc
+
+from .status import rich_status
+
+STREAM_METHOD = "/xstreamvggt.v1.Reconstruction/Stream"
+
+
+class StreamSlots(grpc.ServerInterceptor):
+    """Refuses a Stream call beyond `slots` in flight; `on_refuse()` is called for each refusal."""
+
+    def __init__(self, slots: int, retry_after_s: float, on_refuse: Callable[[], None] = lambda: None) -> None:
+        if slots < 1:
+            raise ValueError("stream slots must be >= 1")
+        self.slots = slots
+        self.retry_after_s = retry_after_s
+        self._on_refuse = on_refuse
+        self._lock = threading.Lock()
+        self._in_flight = 0
+
+    @property
+    def in_flight(self) -> int:
+        with self._lock:
+            return self._in_flight
+
+    def _take(self) -> bool:
+        with self._lock:
+            if self._in_flight >= self.slots:
+                return False
+            self._in_flight += 1
+            return True
+
+    def _give(self) -> None:
+        with self._lock:
+            self._in_flight -= 1
+
+    def intercept_service(self, continuation, handler_call_details):
+        handler = continuation(handler_call_details)
+        if handler is None or handler_call_details.method != STREAM_METHOD or not handler.stream_stream:
+            return handler
+        if not self._take():
+            self._on_refuse()
+            status = rich_status(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                                 f"too many streams in flight ({self.slots}, the server's stream slots); "
+                                 f"retry later", self.retry_after_s)
+
+            def refuse(_requests: Iterator[Any], context: grpc.ServicerContext) -> Iterator[Any]:
+                context.abort_with_status(status)
+                yield  # pragma: no cover - abort raises
+
+            return grpc.stream_stream_rpc_method_handler(
+                refuse, request_deserializer=handler.request_deserializer,
+                response_serializer=handler.response_serializer)
+        behavior = handler.stream_stream
+
+        def counted(requests: Iterator[Any], context: grpc.ServicerContext) -> Iterator[Any]:
+            # The slot is given back when the call terminates, however it ends (a generator's
+            # `finally` would not run for a call cancelled before its first message).
+            once = threading.Lock()
+
+            def give_once() -> None:
+                if once.acquire(blocking=False):
+                    self._give()
+
+            if not context.add_callback(give_once):
+                give_once()
+            return behavior(requests, context)
+
+        return grpc.stream_stream_rpc_method_handler(
+            counted, request_deserializer=handler.request_deserializer,
+            response_serializer=handler.response_serializer)
