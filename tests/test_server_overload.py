@@ -1,0 +1,164 @@
+"""Overload: silent streams never starve health, refusals beyond the stream slots are honest
+(RESOURCE_EXHAUSTED + RetryInfo + a metric), and the server admits a real session afterwards."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import grpc
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from server_helpers import Requests, collect, open_msg, pixels_frame, running_server, stub_for, tiny_frames
+from xstreamvggt.v1 import reconstruction_pb2 as pb
+
+pytestmark = pytest.mark.timeout(180)
+
+SILENT = 200
+HEALTH_SLA_S = 0.2  # the spec: a probe answers within 200 ms, whatever the streams do
+
+
+@pytest.fixture(scope="module")
+def model(tiny_dir):
+    from xstreamvggt.weights import load_model
+
+    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
+
+
+class Silent:
+    """A request iterator that never yields: the stream is opened and nothing is ever sent."""
+
+    def __init__(self, stop: threading.Event) -> None:
+        self.stop = stop
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        self.stop.wait()
+        raise StopIteration
+
+
+class HealthProbe:
+    """Checks health on `port` back to back in a thread; keeps every call's latency."""
+
+    def __init__(self, port: int) -> None:
+        self.channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+        self.stub = health_pb2_grpc.HealthStub(self.channel)
+        self.latencies: list[float] = []
+        self.failures: list[str] = []
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            t0 = time.perf_counter()
+            try:
+                r = self.stub.Check(health_pb2.HealthCheckRequest(service=""), timeout=5)
+                if r.status != health_pb2.HealthCheckResponse.SERVING:
+                    self.failures.append(f"status {r.status}")
+            except grpc.RpcError as e:
+                self.failures.append(f"{e.code()}: {e.details()}")
+            self.latencies.append(time.perf_counter() - t0)
+            self._stop.wait(0.01)
+
+    def start(self) -> "HealthProbe":
+        self.stub.Check(health_pb2.HealthCheckRequest(service=""), timeout=10)  # connected before timing
+        self.thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.thread.join(10)
+        self.channel.close()
+
+
+def test_200_silent_streams_never_starve_health(model):
+    from xstreamvggt_server.status import retry_after_seconds
+
+    with running_server(model, health_port=0, retry_after_s=0.5) as srv:
+        assert srv.health_port and srv.health_port != srv.port
+        probe = HealthProbe(srv.health_port).start()
+        stub, channel = stub_for(srv)
+        stop = threading.Event()
+        calls = [stub.Stream(Silent(stop)) for _ in range(SILENT)]
+        slots = srv.cfg.stream_slots
+        deadline = time.monotonic() + 60
+        while sum(c.done() for c in calls) < SILENT - slots and time.monotonic() < deadline:
+            time.sleep(0.05)
+        refused = [c for c in calls if c.done()]
+        # the main port still answers unary calls: streams never take the threads kept for them
+        info = stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=10)
+        main_health = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=10)
+        time.sleep(0.5)  # more probes while every slot is held
+        probe_during = len(probe.latencies)
+
+        assert len(refused) == SILENT - slots and srv.stream_slots.in_flight == slots
+        for c in refused:
+            assert c.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "stream slots" in c.details()
+            assert retry_after_seconds(c) == pytest.approx(0.5)
+        assert srv.metrics.admission_rejections.labels(reason="grpc_concurrency")._value.get() == SILENT - slots
+        assert info.version and main_health.status == health_pb2.HealthCheckResponse.SERVING
+
+        stop.set()
+        for c in calls:
+            c.cancel()
+        deadline = time.monotonic() + 30
+        while srv.stream_slots.in_flight and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert srv.stream_slots.in_flight == 0  # every slot came back
+
+        # a real session is admitted and served after the flood
+        frames = tiny_frames()[:2]
+        msgs, code = collect(stub.Stream(iter([open_msg(max_frames=2)] +
+                                              [pixels_frame(f, i) for i, f in enumerate(frames)])))
+        probe.stop()
+        assert code == grpc.StatusCode.OK and sum(m.WhichOneof("kind") == "result" for m in msgs) == 2
+        assert not probe.failures, probe.failures[:3]
+        assert probe_during > 10, "too few probes to say anything"
+        assert max(probe.latencies) < HEALTH_SLA_S, sorted(probe.latencies)[-5:]
+        channel.close()
+
+
+def test_health_port_follows_the_drain(model):
+    with running_server(model, health_port=0) as srv:
+        ch = grpc.insecure_channel(f"127.0.0.1:{srv.health_port}")
+        health = health_pb2_grpc.HealthStub(ch)
+        assert health.Check(health_pb2.HealthCheckRequest(), timeout=10).status == \
+            health_pb2.HealthCheckResponse.SERVING
+        srv.health.enter_graceful_shutdown()  # what drain() does first
+        assert health.Check(health_pb2.HealthCheckRequest(), timeout=10).status == \
+            health_pb2.HealthCheckResponse.NOT_SERVING
+        # the probe port serves health only
+        with pytest.raises(grpc.RpcError) as e:
+            pb_stub = __import__("xstreamvggt.v1.reconstruction_pb2_grpc", fromlist=["x"]).ReconstructionStub(ch)
+            pb_stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=10)
+        assert e.value.code() == grpc.StatusCode.UNIMPLEMENTED
+        ch.close()
+
+
+def test_exposed_listen_warns_once(caplog):
+    """The warning rule on its own (tests bind loopback only, so no server listens on 0.0.0.0)."""
+    import logging
+    from types import SimpleNamespace
+
+    from server_helpers import server_config
+    from xstreamvggt_server.config import TLSConfig
+    from xstreamvggt_server.main import XsvServer, is_loopback
+
+    def warnings(**cfg) -> list[dict]:
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="xstreamvggt.server"):
+            XsvServer._warn_if_exposed(SimpleNamespace(cfg=server_config(**cfg), port=50051, metrics_port=9100))
+        return [r.fields for r in caplog.records if getattr(r, "fields", {}).get("event") == "insecure_listen"]
+
+    exposed = warnings(host="0.0.0.0", metrics_host="0.0.0.0")
+    assert len(exposed) == 1 and "no TLS and no bearer token" in exposed[0]["warning"]
+    assert exposed[0]["metrics"] == "0.0.0.0:9100"
+    assert warnings(host="127.0.0.1") == []
+    assert warnings(host="0.0.0.0", auth_token="t") == []
+    tls = TLSConfig(cert="c.pem", key="k.pem")
+    assert warnings(host="0.0.0.0", tls=tls) == []
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("10.1.2.3") and not is_loopback("example.org")
