@@ -63,6 +63,7 @@ def test_image_runs_as_non_root_with_health_check_and_ports():
     env = " ".join(a for i, a in ins if i == "ENV")
     # the server reads XSV_<FLAG> (xstreamvggt serve), the probe reads XSV_PORT
     assert "XSV_PORT=50051" in env and "XSV_METRICS_PORT=9100" in env and "XSV_HOST=0.0.0.0" in env
+    assert "XSV_HEALTH_PORT=50052" in env and "50052" in exposed  # the probe-only health port
     from xstreamvggt.cli.serve import env_name
 
     assert env_name("--port") == "XSV_PORT" and env_name("--metrics-port") == "XSV_METRICS_PORT"
@@ -251,14 +252,14 @@ def test_compose_and_kubernetes_call_scripts_the_image_has():
 def test_container_contract_env_ports_and_probe(tmp_path):
     """The image's entrypoint as the container runs it, on loopback: `xstreamvggt serve` takes its
     address and ports from the image's XSV_* variables, and the HEALTHCHECK's probe, given no
-    address, finds it through XSV_PORT; after SIGTERM the probe fails."""
+    address, finds the probe-only health port through XSV_HEALTH_PORT; after SIGTERM the probe fails."""
     import os
     import urllib.request
 
     from xstreamvggt_server.launcher import ServerProcess, free_port
 
     env = {"XSV_HOST": "127.0.0.1", "XSV_PORT": str(free_port()), "XSV_METRICS_HOST": "127.0.0.1",
-           "XSV_METRICS_PORT": str(free_port())}
+           "XSV_METRICS_PORT": str(free_port()), "XSV_HEALTH_PORT": str(free_port())}
     probe_env = {**{k: v for k, v in os.environ.items() if not k.startswith("XSV_")}, **env}
     probe = [sys.executable, str(PROBE), "--timeout", "1"]
     # no --host/--port flags: the server takes both from XSV_* like the image's entrypoint
@@ -268,7 +269,10 @@ def test_container_contract_env_ports_and_probe(tmp_path):
         assert server.address == f"127.0.0.1:{env['XSV_PORT']}"
         proc = subprocess.run(probe, env=probe_env, capture_output=True, text=True, timeout=30)
         assert proc.returncode == 0, proc.stdout + server.log_text()[-2000:]
-        assert f"127.0.0.1:{env['XSV_PORT']}: SERVING" in proc.stdout
+        assert f"127.0.0.1:{env['XSV_HEALTH_PORT']}: SERVING" in proc.stdout  # the probe-only port
+        main = subprocess.run([*probe, "--addr", f"127.0.0.1:{env['XSV_PORT']}"], env=probe_env,
+                              capture_output=True, text=True, timeout=30)
+        assert f"127.0.0.1:{env['XSV_PORT']}: SERVING" in main.stdout  # and health on the main port too
         metrics = urllib.request.urlopen(f"http://127.0.0.1:{env['XSV_METRICS_PORT']}/metrics", timeout=10).read()
         assert b"xstreamvggt_sessions_capacity" in metrics
         server.send_signal(15)

@@ -72,13 +72,15 @@ def test_one_gpu_per_pod(res):
         "nvidia.com/gpu"] == 1
 
 
-def test_native_grpc_probes_on_the_grpc_port(res):
+def test_native_grpc_probes_on_the_health_port(res):
+    """Probes go to the probe-only --health-port (its own threads: streams cannot starve it)."""
     c = _container(res)
     grpc_port = _arg(c["args"], "--port")
+    health_port = _arg(c["args"], "--health-port")
     ports = {p["name"]: p["containerPort"] for p in c["ports"]}
-    assert str(ports["grpc"]) == grpc_port
+    assert str(ports["grpc"]) == grpc_port and str(ports["health"]) == health_port != grpc_port
     for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
-        assert c[probe]["grpc"]["port"] == int(grpc_port), probe
+        assert c[probe]["grpc"]["port"] == int(health_port), probe
         assert set(c[probe]) & {"exec", "httpGet", "tcpSocket"} == set(), probe
 
 

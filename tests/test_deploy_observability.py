@@ -322,7 +322,8 @@ def test_real_prometheus_evaluates_dashboard_and_alerts(live_server, tmp_path):
         assert value("Session memory: reserved vs capacity") > 0
         assert value("Device memory allocated") > 0
         rejected = {s["metric"]["reason"]: float(s["value"][1]) for s in results["Admission rejections by reason"][0]}
-        assert set(rejected) == {"memory", "compute", "draining", "queue_full", "queue_timeout", "invalid"}
+        assert set(rejected) == {"sessions", "compute", "memory", "session_bytes", "client_quota", "draining",
+                                 "queue_full", "queue_timeout", "invalid", "grpc_concurrency"}
 
         # every alert rule evaluates cleanly against real series; none fires on a healthy server
         def rules_evaluated() -> bool:

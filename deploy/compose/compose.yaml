@@ -19,6 +19,8 @@ services:
       - "50051"
       - --metrics-port
       - "9100"
+      - --health-port
+      - "50052"
     environment:
       - HF_TOKEN   # passed through from the host only when set (gated or private repos)
     ports:
@@ -35,7 +37,8 @@ services:
               count: 1
               capabilities: [gpu]
     healthcheck:
-      test: ["CMD", "python", "/usr/local/bin/xsv-health", "--addr", "127.0.0.1:50051", "--timeout", "4"]
+      # the probe-only health port (not published: only the container's own probe uses it)
+      test: ["CMD", "python", "/usr/local/bin/xsv-health", "--addr", "127.0.0.1:50052", "--timeout", "4"]
       interval: 15s
       timeout: 5s
       retries: 3

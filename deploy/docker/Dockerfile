@@ -22,6 +22,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     HF_HOME=/var/cache/huggingface \
     XSV_HOST=0.0.0.0 \
     XSV_PORT=50051 \
+    XSV_HEALTH_PORT=50052 \
     XSV_METRICS_PORT=9100
 
 # The wheel is bind-mounted from the build stage, so it never lands in a layer. dumb-init (a
@@ -43,8 +44,9 @@ USER ${APP_UID}:${APP_UID}
 WORKDIR /home/xsv
 VOLUME ["/var/cache/huggingface"]
 
-# 50051: gRPC (sessions, info, grpc.health.v1, reflection); 9100: Prometheus /metrics
-EXPOSE 50051 9100
+# 50051: gRPC (sessions, info, grpc.health.v1, reflection); 50052: grpc.health.v1 only, on its
+# own threads, for probes (never starved by streams); 9100: Prometheus /metrics
+EXPOSE 50051 50052 9100
 
 # Model loading can take a while on first start (weights download into the HF cache volume).
 HEALTHCHECK --interval=15s --timeout=5s --start-period=180s --retries=3 \
@@ -52,8 +54,8 @@ HEALTHCHECK --interval=15s --timeout=5s --start-period=180s --retries=3 \
 
 # SIGTERM (forwarded by dumb-init) starts the server's graceful drain; give `docker stop -t` more
 # than the drain grace.
-# Every flag also reads XSV_<FLAG>: the ports above come from XSV_PORT / XSV_METRICS_PORT (one
-# source for the server and the health probe); the arguments pick the model.
+# Every flag also reads XSV_<FLAG>: the ports above come from XSV_PORT / XSV_HEALTH_PORT /
+# XSV_METRICS_PORT (one source for the server and the health probe); the arguments pick the model.
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["dumb-init", "--", "xstreamvggt", "serve"]
 CMD ["--checkpoint", "lch01/StreamVGGT"]

@@ -7,7 +7,8 @@ Kubernetes uses its native gRPC probe instead.
 
     python grpc_health_probe.py [--addr HOST:PORT] [--service NAME] [--timeout SECONDS]
 
-The address defaults to 127.0.0.1:$XSV_PORT (50051 when unset).
+The address defaults to 127.0.0.1:$XSV_HEALTH_PORT (the server's probe-only health port, which
+streams cannot starve), else 127.0.0.1:$XSV_PORT (50051 when unset: health on the main port).
 """
 
 from __future__ import annotations
@@ -33,7 +34,9 @@ def probe(addr: str, service: str, timeout_s: float) -> tuple[bool, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    port = os.environ.get("XSV_PORT", "50051")
+    port = os.environ.get("XSV_HEALTH_PORT") or os.environ.get("XSV_PORT", "50051")
+    if port.lower() in ("off", "none", "-1"):  # no probe port: health on the main port
+        port = os.environ.get("XSV_PORT", "50051")
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--addr", default=f"127.0.0.1:{port}", help="server address HOST:PORT")
     parser.add_argument("--service", default="", help="health service name ('' = whole server)")

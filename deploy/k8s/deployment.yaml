@@ -60,6 +60,9 @@ spec:
             - "50051"
             - --metrics-port
             - "9100"
+            # grpc.health.v1 alone on its own port and threads: probes never wait behind streams
+            - --health-port
+            - "50052"
             - --drain-grace
             - "30"
           env:
@@ -72,6 +75,9 @@ spec:
             - name: metrics
               containerPort: 9100
               protocol: TCP
+            - name: health
+              containerPort: 50052
+              protocol: TCP
           resources:
             requests:
               cpu: "4"
@@ -79,11 +85,13 @@ spec:
             limits:
               memory: 32Gi
               nvidia.com/gpu: 1
-          # Native gRPC probes (grpc.health.v1). Loading the 1.2B model can take minutes on a
+          # Native gRPC probes (grpc.health.v1) on the probe-only --health-port: it has its own
+          # threads, so silent or flooding streams on 50051 cannot make a probe time out (and the
+          # pod restart, dropping every session). Loading the 1.2B model can take minutes on a
           # cold cache, so liveness and readiness wait for the startup probe.
           startupProbe:
             grpc:
-              port: 50051
+              port: 50052
             periodSeconds: 10
             failureThreshold: 60
             timeoutSeconds: 5
@@ -92,7 +100,7 @@ spec:
           # terminating pod's endpoints are withdrawn at once, and it refuses new sessions.
           readinessProbe:
             grpc:
-              port: 50051
+              port: 50052
             periodSeconds: 5
             failureThreshold: 2
             timeoutSeconds: 3
@@ -100,7 +108,7 @@ spec:
           # 6 x 10 s > drain grace.
           livenessProbe:
             grpc:
-              port: 50051
+              port: 50052
             periodSeconds: 10
             failureThreshold: 6
             timeoutSeconds: 5

@@ -52,11 +52,12 @@ groups:
             out of compute for the current sessions (check FPS and batch size), or frames queue up.
             Lower the compute limit (target FPS per session) or add replicas.
 
-      # Refusals for lack of room (not bad input, not drain): clients are being turned away.
+      # Refusals for lack of room (not bad input, not drain, not one client's caps
+      # session_bytes / client_quota): clients are being turned away.
       - alert: XStreamVGGTAdmissionRejectionsRising
         expr: |
           sum by (instance) (
-            rate(xstreamvggt_admission_rejections_total{reason=~"memory|compute|queue_full|queue_timeout"}[5m])
+            rate(xstreamvggt_admission_rejections_total{reason=~"sessions|compute|memory|queue_full|queue_timeout|grpc_concurrency"}[5m])
           ) > 0.05
         for: 10m
         labels:
@@ -64,8 +65,8 @@ groups:
         annotations:
           summary: "{{ $labels.instance }}: {{ $value | printf \"%.2f\" }} sessions/s refused for capacity"
           description: >-
-            Sessions are refused for memory, compute or a full/timed-out admission queue for 10
-            minutes (more than 3 per minute). Clients retry on other replicas; if every replica
+            Sessions are refused for the session limit, memory, compute, stream slots or a
+            full/timed-out admission queue for 10 minutes (more than 3 per minute). Clients retry on other replicas; if every replica
             refuses, the fleet is too small.
 
       # A stalled worker: sessions are open but nothing comes out. Idle sessions are freed by

@@ -106,8 +106,8 @@ tests:
             exp_annotations:
               summary: "a:9100: 0.10 sessions/s refused for capacity"
               description: >-
-                Sessions are refused for memory, compute or a full/timed-out admission queue for 10
-                minutes (more than 3 per minute). Clients retry on other replicas; if every replica
+                Sessions are refused for the session limit, memory, compute, stream slots or a
+                full/timed-out admission queue for 10 minutes (more than 3 per minute). Clients retry on other replicas; if every replica
                 refuses, the fleet is too small.
 
   # Stall: a has 2 sessions and a flat frame counter; b processes frames; c has no sessions.
