@@ -114,12 +114,12 @@ def full_batch_memory(model, cache_cfg, n: int = 8, size: int = 112) -> dict:
     """Peak tracked allocation bytes of a full batch of default sessions vs what the server reserves."""
     import math
 
-    from torch.profiler import ProfilerActivity, profile
-
     from grpc_common import TINY
-    from xstreamvggt.session import StreamingSession, step_sessions
+    from torch.profiler import ProfilerActivity, profile
     from xstreamvggt_server.config import ModelSource, ServerConfig
     from xstreamvggt_server.sizing import Sizer, estimate_batch_workspace, slot_size
+
+    from xstreamvggt.session import StreamingSession, step_sessions
 
     cfg = ServerConfig(model=ModelSource(model_config=TINY / "config.json", weights=TINY / "weights.safetensors"),
                        device="cpu", default_cache=cache_cfg, default_target_size=size, max_batch_size=n)
@@ -152,13 +152,13 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
 
     from grpc_health.v1 import health_pb2, health_pb2_grpc
+    from xstreamvggt_server.codec import raw_frame
+    from xstreamvggt_server.main import weights_bytes
+    from xstreamvggt_server.sizing import Sizer, estimate_batch_workspace
 
     from xstreamvggt.cache.config import CacheConfig
     from xstreamvggt.v1 import reconstruction_pb2 as pb
     from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
-    from xstreamvggt_server.codec import raw_frame
-    from xstreamvggt_server.main import weights_bytes
-    from xstreamvggt_server.sizing import Sizer, estimate_batch_workspace
 
     cache_cfg = CacheConfig(policy="xstream", max_tokens=512, kv_bits=4)
     cache_pb = pb.CacheSettings(policy=pb.CACHE_POLICY_XSTREAM, max_tokens=512, kv_bits=4)
@@ -229,7 +229,7 @@ def main(argv=None) -> int:
 
     codes = Counter(c.code().name + (" +RetryInfo" if retry_after_seconds(c) is not None else "") for c in refused)
     n_concurrency = int(server.metrics.admission_rejections.labels(reason="grpc_concurrency")._value.get())
-    for h, c in zip(holds, calls):
+    for h, c in zip(holds, calls, strict=True):
         h.release.set()
         c.cancel()
     deadline = time.monotonic() + 30

@@ -15,9 +15,8 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
-
 
 # Refusal reasons (the `reason` label of the rejection counter), one per rule that can refuse:
 SESSIONS = "sessions"  # --max-sessions reached

@@ -12,7 +12,8 @@ find a thread. gRPC's own limit stays as a backstop above the pool size.
 from __future__ import annotations
 
 import threading
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import grpc
 

@@ -9,8 +9,8 @@ import time
 import grpc
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from server_helpers import collect, open_msg, pixels_frame, running_server, stub_for, tiny_frames
 
-from server_helpers import Requests, collect, open_msg, pixels_frame, running_server, stub_for, tiny_frames
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 
 pytestmark = pytest.mark.timeout(180)
@@ -63,7 +63,7 @@ class HealthProbe:
             self.latencies.append(time.perf_counter() - t0)
             self._stop.wait(0.01)
 
-    def start(self) -> "HealthProbe":
+    def start(self) -> HealthProbe:
         self.stub.Check(health_pb2.HealthCheckRequest(service=""), timeout=10)  # connected before timing
         self.thread.start()
         return self
