@@ -6,7 +6,8 @@ RESOURCE_EXHAUSTED "Concurrent RPC limit exceeded!": no RetryInfo, no metric, an
 GetServerInfo are refused with it. `StreamSlots` counts Stream calls itself and refuses the one
 beyond `slots` with RESOURCE_EXHAUSTED + RetryInfo (reason `grpc_concurrency`); `slots` is the pool
 size minus `config.UNARY_THREADS`, so unary calls and these refusals (which return at once) always
-find a thread. gRPC's own limit stays as a backstop above the pool size.
+find a thread. gRPC's own limit stays as a backstop above the pool size (calls beyond the pool
+wait in its queue for a thread, which the refusals and unary calls free within milliseconds).
 """
 
 from __future__ import annotations
@@ -54,31 +55,25 @@ class StreamSlots(grpc.ServerInterceptor):
         handler = continuation(handler_call_details)
         if handler is None or handler_call_details.method != STREAM_METHOD or not handler.stream_stream:
             return handler
-        if not self._take():
-            self._on_refuse()
-            status = rich_status(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                                 f"too many streams in flight ({self.slots}, the server's stream slots); "
-                                 f"retry later", self.retry_after_s)
-
-            def refuse(_requests: Iterator[Any], context: grpc.ServicerContext) -> Iterator[Any]:
-                context.abort_with_status(status)
-                yield  # pragma: no cover - abort raises
-
-            return grpc.stream_stream_rpc_method_handler(
-                refuse, request_deserializer=handler.request_deserializer,
-                response_serializer=handler.response_serializer)
         behavior = handler.stream_stream
 
         def counted(requests: Iterator[Any], context: grpc.ServicerContext) -> Iterator[Any]:
-            # The slot is given back when the call terminates, however it ends (a generator's
-            # `finally` would not run for a call cancelled before its first message).
+            # The slot is taken when the handler runs (an interceptor outside this one, e.g. the
+            # bearer-token check, may replace this handler: then no slot is ever taken) and given
+            # back when the call terminates, however it ends.
+            if not self._take():
+                self._on_refuse()
+                context.abort_with_status(rich_status(
+                    grpc.StatusCode.RESOURCE_EXHAUSTED,
+                    f"too many streams in flight ({self.slots}, the server's stream slots); retry later",
+                    self.retry_after_s))
             once = threading.Lock()
 
             def give_once() -> None:
                 if once.acquire(blocking=False):
                     self._give()
 
-            if not context.add_callback(give_once):
+            if not context.add_callback(give_once):  # the call already ended
                 give_once()
             return behavior(requests, context)
 

@@ -162,3 +162,22 @@ def test_exposed_listen_warns_once(caplog):
     assert warnings(host="0.0.0.0", tls=tls) == []
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("10.1.2.3") and not is_loopback("example.org")
+
+
+def test_unauthenticated_streams_take_no_slot(model):
+    with running_server(model, auth_token="s3cret", grpc_threads=10) as srv:  # 2 stream slots
+        stub, channel = stub_for(srv)
+        for _ in range(5):  # more than the slots: a leak would refuse the authorised session below
+            with pytest.raises(grpc.RpcError) as e:
+                next(stub.Stream(iter([open_msg()])))
+            assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        assert srv.stream_slots.in_flight == 0
+        auth = [("authorization", "Bearer s3cret")]
+        msgs, code = collect(stub.Stream(iter([open_msg(max_frames=1), pixels_frame(tiny_frames()[0], 0)]),
+                                         metadata=auth))
+        assert code == grpc.StatusCode.OK and msgs[0].WhichOneof("kind") == "accepted"
+        deadline = time.monotonic() + 10
+        while srv.stream_slots.in_flight and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert srv.stream_slots.in_flight == 0  # given back when the call ended
+        channel.close()
