@@ -272,3 +272,29 @@ def test_budget_cli_bad_capacity_is_one_line():
     out = subprocess.run([sys.executable, "-m", "xstreamvggt", "budget", "--capacity", "lots"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode != 0 and "--capacity" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_serve_cli_caps_and_health_port(monkeypatch, tiny_dir):
+    import argparse
+
+    from xstreamvggt.cli import CLIError, serve
+
+    def parse(argv):
+        parser = argparse.ArgumentParser()
+        serve.register(parser.add_subparsers())
+        return serve.config_from_args(parser.parse_args(["serve", *argv]))
+
+    model = ["--model-config", str(tiny_dir / "config.json"), "--weights", str(tiny_dir / "weights.safetensors")]
+    cfg = parse(model)
+    assert cfg.health_port is None and cfg.max_session_bytes is None and cfg.max_sessions_per_client == 0
+    cfg = parse([*model, "--health-port", "50052", "--max-session-bytes", "1GiB", "--max-sessions-per-client", "2"])
+    assert cfg.health_port == 50052 and cfg.max_session_bytes == 1 << 30 and cfg.max_sessions_per_client == 2
+    monkeypatch.setenv("XSV_HEALTH_PORT", "50099")
+    assert parse(model).health_port == 50099
+    assert parse([*model, "--health-port", "off"]).health_port is None
+    for bad, match in [(["--health-port", "50051"], "--health-port"), (["--max-sessions-per-client", "-1"],
+                                                                       "--max-sessions-per-client"),
+                       (["--max-session-bytes", "0"], "--max-session-bytes"), (["--grpc-threads", "8"],
+                                                                               "--grpc-threads")]:
+        with pytest.raises(CLIError, match=match):
+            parse([*model, *bad])

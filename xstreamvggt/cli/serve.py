@@ -102,7 +102,9 @@ def register(subparsers) -> None:
              "wait behind streams (off = the main port only, where health is served too)")
     add(g, "--max-message-bytes", type=parse_bytes, default=64 << 20,
         help="largest gRPC message in either direction")
-    add(g, "--grpc-threads", type=int, help="gRPC handler threads (default: max sessions + queue + 8)")
+    add(g, "--grpc-threads", type=int,
+        help="gRPC handler threads (default: max sessions + queue + 8); streams may take all but 8, kept for "
+             "unary calls (GetServerInfo, health, refusals)")
     add(g, "--tls-cert", help="server certificate (PEM); enables TLS")
     add(g, "--tls-key", help="server private key (PEM)")
     add(g, "--tls-client-ca", help="CA bundle (PEM) that client certificates must chain to (mutual TLS)")
