@@ -1,9 +1,10 @@
-"""A limit on Stream calls in flight, in front of gRPC's handler pool, with an honest refusal.
+"""A limit on streaming calls in flight, in front of gRPC's handler pool, with an honest refusal.
 
-Every Stream call holds a handler thread for its whole life (sync server). Left to gRPC, the
+Every streaming call (Stream; also health's Watch and reflection) holds a handler thread for its
+whole life (sync server). Left to gRPC, the
 pool's `maximum_concurrent_rpcs` refuses the call after the last one with a bare
 RESOURCE_EXHAUSTED "Concurrent RPC limit exceeded!": no RetryInfo, no metric, and health and
-GetServerInfo are refused with it. `StreamSlots` counts Stream calls itself and refuses the one
+GetServerInfo are refused with it. `StreamSlots` counts streaming calls itself and refuses the one
 beyond `slots` with RESOURCE_EXHAUSTED + RetryInfo (reason `grpc_concurrency`); `slots` is the pool
 size minus `config.UNARY_THREADS`, so unary calls and these refusals (which return at once) always
 find a thread. gRPC's own limit stays as a backstop above the pool size (calls beyond the pool
@@ -13,18 +14,16 @@ wait in its queue for a thread, which the refusals and unary calls free within m
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import grpc
 
 from .status import rich_status
 
-STREAM_METHOD = "/xstreamvggt.v1.Reconstruction/Stream"
-
 
 class StreamSlots(grpc.ServerInterceptor):
-    """Refuses a Stream call beyond `slots` in flight; `on_refuse()` is called for each refusal."""
+    """Refuses a streaming call beyond `slots` in flight; `on_refuse()` is called for each refusal."""
 
     def __init__(self, slots: int, retry_after_s: float, on_refuse: Callable[[], None] = lambda: None) -> None:
         if slots < 1:
@@ -53,11 +52,13 @@ class StreamSlots(grpc.ServerInterceptor):
 
     def intercept_service(self, continuation, handler_call_details):
         handler = continuation(handler_call_details)
-        if handler is None or handler_call_details.method != STREAM_METHOD or not handler.stream_stream:
-            return handler
-        behavior = handler.stream_stream
+        if handler is None or not (handler.request_streaming or handler.response_streaming):
+            return handler  # unary calls return at once: they use the threads kept for them
+        kind = "stream_stream" if handler.request_streaming and handler.response_streaming else \
+            "stream_unary" if handler.request_streaming else "unary_stream"
+        behavior = getattr(handler, kind)
 
-        def counted(requests: Iterator[Any], context: grpc.ServicerContext) -> Iterator[Any]:
+        def counted(request: Any, context: grpc.ServicerContext) -> Any:
             # The slot is taken when the handler runs (an interceptor outside this one, e.g. the
             # bearer-token check, may replace this handler: then no slot is ever taken) and given
             # back when the call terminates, however it ends.
@@ -75,8 +76,8 @@ class StreamSlots(grpc.ServerInterceptor):
 
             if not context.add_callback(give_once):  # the call already ended
                 give_once()
-            return behavior(requests, context)
+            return behavior(request, context)
 
-        return grpc.stream_stream_rpc_method_handler(
-            counted, request_deserializer=handler.request_deserializer,
-            response_serializer=handler.response_serializer)
+        make = getattr(grpc, f"{kind}_rpc_method_handler")
+        return make(counted, request_deserializer=handler.request_deserializer,
+                    response_serializer=handler.response_serializer)

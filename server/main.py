@@ -133,6 +133,16 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+class CheckOnlyHealth(health_pb2_grpc.HealthServicer):
+    """grpc.health.v1 with `Check` only (what probes call); `Watch` answers UNIMPLEMENTED."""
+
+    def __init__(self, servicer: health.HealthServicer) -> None:
+        self._servicer = servicer
+
+    def Check(self, request: health_pb2.HealthCheckRequest, context: grpc.ServicerContext) -> Any:
+        return self._servicer.Check(request, context)
+
+
 class XsvServer:
     """One server process: one device, one model, one worker."""
 
@@ -301,12 +311,13 @@ class XsvServer:
         return self
 
     def _start_health_server(self) -> tuple[grpc.Server, int]:
-        """The probe-only gRPC server: the same HealthServicer (so a drain shows there too) on its own
-        port and thread pool, never starved by streams. Plain text, no token: probes send neither."""
+        """The probe-only gRPC server: Check of the same HealthServicer (so a drain shows there too) on
+        its own port and thread pool, never starved by streams. Plain text, no token: probes send
+        neither. No Watch: a watcher holds a thread for as long as it likes."""
         cfg = self.cfg
         server = grpc.server(futures.ThreadPoolExecutor(max_workers=HEALTH_THREADS, thread_name_prefix="xsv-health"),
                              options=[("grpc.so_reuseport", 0)])
-        health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
+        health_pb2_grpc.add_HealthServicer_to_server(CheckOnlyHealth(self.health), server)
         address = f"{cfg.host}:{cfg.health_port}"
         port = server.add_insecure_port(address)
         if port == 0:

@@ -185,8 +185,9 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
     def _spec(self, req: pb.SessionOpen) -> tuple[SessionSpec, Reservation]:
         spec = parse_open(req, self.cfg, self.model_cfg.patch_size, self.model_cfg.img_size)
         try:
-            res = self._sizer.reservation(spec.cache, spec.input_hw, spec.max_frames or None) if self._sizer else \
-                session_reservation(self.model_cfg, spec.cache, spec.input_hw, self.cfg.dtype_bytes, spec.max_frames or None)
+            res = self._sizer.reservation(spec.cache, spec.input_hw, spec.max_frames or None) if self._sizer \
+                else session_reservation(self.model_cfg, spec.cache, spec.input_hw, self.cfg.dtype_bytes,
+                                         spec.max_frames or None)
         except ValueError as e:
             raise InvalidRequest(f"cannot size the session: {e}") from None
         return spec, res
@@ -209,8 +210,8 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             sessions_capacity=self.admission.session_limit, sessions_free=self.admission.sessions_free(),
             admission_queue_length=self.admission.queue_length, draining=self.admission.draining,
             measured_fps=float(extra.get("measured_fps", 0.0)), target_fps_per_session=self.cfg.target_fps,
-            weights_bytes=int(extra.get("weights_bytes", 0)), batch_workspace_bytes=int(extra.get("batch_workspace_bytes", 0)),
-            device_bytes=int(extra.get("device_bytes", 0)),
+            weights_bytes=int(extra.get("weights_bytes", 0)), device_bytes=int(extra.get("device_bytes", 0)),
+            batch_workspace_bytes=int(extra.get("batch_workspace_bytes", 0)),
             limits=pb.Limits(
                 max_frame_pixels=self.cfg.max_frame_pixels, max_receive_message_bytes=self.cfg.max_message_bytes,
                 max_send_message_bytes=self.cfg.max_message_bytes, max_cache_tokens=self.cfg.max_cache_tokens,

@@ -181,3 +181,34 @@ def test_unauthenticated_streams_take_no_slot(model):
             time.sleep(0.02)
         assert srv.stream_slots.in_flight == 0  # given back when the call ended
         channel.close()
+
+
+def test_watchers_take_slots_and_the_probe_port_has_no_watch(model):
+    """Health's Watch is a stream too: watchers on the main port count against the stream slots (so
+    the threads kept for unary calls stay free), and the probe port answers Check only."""
+    with running_server(model, health_port=0, grpc_threads=10) as srv:  # 2 stream slots
+        stub, channel = stub_for(srv)
+        main = health_pb2_grpc.HealthStub(channel)
+        watchers = [main.Watch(health_pb2.HealthCheckRequest()) for _ in range(2)]
+        for w in watchers:
+            assert next(w).status == health_pb2.HealthCheckResponse.SERVING
+        assert srv.stream_slots.in_flight == 2
+        with pytest.raises(grpc.RpcError) as e:
+            next(main.Watch(health_pb2.HealthCheckRequest()))
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert main.Check(health_pb2.HealthCheckRequest(), timeout=10).status == health_pb2.HealthCheckResponse.SERVING
+        probe_channel = grpc.insecure_channel(f"127.0.0.1:{srv.health_port}")
+        probe = health_pb2_grpc.HealthStub(probe_channel)
+        with pytest.raises(grpc.RpcError) as e:
+            next(probe.Watch(health_pb2.HealthCheckRequest(), timeout=10))
+        assert e.value.code() == grpc.StatusCode.UNIMPLEMENTED
+        assert probe.Check(health_pb2.HealthCheckRequest(), timeout=10).status == \
+            health_pb2.HealthCheckResponse.SERVING
+        for w in watchers:
+            w.cancel()
+        deadline = time.monotonic() + 10
+        while srv.stream_slots.in_flight and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert srv.stream_slots.in_flight == 0
+        probe_channel.close()
+        channel.close()
