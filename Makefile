@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 TORCH_VERSION ?= 2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench clean lint
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,17 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# ruff (rules in pyproject's [tool.ruff]) and mypy ([tool.mypy]). mypy cannot see the install's
+# package-dir mapping (server/ -> xstreamvggt_server, client/ -> xstreamvggt_client), so it reads
+# them through links in build/mypy_path; deploy/ and scripts/ are standalone files, checked apart.
+lint: $(STAMP)
+	$(PY) -m ruff check .
+	mkdir -p build/mypy_path
+	ln -sfn ../../server build/mypy_path/xstreamvggt_server
+	ln -sfn ../../client build/mypy_path/xstreamvggt_client
+	$(PY) -m mypy -p xstreamvggt -p xstreamvggt_server -p xstreamvggt_client
+	$(PY) -m mypy --follow-imports=silent --no-warn-unused-configs deploy scripts
 
 clean:
 	rm -rf $(VENV) demo_out
