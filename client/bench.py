@@ -91,7 +91,7 @@ async def run_bench_async(client, *, sessions: int, frames: list, fps: float | N
         "sessions": sessions,
         "frames_per_session": len(frames),
         "target_fps_per_session": fps,
-        "frame_size": list(config.frame_size),
+        "frame_size": None if config.frame_size is None else list(config.frame_size),
         "wall_seconds": round(wall, 3),
         "frames_received": total,
         "frames_dropped": sum(len(r.dropped) for r in reports),
@@ -107,7 +107,7 @@ async def run_bench_async(client, *, sessions: int, frames: list, fps: float | N
             {"index": r.index, "received": len(r.sequence_numbers), "dropped": len(r.dropped), "sent": r.sent,
              "complete": c, "refusals": r.refusals, "granted_budget_bytes": r.granted_budget_bytes,
              "error": r.error}
-            for r, c in zip(reports, complete)
+            for r, c in zip(reports, complete, strict=True)
         ],
     }
 

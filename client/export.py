@@ -129,7 +129,7 @@ def write_outputs(out_dir: str | Path, arrays: dict, names: list[str], options: 
             from PIL import Image
 
             (out / "colmap" / "images").mkdir(exist_ok=True)
-            for img, name in zip(to_uint8_rgb(arrays["images"]), image_names):
+            for img, name in zip(to_uint8_rgb(arrays["images"]), image_names, strict=False):
                 Image.fromarray(img).save(out / "colmap" / "images" / name)
         written.update(trajectory="trajectory.txt", colmap="colmap")
     return written

@@ -20,7 +20,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-
 MIN_FOV = 1e-6  # radians; FoVs below this are clamped (keeps focal lengths finite)
 
 
@@ -55,10 +54,12 @@ def rotation_to_quaternion(rot: Tensor) -> Tensor:
                         1 - m00 + m11 - m22, 1 - m00 - m11 + m22], dim=-1).clamp_min(0)
     r = torch.sqrt(cand)  # 2|w|, 2|x|, 2|y|, 2|z|
     # Each row: the quaternion (x, y, z, w) scaled by 4 * (chosen component), from the matrix entries.
-    q_w = torch.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], r[..., 0] ** 2], -1)
-    q_x = torch.stack([r[..., 1] ** 2, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1)
-    q_y = torch.stack([m[..., 0, 1] + m[..., 1, 0], r[..., 2] ** 2, m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1)
-    q_z = torch.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], r[..., 3] ** 2, m[..., 1, 0] - m[..., 0, 1]], -1)
+    m01, m02, m10 = m[..., 0, 1], m[..., 0, 2], m[..., 1, 0]
+    m12, m20, m21 = m[..., 1, 2], m[..., 2, 0], m[..., 2, 1]
+    q_w = torch.stack([m21 - m12, m02 - m20, m10 - m01, r[..., 0] ** 2], -1)
+    q_x = torch.stack([r[..., 1] ** 2, m01 + m10, m02 + m20, m21 - m12], -1)
+    q_y = torch.stack([m01 + m10, r[..., 2] ** 2, m12 + m21, m02 - m20], -1)
+    q_z = torch.stack([m02 + m20, m12 + m21, r[..., 3] ** 2, m10 - m01], -1)
     all_q = torch.stack([q_w, q_x, q_y, q_z], dim=-2)  # [..., 4, 4]
     best = cand.argmax(dim=-1)
     q = torch.gather(all_q, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)

@@ -57,7 +57,7 @@ def write_colmap_text(
     if cloud is None:
         cloud = PointSet(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.int32))
     point_ids = np.arange(1, len(cloud) + 1)
-    by_frame = [np.flatnonzero(cloud.source[:, 0] == i) for i in range(S)] if len(cloud) else [[]] * S
+    by_frame = [np.flatnonzero(cloud.source[:, 0] == i) for i in range(S)] if len(cloud) else [np.zeros(0, np.intp)] * S
     imgs = [
         "# Image list with two lines of data per image:",
         "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
@@ -87,7 +87,8 @@ def write_colmap_text(
         x, y, z = cloud.points[j]
         r, g, b = cloud.colors[j]
         pts.append(
-            f"{point_ids[j]} {x:.9g} {y:.9g} {z:.9g} {r} {g} {b} {errors[j]:.6g} {cloud.source[j, 0] + 1} {idx_in_image[j]}"
+            f"{point_ids[j]} {x:.9g} {y:.9g} {z:.9g} {r} {g} {b} {errors[j]:.6g} "
+            f"{cloud.source[j, 0] + 1} {idx_in_image[j]}"
         )
     (out_dir / "points3D.txt").write_text("\n".join(pts) + "\n")
     return out_dir
@@ -111,7 +112,7 @@ def read_colmap_text(model_dir: str | Path) -> dict:
             cameras[int(e[0])] = (e[1], int(e[2]), int(e[3]), np.array([float(v) for v in e[4:]]))
     images = {}
     lines = data_lines("images.txt")
-    for head, obs in zip(lines[0::2], lines[1::2]):
+    for head, obs in zip(lines[0::2], lines[1::2], strict=False):
         e = head.split()
         o = np.array([float(v) for v in obs.split()]).reshape(-1, 3)
         images[int(e[0])] = (
@@ -127,5 +128,6 @@ def read_colmap_text(model_dir: str | Path) -> dict:
         if ln.strip():
             e = ln.split()
             track = np.array([int(v) for v in e[8:]]).reshape(-1, 2)
-            points[int(e[0])] = (np.array([float(v) for v in e[1:4]]), np.array([int(v) for v in e[4:7]]), float(e[7]), track)
+            xyz, rgb = np.array([float(v) for v in e[1:4]]), np.array([int(v) for v in e[4:7]])
+            points[int(e[0])] = (xyz, rgb, float(e[7]), track)
     return {"cameras": cameras, "images": images, "points": points}

@@ -39,7 +39,7 @@ def write_depth_maps(
     out_dir.mkdir(parents=True, exist_ok=True)
     names = names or [f"frame_{i:06d}" for i in range(len(depth))]
     paths = []
-    for i, (d, name) in enumerate(zip(depth, names)):
+    for i, (d, name) in enumerate(zip(depth, names, strict=False)):
         mm = depth_to_millimetres(d, None if valid is None else valid[i])
         png = out_dir / f"{name}.png"
         Image.fromarray(mm).save(png)  # uint16 array -> 16-bit greyscale PNG

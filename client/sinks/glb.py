@@ -88,8 +88,7 @@ def read_glb_points(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     def read(index: int, dtype: str, width: int) -> np.ndarray:
         acc = accessors[index]
         view = views[acc["bufferView"]]
-        return np.frombuffer(data, dtype=dtype, count=acc["count"] * width, offset=bin_start + view["byteOffset"]).reshape(
-            -1, width
-        )
+        flat = np.frombuffer(data, dtype=dtype, count=acc["count"] * width, offset=bin_start + view["byteOffset"])
+        return flat.reshape(-1, width)
 
     return read(attrs["POSITION"], "<f4", 3).copy(), read(attrs["COLOR_0"], "u1", 4)[:, :3].copy()

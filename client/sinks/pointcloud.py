@@ -80,8 +80,11 @@ def voxel_downsample(cloud: PointSet, voxel_size: float) -> PointSet:
         _, first, inverse, counts = np.unique(cells, axis=0, return_index=True, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     n = counts.shape[0]
-    pts = np.stack([np.bincount(inverse, cloud.points[:, d].astype(np.float64), n) for d in range(3)], axis=1)
-    cols = np.stack([np.bincount(inverse, cloud.colors[:, d].astype(np.float64), n) for d in range(3)], axis=1)
+
+    def cell_sums(values: np.ndarray) -> np.ndarray:  # [N, 3] -> [n, 3] float64 (bincount with weights)
+        return np.stack([np.bincount(inverse, values[:, d].astype(np.float64), n) for d in range(3)], axis=1)
+
+    pts, cols = cell_sums(cloud.points), cell_sums(cloud.colors)
     pts /= counts[:, None]
     cols /= counts[:, None]
     return PointSet(pts.astype(np.float32), np.clip(np.rint(cols), 0, 255).astype(np.uint8), cloud.source[first])

@@ -64,13 +64,18 @@ class RerunSink:
         R, t = camera_to_world(extrinsic)
         self._centres.append(t)
         rec.log("world/camera", rr.Transform3D(translation=t, mat3x3=R))
-        if image is not None or depth is not None:
-            H, W = (image if image is not None else depth).shape[:2]
+        frame = image if image is not None else depth
+        if frame is not None:
+            H, W = frame.shape[:2]
         else:  # principal point at the image centre
             H, W = int(round(2 * intrinsic[1, 2])), int(round(2 * intrinsic[0, 2]))
         rec.log(
             "world/camera/image",
-            rr.Pinhole(image_from_camera=np.asarray(intrinsic, np.float32), resolution=[W, H], camera_xyz=rr.ViewCoordinates.RDF),
+            rr.Pinhole(
+                image_from_camera=np.asarray(intrinsic, np.float32),
+                resolution=[W, H],
+                camera_xyz=rr.ViewCoordinates.RDF,
+            ),
         )
         if image is not None:
             rec.log("world/camera/image/rgb", rr.Image(np.asarray(image, np.uint8)))
@@ -84,7 +89,7 @@ class RerunSink:
         self.rec.flush()
         self.rec.disconnect()
 
-    def __enter__(self) -> "RerunSink":
+    def __enter__(self) -> RerunSink:
         return self
 
     def __exit__(self, *exc) -> None:

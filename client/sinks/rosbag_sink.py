@@ -12,6 +12,7 @@ Topics per frame (stamp = the frame's timestamp):
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -68,8 +69,10 @@ class RosbagSink:
         rec["x"], rec["y"], rec["z"] = points[:, 0], points[:, 1], points[:, 2]
         c = np.asarray(colors, np.uint32)
         rec["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]  # PCL packs 0x00RRGGBB into a float32 field
-        Field = self.T["sensor_msgs/msg/PointField"]
-        fields = [Field(name=k, offset=4 * i, datatype=Field.FLOAT32, count=1) for i, k in enumerate(("x", "y", "z", "rgb"))]
+        Field: Any = self.T["sensor_msgs/msg/PointField"]  # the typestore's class; its constants are not typed
+        fields = [
+            Field(name=k, offset=4 * i, datatype=Field.FLOAT32, count=1) for i, k in enumerate(("x", "y", "z", "rgb"))
+        ]
         return self.T["sensor_msgs/msg/PointCloud2"](
             header=self._header(stamp_ns, WORLD_FRAME),
             height=1,
@@ -158,7 +161,7 @@ class RosbagSink:
     def close(self) -> None:
         self.writer.close()
 
-    def __enter__(self) -> "RosbagSink":
+    def __enter__(self) -> RosbagSink:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -16,7 +16,7 @@ def tum_lines(timestamps: np.ndarray, extrinsics: np.ndarray) -> list[str]:
     timestamps are seconds.
     """
     lines = []
-    for ts, E in zip(np.asarray(timestamps, dtype=np.float64), np.asarray(extrinsics)):
+    for ts, E in zip(np.asarray(timestamps, dtype=np.float64), np.asarray(extrinsics), strict=False):
         R, t = camera_to_world(E)
         q = rotation_to_quaternion(R)
         lines.append(f"{ts:.6f} " + " ".join(f"{v:.9g}" for v in (*t, *q)))

@@ -30,7 +30,10 @@ LOOPBACK = "127.0.0.1"
 
 
 def _render_module():
-    spec = importlib.util.spec_from_file_location("xsv_proxy_render", HERE.parent / "proxy" / "render.py")
+    path = HERE.parent / "proxy" / "render.py"
+    spec = importlib.util.spec_from_file_location("xsv_proxy_render", path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {path}")
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
@@ -88,11 +91,17 @@ class Replica:
 
     @property
     def metrics_port(self) -> int:
-        return self.server.metrics_port
+        port = self.server.metrics_port
+        if port is None:  # start_replica always asks for a metrics port
+            raise RuntimeError(f"{self.name} serves no metrics")
+        return port
 
     @property
     def metrics_url(self) -> str:
-        return self.server.metrics_url
+        url = self.server.metrics_url
+        if url is None:
+            raise RuntimeError(f"{self.name} serves no metrics")
+        return url
 
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 30.0) -> int:
         return self.server.stop(sig, timeout_s)
@@ -165,15 +174,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scaleout: {args.proxy} is not installed (apt-get install {args.proxy})", file=sys.stderr)
         return 2
     args.workdir.mkdir(parents=True, exist_ok=True)
-    children: list[Replica | Process] = []
+    replicas: list[Replica] = []
+    children: list[Replica | Process] = []  # everything to stop, in start order
     try:
         for i in range(args.replicas):
             r = start_replica(f"replica{i + 1}", args.workdir.resolve(), server_args or ["--random-model", "tiny"])
+            replicas.append(r)
             children.append(r)
             print(f"{r.name}: gRPC {r.addr}  metrics {r.metrics_url}")
-        proxy, port = start_proxy(args.proxy, args.workdir.resolve(), [r.addr for r in children], args.port)
+        proxy, port = start_proxy(args.proxy, args.workdir.resolve(), [r.addr for r in replicas], args.port)
         children.append(proxy)
-        print(f"{args.proxy}: gRPC {LOOPBACK}:{port} -> {', '.join(r.addr for r in children[:-1])}")
+        print(f"{args.proxy}: gRPC {LOOPBACK}:{port} -> {', '.join(r.addr for r in replicas)}")
         print("Ctrl-C stops everything")
         while all(c.proc.poll() is None for c in children):
             time.sleep(0.5)

@@ -5,9 +5,18 @@ from __future__ import annotations
 import sys
 
 from . import CLIError
-from .options import (HelpFormatter, add_cache_options, add_model_options, add_resize_options, add_size_option,
-                      cache_config_from_args, cache_defaults, load_model_from_args, model_source_from_args,
-                      size_from_args)
+from .options import (
+    HelpFormatter,
+    add_cache_options,
+    add_model_options,
+    add_resize_options,
+    add_size_option,
+    cache_config_from_args,
+    cache_defaults,
+    load_model_from_args,
+    model_source_from_args,
+    size_from_args,
+)
 
 DEFAULT_LENGTHS = "50,100,200,300,400,500,600,700,800,900,1000"
 
@@ -65,7 +74,8 @@ def register(subparsers) -> None:
     add_size_option(e, help="frame width, pixels (a multiple of 14); the height is 3/4 of it unless --height")
     e.add_argument("--height", type=int, default=None, help="frame height (default: 3/4 of --size, rounded to 14)")
     e.add_argument("--memory-limit-gb", type=float, default=None,
-                   help="mark OOM once peak memory (CUDA: allocated; CPU: process RSS) exceeds this; emulates a smaller device")
+                   help="mark OOM once peak memory (CUDA: allocated; CPU: process RSS) exceeds this; "
+                        "emulates a smaller device")
     e.add_argument("--out", required=True, help="folder for NAME.json, NAME.md and NAME.png")
     e.add_argument("--name", default="efficiency", help="file name stem of the outputs (default: efficiency)")
     e.add_argument("--title", default=None, help="plot title (default names model and device)")

@@ -115,7 +115,7 @@ class Sim3:
         return out
 
     @staticmethod
-    def identity() -> "Sim3":
+    def identity() -> Sim3:
         return Sim3(1.0, np.eye(3), np.zeros(3))
 
 

@@ -18,9 +18,10 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
@@ -107,7 +108,8 @@ def _budget(model_cfg, cc: CacheConfig, tokens_per_frame: int, dtype_bytes: int,
     except ImportError:
         return None
     try:
-        return int(cache_budget(model_cfg, cc, tokens_per_frame, dtype_bytes=dtype_bytes, max_frames=frames).total_bytes)
+        budget = cache_budget(model_cfg, cc, tokens_per_frame, dtype_bytes=dtype_bytes, max_frames=frames)
+        return int(budget.total_bytes)
     except (ValueError, NotImplementedError):
         return None
 
@@ -159,7 +161,7 @@ def measure_config(model: Any, cc: CacheConfig, lengths: Sequence[int], size: tu
                                         int(result.cache_bytes), _budget(model.cfg, cc, tpf, dtype_bytes, n), int(peak),
                                         None if device.type == "cuda" else n / max(cpu_seconds, 1e-12)))
                 last_t, last_n = seconds, n
-    except BaseException as e:  # noqa: BLE001 - only out-of-memory is expected; others re-raise
+    except BaseException as e:  # only out-of-memory is expected; others re-raise
         if not _is_oom(e):
             raise
         run.oom_at = n
@@ -279,9 +281,10 @@ def plot(report: dict, path: Path, title: str | None = None) -> None:
         ax_mem.plot(n, [p["peak_mem_bytes"] / 2**30 for p in r["points"]], marker="o", ms=3, color=c, label=r["label"])
         ax_kv.plot(n, [p["cache_bytes"] / 2**20 for p in r["points"]], marker="o", ms=3, color=c,
                    label=f"{r['label']} (measured)")
-        budget = [(m, p["budget_bytes"] / 2**20) for m, p in zip(n, r["points"]) if p["budget_bytes"] is not None]
+        budget = [(m, p["budget_bytes"] / 2**20)
+                  for m, p in zip(n, r["points"], strict=True) if p["budget_bytes"] is not None]
         if budget:
-            ax_kv.plot(*zip(*budget), ls="--", color=c, alpha=0.7, label=f"{r['label']} (budget)")
+            ax_kv.plot(*zip(*budget, strict=True), ls="--", color=c, alpha=0.7, label=f"{r['label']} (budget)")
         if r["oom_at"] is not None:
             last = r["points"][-1]
             for ax, y in ((ax_fps, last[fps_key]), (ax_mem, last["peak_mem_bytes"] / 2**30),

@@ -16,8 +16,8 @@ Poses are camera-to-world `[N, 4, 4]` (the camera centre is the last column).
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
-from typing import Iterable, Mapping
 
 import numpy as np
 

@@ -17,8 +17,8 @@ A data set's number is the plain mean over scenes.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
-from typing import Iterable, Mapping
 
 import numpy as np
 
@@ -100,7 +100,8 @@ def align_median(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, float]:
     return pred, s
 
 
-def align_prediction(pred: np.ndarray, gt: np.ndarray, align: str = "median", icp_threshold: float | None = 0.1) -> np.ndarray:
+def align_prediction(pred: np.ndarray, gt: np.ndarray, align: str = "median",
+                     icp_threshold: float | None = 0.1) -> np.ndarray:
     """Align the predicted cloud `[N, 3]` to the GT cloud `[N, 3]` (row i of both = the same pixel).
 
     align: one of `RECON_ALIGNMENTS`; icp_threshold: max correspondence distance of the rigid ICP

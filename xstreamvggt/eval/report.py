@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 from .paper_numbers import DEPTH_CLIP_FRAMES, paper_rows
 
@@ -39,7 +39,7 @@ def table(task: str, rows: Sequence[tuple[str, Mapping[str, float]]]) -> str:
 def results_markdown(task: str, dataset: str, label: str, mean: Mapping[str, float],
                      per_sequence: Mapping[str, Mapping[str, float]], settings: Mapping[str, object]) -> str:
     """The report of one run: mean beside the paper's rows, then per-sequence numbers, then settings."""
-    rows = [(f"{m} (paper)", v) for m, v in paper_rows(task, dataset).items()]
+    rows: list[tuple[str, Mapping[str, float]]] = [(f"{m} (paper)", v) for m, v in paper_rows(task, dataset).items()]
     rows.append((f"**{label}** (this run)", mean))
     parts = [f"# {task} evaluation on {dataset}", "", table(task, rows), ""]
     if not paper_rows(task, dataset):

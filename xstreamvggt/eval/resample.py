@@ -40,8 +40,8 @@ def model_to_original(values: np.ndarray, mapping: PixelMapping) -> tuple[np.nda
     gy = 2.0 * np.clip(uv[..., 1], 0, mh - 1) / max(mh - 1, 1) - 1.0
     grid = torch.from_numpy(np.stack([gx, gy], axis=-1)[None].astype(np.float32))
     src = torch.from_numpy(np.ascontiguousarray(vals.transpose(2, 0, 1)))[None]
-    out = torch.nn.functional.grid_sample(src, grid, mode="bilinear", align_corners=True)[0]
-    out = out.permute(1, 2, 0).numpy()
+    sampled = torch.nn.functional.grid_sample(src, grid, mode="bilinear", align_corners=True)[0]
+    out = sampled.permute(1, 2, 0).numpy()
     out[~inside] = 0.0
     return (out[..., 0] if squeeze else out), inside
 

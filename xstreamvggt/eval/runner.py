@@ -14,9 +14,10 @@ import json
 import re
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -98,7 +99,8 @@ def mapping_for_grid(mapping: PixelMapping, grid: tuple[int, int]) -> PixelMappi
                         offset_y=mapping.scale_y * (0.5 * ry - 0.5) + mapping.offset_y)
 
 
-def gt_points_first_camera(depth: np.ndarray, intrinsics: np.ndarray, c2w: np.ndarray, c2w_first: np.ndarray) -> np.ndarray:
+def gt_points_first_camera(depth: np.ndarray, intrinsics: np.ndarray, c2w: np.ndarray,
+                           c2w_first: np.ndarray) -> np.ndarray:
     """GT depth `[h, w]` (metres) -> points `[h, w, 3]` in the first camera's frame (OpenCV axes)."""
     h, w = depth.shape
     v, u = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
@@ -166,17 +168,19 @@ def score_pose(seq: EvalSequence, settings: EvalSettings, session_factory, progr
         raise SequenceError(f"sequence {seq.name}: the model predicted non-finite camera poses at frame(s) "
                             f"{', '.join(str(i) for i in bad[:5])}{' ...' if bad.size > 5 else ''} "
                             f"(try --dtype float32)")
-    m = pose_metrics(as_c2w(np.stack(extrinsics)), seq.poses)
+    m = pose_metrics(as_c2w(np.stack(extrinsics)), seq.gt_poses())
     return {**m.to_dict(), **timing}
 
 
 def score_recon(seq: EvalSequence, settings: EvalSettings, session_factory, progress) -> dict:
-    valid_poses = np.isfinite(seq.poses).all(axis=(1, 2))
+    poses, intrinsics = seq.gt_poses(), seq.gt_intrinsics()
+    valid_poses = np.asarray(np.isfinite(poses).all(axis=(1, 2)))  # [N] bool
     if not valid_poses.any():
         raise SequenceError(f"sequence {seq.name}: no selected frame has a ground-truth pose")
     if not valid_poses[0]:
         first = int(np.argmax(valid_poses))
         seq = seq.subset(range(first, len(seq)))
+        poses = seq.gt_poses()
         valid_poses = valid_poses[first:]
     pred_pts, gt_pts = [], []
 
@@ -184,7 +188,7 @@ def score_recon(seq: EvalSequence, settings: EvalSettings, session_factory, prog
         if not valid_poses[i]:
             return
         depth = seq.depth(i)
-        gt = gt_points_first_camera(depth, seq.intrinsics, seq.poses[i], seq.poses[0])
+        gt = gt_points_first_camera(depth, intrinsics, poses[i], poses[0])
         grid_map = mapping_for_grid(mapping, depth.shape)
         gt_model, inside = original_to_model_nearest(gt, grid_map)
         d_model, _ = original_to_model_nearest(depth, grid_map)

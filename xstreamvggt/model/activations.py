@@ -68,4 +68,4 @@ def activate_pose(pose_enc: Tensor, trans_act: str = "linear", quat_act: str = "
     for act in acts:
         if act not in POSE_ACTIVATIONS:
             raise ValueError(f"unknown pose activation {act!r}; known: {', '.join(POSE_ACTIVATIONS)}")
-    return torch.cat([activate_values(p, a) for p, a in zip(parts, acts)], dim=-1)
+    return torch.cat([activate_values(p, a) for p, a in zip(parts, acts, strict=True)], dim=-1)

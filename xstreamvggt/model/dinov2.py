@@ -7,6 +7,8 @@ Key names match the official `aggregator.patch_embed.*` entries: `cls_token`,
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -65,6 +67,7 @@ class DinoVisionTransformer(nn.Module):
         g, C = self.pos_grid, table.shape[-1]
         patch = table[:, 1:].reshape(1, g, g, C).permute(0, 3, 1, 2)
         offset = self.cfg.interpolate_offset
+        size_kw: dict[str, Any]  # exactly one of F.interpolate's `scale_factor` and `size`
         if offset:
             size_kw = {"scale_factor": ((rows + offset) / g, (cols + offset) / g)}
         else:

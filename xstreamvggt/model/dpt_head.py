@@ -15,6 +15,8 @@ Numerical details kept on purpose (they change the outputs):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -101,7 +103,8 @@ class FeatureFusionBlock(nn.Module):
         self.resConfUnit2 = ResidualConvUnit(features)
         self.has_skip = has_skip
 
-    def forward(self, x: Tensor, skip: Tensor | None = None, size: tuple[int, int] | None = None) -> Tensor:
+    def forward(self, x: Tensor, skip: Tensor | None = None, size: Sequence[int] | None = None) -> Tensor:
+        """`size`: output (h, w), e.g. the next level's `shape[2:]`; default twice the input's."""
         if self.has_skip:
             if skip is None:
                 raise ValueError("this fusion block needs a skip input")
@@ -109,11 +112,18 @@ class FeatureFusionBlock(nn.Module):
         x = self.resConfUnit2(x)
         if size is None:
             size = (x.shape[-2] * 2, x.shape[-1] * 2)
-        return self.out_conv(resize_bilinear(x, tuple(size)))
+        h, w = size
+        return self.out_conv(resize_bilinear(x, (h, w)))
 
 
 class DPTScratch(nn.Module):
     """Per-level 3x3 convs to `features` channels (`layerN_rn`), fusion blocks and output convs."""
+
+    # registered with setattr in __init__ (checkpoint key names); declared here for the type checker
+    refinenet1: FeatureFusionBlock
+    refinenet2: FeatureFusionBlock
+    refinenet3: FeatureFusionBlock
+    refinenet4: FeatureFusionBlock
 
     def __init__(self, in_channels: tuple[int, ...], features: int, output_dim: int, feature_only: bool) -> None:
         super().__init__()
@@ -212,17 +222,19 @@ class DPTHead(nn.Module):
         """
         b = aggregated_tokens_list[0].shape[0]
         chunk = b if not frames_chunk_size else frames_chunk_size
-        results = []
+        height, width = image_hw
+        feature_maps: list[Tensor] = []
+        results: list[tuple[Tensor, Tensor]] = []
         for start in range(0, b, chunk):
             part = [t[start:start + chunk] for t in aggregated_tokens_list]
-            feat = self._features(part, tuple(image_hw), patch_start_idx)
+            feat = self._features(part, (height, width), patch_start_idx)
             if self.feature_only:
-                results.append(feat)
+                feature_maps.append(feat)
             else:
                 results.append(activate_dense(self.scratch.output_conv2(feat),
                                               self.cfg.activation, self.cfg.conf_activation))
         if self.feature_only:
-            return torch.cat(results) if len(results) > 1 else results[0]
+            return torch.cat(feature_maps) if len(feature_maps) > 1 else feature_maps[0]
         if len(results) == 1:
             return results[0]
         return torch.cat([r[0] for r in results]), torch.cat([r[1] for r in results])

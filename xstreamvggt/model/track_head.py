@@ -23,7 +23,7 @@ structure, invariants and the correlation sampling, not official numbers.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -257,7 +257,8 @@ class TrackerPredictor(nn.Module):
         for _ in range(iters):
             corr = self.corr_mlp(pyramid.sample(track_feats, coords).permute(0, 2, 1, 3).reshape(b * n, s, -1))
             flow = (coords - coords[:, :1]).permute(0, 2, 1, 3).reshape(b * n, s, 2)
-            flow_code = torch.cat([flow_embedding(flow, self.flow_embed_dim), flow / FLOW_SCALE, flow / FLOW_SCALE], dim=-1)
+            scaled_flow = flow / FLOW_SCALE
+            flow_code = torch.cat([flow_embedding(flow, self.flow_embed_dim), scaled_flow, scaled_flow], dim=-1)
             feats = track_feats.permute(0, 2, 1, 3).reshape(b * n, s, self.latent_dim)
             x = torch.cat([flow_code, corr, feats], dim=2) + pos + ref_token.to(fmaps.dtype)
             delta = self.updateformer(x.reshape(b, n, s, -1)).reshape(b * n, s, -1)

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence as Seq
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence as Seq
 
 import numpy as np
 from PIL import Image
@@ -47,7 +47,19 @@ class EvalSequence:
             raise LayoutError(f"sequence {self.name} has no ground-truth depth")
         return self.depth_reader(self.depths[i])
 
-    def subset(self, indices: Seq[int]) -> "EvalSequence":
+    def gt_poses(self) -> np.ndarray:
+        """`poses` `[N, 4, 4]` camera-to-world; a LayoutError if this sequence has none."""
+        if self.poses is None:
+            raise LayoutError(f"sequence {self.name} has no ground-truth poses")
+        return self.poses
+
+    def gt_intrinsics(self) -> np.ndarray:
+        """`intrinsics` `[3, 3]` in original pixels; a LayoutError if this sequence has none."""
+        if self.intrinsics is None:
+            raise LayoutError(f"sequence {self.name} has no ground-truth intrinsics")
+        return self.intrinsics
+
+    def subset(self, indices: Seq[int]) -> EvalSequence:
         """The same sequence restricted to `indices` (stride / truncation)."""
         idx = list(indices)
         return EvalSequence(
@@ -106,7 +118,9 @@ class EvalDataset:
         if names:
             missing = [n for n in names if n not in found]
             if missing:
-                raise self.layout_error(f"sequence(s) {', '.join(missing)} not found (found: {', '.join(found) or 'none'})")
+                raise self.layout_error(
+                    f"sequence(s) {', '.join(missing)} not found (found: {', '.join(found) or 'none'})"
+                )
             return list(names)
         if default:
             present = [n for n in default if n in found]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence as Seq
+from collections.abc import Sequence as Seq
 
 from .base import DatasetSpec, EvalDataset, EvalSequence, read_matrix_rows, read_tum_trajectory, sorted_files
 

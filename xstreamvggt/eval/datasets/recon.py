@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence as Seq
 from pathlib import Path
-from typing import Sequence as Seq
 
 import numpy as np
 
@@ -95,7 +95,8 @@ class NeuralRGBD(EvalDataset):
                          if (m := re.fullmatch(r"img(\d+)\.png", p.name)))
             posefile = d / "poses.txt"
             if not idx or not posefile.is_file():
-                raise self.layout_error(f"scene {name}: " + ("no images/img<i>.png" if not idx else f"missing {posefile}"))
+                problem = "no images/img<i>.png" if not idx else f"missing {posefile}"
+                raise self.layout_error(f"scene {name}: {problem}")
             poses = read_matrix_blocks(posefile)
             if len(poses) <= idx[-1]:
                 raise self.layout_error(f"scene {name}: {len(poses)} poses but images up to img{idx[-1]}.png")

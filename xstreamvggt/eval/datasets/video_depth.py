@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence as Seq
 from pathlib import Path
-from typing import Sequence as Seq
 
 import numpy as np
 
@@ -81,7 +81,9 @@ class Bonn(EvalDataset):
             images = sorted_files(d / "rgb_110", ["*.png"])
             depths = sorted_files(d / "depth_110", ["*.png"])
             if not images or len(images) != len(depths):
-                raise self.layout_error(f"sequence {name}: {len(images)} rgb_110 frames but {len(depths)} depth_110 maps")
+                raise self.layout_error(
+                    f"sequence {name}: {len(images)} rgb_110 frames but {len(depths)} depth_110 maps"
+                )
             out.append(EvalSequence(name, images, depths, read_bonn_depth))
         return out
 
