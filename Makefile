@@ -23,16 +23,15 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-# ruff (rules in pyproject's [tool.ruff]) and mypy ([tool.mypy]). mypy cannot see the install's
-# package-dir mapping (server/ -> xstreamvggt_server, client/ -> xstreamvggt_client), so it reads
-# them through links in build/mypy_path; deploy/ and scripts/ are standalone files, checked apart.
+# ruff and mypy, configured in pyproject.toml ([tool.ruff], [tool.mypy]: rules and targets). mypy cannot
+# see the install's package-dir mapping, so it reads server/ and client/ by their import names
+# (xstreamvggt_server, xstreamvggt_client) through the links made here.
 lint: $(STAMP)
 	$(PY) -m ruff check .
 	mkdir -p build/mypy_path
 	ln -sfn ../../server build/mypy_path/xstreamvggt_server
 	ln -sfn ../../client build/mypy_path/xstreamvggt_client
-	$(PY) -m mypy -p xstreamvggt -p xstreamvggt_server -p xstreamvggt_client
-	$(PY) -m mypy --follow-imports=silent --no-warn-unused-configs deploy scripts
+	$(PY) -m mypy
 
 clean:
 	rm -rf $(VENV) demo_out
