@@ -23,15 +23,14 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-# ruff and mypy, configured in pyproject.toml ([tool.ruff], [tool.mypy]: rules and targets). mypy cannot
-# see the install's package-dir mapping, so it reads server/ and client/ by their import names
-# (xstreamvggt_server, xstreamvggt_client) through the links made here.
+# ruff and mypy, configured in pyproject.toml ([tool.ruff], [tool.mypy]: rules and targets); both
+# report, and lint fails if either finds something. mypy cannot see the install's package-dir
+# mapping, so it reads server/ and client/ by their import names through the links made here.
 lint: $(STAMP)
-	$(PY) -m ruff check .
 	mkdir -p build/mypy_path
 	ln -sfn ../../server build/mypy_path/xstreamvggt_server
 	ln -sfn ../../client build/mypy_path/xstreamvggt_client
-	$(PY) -m mypy
+	$(PY) -m ruff check .; ruff_rc=$$?; $(PY) -m mypy; mypy_rc=$$?; [ $$ruff_rc -eq 0 ] && [ $$mypy_rc -eq 0 ]
 
 clean:
 	rm -rf $(VENV) demo_out
