@@ -17,12 +17,6 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-demo: $(STAMP)
-	$(PY) scripts/demo.py
-
-test: $(STAMP)
-	$(PY) -m pytest -q
-
 # ruff and mypy, configured in pyproject.toml ([tool.ruff], [tool.mypy]: rules and targets); both
 # report, and lint fails if either finds something. mypy cannot see the install's package-dir
 # mapping, so it reads server/ and client/ by their import names through the links made here.
@@ -31,6 +25,12 @@ lint: $(STAMP)
 	ln -sfn ../../server build/mypy_path/xstreamvggt_server
 	ln -sfn ../../client build/mypy_path/xstreamvggt_client
 	$(PY) -m ruff check .; ruff_rc=$$?; $(PY) -m mypy; mypy_rc=$$?; [ $$ruff_rc -eq 0 ] && [ $$mypy_rc -eq 0 ]
+
+demo: $(STAMP)
+	$(PY) scripts/demo.py
+
+test: $(STAMP)
+	$(PY) -m pytest -q
 
 clean:
 	rm -rf $(VENV) demo_out
