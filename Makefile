@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 TORCH_VERSION ?= 2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench clean lint
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,6 +16,15 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 setup: $(STAMP)
+
+# ruff and mypy, configured in pyproject.toml ([tool.ruff], [tool.mypy]: rules and targets); both
+# report, and lint fails if either finds something. mypy cannot see the install's package-dir
+# mapping, so it reads server/ and client/ by their import names through the links made here.
+lint: $(STAMP)
+	mkdir -p build/mypy_path
+	ln -sfn ../../server build/mypy_path/xstreamvggt_server
+	ln -sfn ../../client build/mypy_path/xstreamvggt_client
+	$(PY) -m ruff check .; ruff_rc=$$?; $(PY) -m mypy; mypy_rc=$$?; [ $$ruff_rc -eq 0 ] && [ $$mypy_rc -eq 0 ]
 
 demo: $(STAMP)
 	$(PY) scripts/demo.py
