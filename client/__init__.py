@@ -22,12 +22,13 @@ from xstreamvggt_client.errors import (
     XStreamError,
 )
 from xstreamvggt_client.retry import RetryPolicy
-from xstreamvggt_client.wire import DroppedFrame, SessionConfig, SessionEnd, SessionInfo, StreamResult
+from xstreamvggt_client.wire import CacheRequest, DroppedFrame, SessionConfig, SessionEnd, SessionInfo, StreamResult
 
 __all__ = [
     "AdmissionRefused",
     "AsyncXStreamClient",
     "AuthenticationFailed",
+    "CacheRequest",
     "DeadlineExceeded",
     "DroppedFrame",
     "InvalidRequest",

@@ -30,6 +30,7 @@ from xstreamvggt_client.wire import (
     SessionEnd,
     SessionInfo,
     StreamResult,
+    dropped_range,
     frame_message,
     frame_size_of,
 )
@@ -167,14 +168,24 @@ class SessionCore:
             self.stats.last_result_at = now
             return r
         if kind == "dropped":
-            d = DroppedFrame.from_proto(msg.dropped)
-            self._sent_at.pop(d.sequence_number, None)
-            self.stats.dropped.append(d)
+            self._on_dropped(msg.dropped)
         elif kind == "status":
             self.end = SessionEnd.from_proto(msg.status)
         else:
             raise ProtocolError(f"unexpected {kind} message in the middle of a session")
         return None
+
+    def _on_dropped(self, m: pb.FrameDropped) -> None:
+        """One `DroppedFrame` per frame the notice covers (a coalesced notice covers every frame
+        sent with a sequence number in its range, see `dropped_range`)."""
+        first, last = dropped_range(m)
+        if first == last:
+            seqs = [last]
+        else:
+            seqs = sorted(seq for seq in self._sent_at if first <= seq <= last)
+        for seq in seqs:
+            self._sent_at.pop(seq, None)
+            self.stats.dropped.append(replace(DroppedFrame.from_proto(m), sequence_number=seq))
 
     def _stream_error(self, error: grpc.RpcError) -> XStreamError | None:
         """What a call that ended with `error` means: the exception to raise, or None when the

@@ -1,7 +1,7 @@
 """Blocking client: `XStreamClient(target).stream(frames)` yields one `StreamResult` per frame.
 
 gRPC's synchronous bidirectional stream reads its requests from an iterator on its own thread;
-`Session` feeds that iterator from a bounded queue, so `send` blocks when the server applies
+`SyncSession` feeds that iterator from a bounded queue, so `send` blocks when the server applies
 backpressure, and `stream` sends from a background thread while the caller reads results.
 """
 
@@ -41,12 +41,12 @@ class XStreamClient(ClientBase):
         except grpc.RpcError as e:
             raise from_rpc_error(e, "GetServerInfo") from None
 
-    def open_session(self, config: SessionConfig, *, timeout: float | None = None) -> "Session":
+    def open_session(self, config: SessionConfig, *, timeout: float | None = None) -> "SyncSession":
         """Open a session (retrying refusals per `self.retry`); use it as a context manager.
 
         timeout: deadline in seconds for the whole session (None = no deadline).
         """
-        return Session(self, config, timeout=timeout)
+        return SyncSession(self, config, timeout=timeout)
 
     def stream(
         self,
@@ -58,7 +58,7 @@ class XStreamClient(ClientBase):
     ) -> Iterator[StreamResult]:
         """Open a session sized from the first frame, stream `frames`, yield a result per processed frame.
 
-        `session_out`, if given, receives the `Session` (for its info and statistics).
+        `session_out`, if given, receives the `SyncSession` (for its info and statistics).
         """
         it = iter(frames)
         first = next(it, None)
@@ -84,7 +84,7 @@ def _prepend(first, rest) -> Iterator:
     yield from rest
 
 
-class Session(SessionCore):
+class SyncSession(SessionCore):
     """One streaming session. Frames go in with `send`, results come out of `results()`.
 
     Read results while sending (or use `stream`), since the server answers as it goes.
@@ -215,7 +215,7 @@ class Session(SessionCore):
                 self.cancel()
             thread.join(timeout=5)
 
-    def __enter__(self) -> "Session":
+    def __enter__(self) -> "SyncSession":
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -226,3 +226,6 @@ class Session(SessionCore):
         self.close()
         for _ in self.results():  # finish: results the caller did not read are discarded
             pass
+
+
+Session = SyncSession  # the earlier name, kept for callers that import it

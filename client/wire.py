@@ -1,4 +1,8 @@
-"""Between Python values and the `xstreamvggt.v1` messages: session config, frames, results."""
+"""Between Python values and the `xstreamvggt.v1` messages: session config, frames, results.
+
+The enum names, the tensor codec and the cache settings are those of `xstreamvggt.wire`, which the
+server uses too.
+"""
 
 from __future__ import annotations
 
@@ -9,59 +13,31 @@ from typing import Any
 import numpy as np
 
 from xstreamvggt.v1 import reconstruction_pb2 as pb
+from xstreamvggt.wire import (
+    BACKPRESSURE,
+    DROP_REASONS,
+    END_REASONS,
+    OUTPUTS,
+    PRECISIONS,
+    RESIZE_MODES,
+    CacheRequest,
+    decode_optional_tensor,
+)
 
-POLICIES = {
-    None: pb.CACHE_POLICY_UNSPECIFIED,
-    "full": pb.CACHE_POLICY_FULL,
-    "xstream": pb.CACHE_POLICY_XSTREAM,
-    "sliding": pb.CACHE_POLICY_SLIDING,
-    "random": pb.CACHE_POLICY_RANDOM,
-}
-PRECISIONS = {None: pb.PRECISION_UNSPECIFIED, "float32": pb.PRECISION_FLOAT32, "float16": pb.PRECISION_FLOAT16}
-RESIZE_MODES = {None: pb.RESIZE_MODE_UNSPECIFIED, "crop": pb.RESIZE_MODE_CROP, "pad": pb.RESIZE_MODE_PAD, "none": pb.RESIZE_MODE_NONE}
-BACKPRESSURE = {
-    None: pb.BACKPRESSURE_POLICY_UNSPECIFIED,
-    "wait": pb.BACKPRESSURE_POLICY_WAIT,
-    "drop_oldest": pb.BACKPRESSURE_POLICY_DROP_OLDEST,
-}
-OUTPUTS = {
-    "depth": pb.OUTPUT_DEPTH,
-    "depth_conf": pb.OUTPUT_DEPTH_CONF,
-    "world_points": pb.OUTPUT_WORLD_POINTS,
-    "world_points_conf": pb.OUTPUT_WORLD_POINTS_CONF,
-    "camera": pb.OUTPUT_CAMERA,
-}
-_DTYPES = {
-    pb.DTYPE_FLOAT16: np.dtype("<f2"),
-    pb.DTYPE_FLOAT32: np.dtype("<f4"),
-    pb.DTYPE_FLOAT64: np.dtype("<f8"),
-    pb.DTYPE_UINT8: np.dtype("u1"),
-    pb.DTYPE_INT32: np.dtype("<i4"),
-}
-
-
-def _choice(table: dict, value, what: str):
-    if value not in table:
-        raise ValueError(f"unknown {what} {value!r}; choose one of {', '.join(str(k) for k in table if k)}")
-    return table[value]
-
+__all__ = ["CacheRequest", "DroppedFrame", "SessionConfig", "SessionEnd", "SessionInfo", "StreamResult",
+           "frame_message", "frame_size_of"]
 
 @dataclass
 class SessionConfig:
     """What a session asks for. None / 0 fields take the server's defaults.
 
     frame_size (H, W) is the size of every frame that will be sent (filled in from the first frame
-    by `stream`). target_size is the model-input side (multiple of 14; 518 = native).
+    by `stream`). cache: the KV-cache settings (`CacheRequest`: policy, max_tokens, kv_bits, ...,
+    max_frames). target_size is the model-input side (multiple of 14; 518 = native).
     """
 
     frame_size: tuple[int, int] | None = None
-    policy: str | None = None  # full | xstream | sliding | random
-    max_tokens: int = 0
-    kv_bits: int = 0
-    pool_size: int = 0
-    group_size: int = 0
-    max_frames: int = 0  # required by the full policy
-    quantize_camera: bool = False
+    cache: CacheRequest = field(default_factory=CacheRequest)
     outputs: tuple[str, ...] = ()  # empty = all of OUTPUTS
     precision: str | None = None  # float32 | float16
     resize: str | None = None  # crop | pad | none
@@ -76,29 +52,19 @@ class SessionConfig:
         if self.frame_size is None:
             raise ValueError("SessionConfig.frame_size (H, W) is required")
         H, W = (int(v) for v in self.frame_size)
-        for name in ("max_tokens", "kv_bits", "pool_size", "group_size", "max_frames", "target_size",
-                     "admission_timeout_s"):
+        for name in ("target_size", "admission_timeout_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"SessionConfig.{name} must be >= 0, got {getattr(self, name)}")
-        cache = pb.CacheSettings(
-            policy=_choice(POLICIES, self.policy, "cache policy"),
-            max_tokens=self.max_tokens,
-            kv_bits=self.kv_bits,
-            pool_size=self.pool_size,
-            group_size=self.group_size,
-            max_frames=self.max_frames,
-            quantize_camera=self.quantize_camera,
-        )
         return pb.SessionOpen(
-            cache=cache,
-            outputs=[_choice(OUTPUTS, o, "output") for o in self.outputs],
-            precision=_choice(PRECISIONS, self.precision, "precision"),
+            cache=self.cache.to_proto(),
+            outputs=[OUTPUTS.value(o) for o in self.outputs],
+            precision=PRECISIONS.value(self.precision),
             client_label=self.label[:128],
             frame_width=W,
             frame_height=H,
-            resize_mode=_choice(RESIZE_MODES, self.resize, "resize mode"),
+            resize_mode=RESIZE_MODES.value(self.resize),
             target_size=self.target_size,
-            backpressure=_choice(BACKPRESSURE, self.backpressure, "backpressure policy"),
+            backpressure=BACKPRESSURE.value(self.backpressure),
             wait_for_admission=self.wait_for_admission,
             admission_timeout_ms=int(round(self.admission_timeout_s * 1000)),
         )
@@ -122,7 +88,7 @@ class SessionInfo:
 
     @classmethod
     def from_proto(cls, m: pb.SessionAccepted) -> "SessionInfo":
-        prec = {v: k for k, v in PRECISIONS.items()}.get(m.precision) or "float32"
+        prec = PRECISIONS.label(m.precision) if m.precision else "float32"
         return cls(
             session_id=m.session_id,
             granted_budget_bytes=int(m.granted_budget_bytes),
@@ -136,19 +102,6 @@ class SessionInfo:
             precision=prec,
             proto=m,
         )
-
-
-def decode_tensor(t: pb.Tensor) -> np.ndarray | None:
-    """`Tensor` -> numpy array in its wire dtype (None for an unset tensor)."""
-    if not t.shape and not t.data:
-        return None
-    if t.dtype not in _DTYPES:
-        raise ValueError(f"unknown tensor dtype {t.dtype}")
-    dt = _DTYPES[t.dtype]
-    shape = tuple(int(s) for s in t.shape)
-    if len(t.data) != int(np.prod(shape, dtype=np.int64)) * dt.itemsize:
-        raise ValueError(f"tensor of shape {list(shape)} has {len(t.data)} bytes")
-    return np.frombuffer(t.data, dtype=dt).reshape(shape)
 
 
 @dataclass
@@ -192,13 +145,13 @@ class StreamResult:
             sequence_number=int(m.sequence_number),
             frame_index=int(m.frame_index),
             timestamp=m.client_timestamp_us / 1e6,
-            depth=decode_tensor(m.depth),
-            depth_conf=decode_tensor(m.depth_conf),
-            world_points=decode_tensor(m.world_points),
-            world_points_conf=decode_tensor(m.world_points_conf),
-            pose_enc=decode_tensor(cam.pose_enc),
-            extrinsic=decode_tensor(cam.extrinsic),
-            intrinsic=decode_tensor(cam.intrinsic),
+            depth=decode_optional_tensor(m.depth),
+            depth_conf=decode_optional_tensor(m.depth_conf),
+            world_points=decode_optional_tensor(m.world_points),
+            world_points_conf=decode_optional_tensor(m.world_points_conf),
+            pose_enc=decode_optional_tensor(cam.pose_enc),
+            extrinsic=decode_optional_tensor(cam.extrinsic),
+            intrinsic=decode_optional_tensor(cam.intrinsic),
             queue_seconds=m.queue_seconds,
             compute_seconds=m.compute_seconds,
             batch_size=int(m.batch_size),
@@ -213,12 +166,19 @@ class DroppedFrame:
     """A frame the server will not process (its queue was full under drop_oldest, or it drained)."""
 
     sequence_number: int
-    reason: str
+    reason: str  # queue_full | draining
     message: str
 
     @classmethod
     def from_proto(cls, m: pb.FrameDropped) -> "DroppedFrame":
-        return cls(int(m.sequence_number), pb.DropReason.Name(m.reason).removeprefix("DROP_REASON_").lower(), m.message)
+        return cls(int(m.sequence_number), DROP_REASONS.label(m.reason), m.message)
+
+
+def dropped_range(m: pb.FrameDropped) -> tuple[int, int]:
+    """(first, last) sequence numbers a `FrameDropped` covers: one frame, or a coalesced run
+    (every frame the server received with a sequence number in between was dropped)."""
+    last = int(m.sequence_number)
+    return (int(m.first_sequence_number), last) if m.count > 1 else (last, last)
 
 
 @dataclass
@@ -235,7 +195,7 @@ class SessionEnd:
     @classmethod
     def from_proto(cls, m: pb.SessionStatus) -> "SessionEnd":
         return cls(
-            pb.EndReason.Name(m.reason).removeprefix("END_REASON_").lower(),
+            END_REASONS.label(m.reason),
             int(m.code),
             m.message,
             int(m.frames_received),

@@ -1,4 +1,4 @@
-"""Wire formats: frame bytes -> RGB8 pixels -> model input, and numpy arrays <-> `Tensor`.
+"""Frame bytes -> RGB8 pixels -> model input (the tensor codec and enum tables: `xstreamvggt.wire`).
 
 Everything that can go wrong with client bytes raises `FrameError` with the gRPC status code
 the client should get; nothing here raises anything else for bad input.
@@ -13,16 +13,9 @@ import grpc
 import numpy as np
 
 from xstreamvggt.v1 import reconstruction_pb2 as pb
+from xstreamvggt.wire import decode_tensor
 
 PATCH = 14
-
-_NUMPY_OF = {
-    pb.DTYPE_FLOAT16: np.dtype("<f2"),
-    pb.DTYPE_FLOAT32: np.dtype("<f4"),
-    pb.DTYPE_FLOAT64: np.dtype("<f8"),
-    pb.DTYPE_UINT8: np.dtype("u1"),
-    pb.DTYPE_INT32: np.dtype("<i4"),
-}
 
 _MAGIC = {b"\x89PNG\r\n\x1a\n": "PNG", b"\xff\xd8\xff": "JPEG"}
 
@@ -34,26 +27,6 @@ class FrameError(Exception):
         super().__init__(message)
         self.code = code
         self.message = message
-
-
-# ---- arrays ----
-def encode_tensor(array: np.ndarray, dtype: int = pb.DTYPE_FLOAT32) -> pb.Tensor:
-    """numpy array -> `Tensor` (little-endian, C order) of the given wire dtype."""
-    target = _NUMPY_OF[dtype]
-    data = np.ascontiguousarray(array, dtype=target)
-    return pb.Tensor(data=data.tobytes(), shape=list(data.shape), dtype=dtype)
-
-
-def decode_tensor(tensor: pb.Tensor) -> np.ndarray:
-    """`Tensor` -> numpy array in its wire dtype (a read-only view of the bytes)."""
-    if tensor.dtype not in _NUMPY_OF:
-        raise ValueError(f"unknown tensor dtype {tensor.dtype}")
-    dt = _NUMPY_OF[tensor.dtype]
-    shape = tuple(int(s) for s in tensor.shape)
-    expected = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
-    if len(tensor.data) != expected:
-        raise ValueError(f"tensor has {len(tensor.data)} bytes, shape {list(shape)} needs {expected}")
-    return np.frombuffer(tensor.data, dtype=dt).reshape(shape)
 
 
 # ---- frames ----
@@ -169,8 +142,3 @@ def raw_frame(rgb: np.ndarray, sequence_number: int, client_timestamp_us: int = 
     h, w = rgb.shape[:2]
     return pb.Frame(sequence_number=sequence_number, client_timestamp_us=client_timestamp_us,
                     raw=pb.RawImage(data=rgb.tobytes(), width=w, height=h))
-
-
-def float_to_rgb8(chw: np.ndarray) -> np.ndarray:
-    """`[3, H, W]` float in [0, 1] -> `[H, W, 3]` uint8 (round to nearest)."""
-    return np.clip(np.rint(np.asarray(chw).transpose(1, 2, 0) * 255.0), 0, 255).astype(np.uint8)

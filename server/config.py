@@ -68,6 +68,8 @@ class ServerConfig:
     max_frame_pixels: int = 4096 * 4096
     max_pending_frames: int = 4  # per-session frame queue
     idle_timeout_s: float = 60.0
+    open_timeout_s: float = 5.0  # a stream must send its SessionOpen within this (0 = no limit)
+    max_unopened_streams: int = 0  # streams not yet opened; more are refused (0 = a quarter of the handler threads)
     drain_grace_s: float = 30.0
 
     # batching worker
@@ -104,7 +106,8 @@ class ServerConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         non_negative = ("target_fps", "idle_timeout_s", "drain_grace_s", "admission_timeout_s",
-                        "retry_after_s", "memory_reserve_bytes", "admission_queue_size", "calibrate_frames")
+                        "retry_after_s", "memory_reserve_bytes", "admission_queue_size", "calibrate_frames",
+                        "open_timeout_s", "max_unopened_streams")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -133,3 +136,8 @@ class ServerConfig:
         if self.grpc_threads:
             return self.grpc_threads
         return self.max_sessions + self.admission_queue_size + 8
+
+    @property
+    def unopened_limit(self) -> int:
+        """Streams that may wait for their SessionOpen at once (each holds a handler thread)."""
+        return self.max_unopened_streams or max(1, self.handler_threads // 4)

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
+from xstreamvggt import wire
+
 try:  # `*_created` series are noise for dashboards; keep the exposition to the named metrics
     from prometheus_client import disable_created_metrics
 
@@ -14,8 +16,8 @@ try:  # `*_created` series are noise for dashboards; keep the exposition to the 
 except ImportError:  # prometheus-client < 0.18
     pass
 
-REJECTION_REASONS = ("memory", "compute", "draining", "queue_full", "queue_timeout", "invalid")
-END_REASONS = ("client_end", "idle_timeout", "cancelled", "error", "drain")
+REJECTION_REASONS = ("memory", "compute", "draining", "queue_full", "queue_timeout", "invalid", "unopened")
+END_REASONS = wire.END_REASONS.names  # client_end, idle_timeout, cancelled, error, drain
 
 # Seconds: from sub-millisecond queueing to multi-second frames of the 1B model on a CPU.
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)

@@ -1,9 +1,10 @@
 """The gRPC service: proto I/O, request validation and status codes.
 
 Each `Stream` call runs on a handler thread of the sync gRPC server (see docs/server.md for why
-sync): it validates the `SessionOpen`, asks admission for the reservation, then starts a reader
-thread (decodes and queues frames) and itself drains the session's outbox (encodes results).
-The model runs only on the batching worker.
+sync) in two steps: `_open` reads and validates the `SessionOpen`, asks admission for the
+reservation, builds the library session and registers it (or ends the call with a status from
+the builders below); then a reader thread decodes and queues frames while `_pump` sends the
+session's outbox (encodes results) until its final status. The model runs only on the batching worker.
 """
 
 from __future__ import annotations
@@ -13,11 +14,13 @@ import queue
 import threading
 import time
 import uuid
-from typing import Any, Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import grpc
 
-from xstreamvggt import __version__
+from xstreamvggt import __version__, wire
 from xstreamvggt.cache.config import CacheConfig
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
@@ -26,20 +29,20 @@ from . import codec
 from .admission import AdmissionController, Cancelled, Refused
 from .config import ServerConfig
 from .logs import event
-from .sessions import END_REASON_LABEL, Outcome, PendingFrame, Session, SessionRegistry, SessionSpec
+from .sessions import Outcome, PendingFrame, ServerSession, SessionRegistry, SessionSpec
 from .sizing import Reservation, session_reservation
 from .status import rich_status
 
+if TYPE_CHECKING:
+    from xstreamvggt.model.streamvggt import StreamVGGT
+    from xstreamvggt.session import StreamingSession
+
+    from .metrics import Metrics
+
 log = logging.getLogger("xstreamvggt.server")
 
-POLICY_NAME = {pb.CACHE_POLICY_FULL: "full", pb.CACHE_POLICY_XSTREAM: "xstream",
-               pb.CACHE_POLICY_SLIDING: "sliding", pb.CACHE_POLICY_RANDOM: "random"}
-POLICY_ENUM = {v: k for k, v in POLICY_NAME.items()}
-RESIZE_NAME = {pb.RESIZE_MODE_CROP: "crop", pb.RESIZE_MODE_PAD: "pad", pb.RESIZE_MODE_NONE: "none"}
-ALL_OUTPUTS = (pb.OUTPUT_DEPTH, pb.OUTPUT_DEPTH_CONF, pb.OUTPUT_WORLD_POINTS, pb.OUTPUT_WORLD_POINTS_CONF,
-               pb.OUTPUT_CAMERA)
+ALL_OUTPUTS = wire.OUTPUTS.values
 MAX_LABEL = 128
-_NO_OPEN_IN_TIME = object()
 HALF_CLOSE_CONFIRM_S = 0.2  # SessionClose ends at once; a bare half-close is confirmed after this
 
 
@@ -50,23 +53,48 @@ class InvalidRequest(Exception):
         self.message = message
 
 
-def _enum_ok(enum_type, value: int) -> bool:
-    return value in enum_type.values()
+class OpenFailed(Exception):
+    """A stream that cannot open: the call ends with `status` (None: the client is gone, end quietly)."""
+
+    def __init__(self, status: grpc.Status | None) -> None:
+        super().__init__(status.details if status is not None else "the client left")
+        self.status = status
+
+
+@dataclass
+class OpenedSession:
+    """An admitted, registered session and the `SessionAccepted` to send first."""
+
+    session: ServerSession
+    accepted: pb.ServerMessage
+    cancelled: threading.Event  # set when the call ends (gRPC's termination callback)
+
+
+# ---- status builders (what a refused open says) ----
+def refused_status(refusal: Refused) -> grpc.Status:
+    """Admission said no: UNAVAILABLE while draining (go elsewhere), else RESOURCE_EXHAUSTED, with
+    RetryInfo when retrying can help."""
+    code = grpc.StatusCode.UNAVAILABLE if refusal.reason == "draining" else grpc.StatusCode.RESOURCE_EXHAUSTED
+    return rich_status(code, refusal.message, refusal.retry_after_s)
+
+
+def unopened_status(cfg: ServerConfig) -> grpc.Status:
+    """Too many streams are waiting to send their SessionOpen: RESOURCE_EXHAUSTED + RetryInfo."""
+    return rich_status(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                       f"too many streams ({cfg.unopened_limit}) have not sent their SessionOpen yet; retry",
+                       cfg.retry_after_s)
 
 
 def parse_open(req: pb.SessionOpen, cfg: ServerConfig, patch_size: int, img_size: int) -> SessionSpec:
     """Validate a SessionOpen against the server's limits and fill in defaults."""
-    c, d = req.cache, cfg.default_cache
-    if not _enum_ok(pb.CachePolicy, c.policy):
+    c = req.cache
+    if not wire.POLICIES.known(c.policy):
         raise InvalidRequest(f"unknown cache policy value {c.policy}")
-    policy = POLICY_NAME.get(c.policy, d.policy)
     try:
-        cache = CacheConfig(policy=policy, max_tokens=c.max_tokens or d.max_tokens,
-                            pool_size=c.pool_size or d.pool_size, kv_bits=c.kv_bits or d.kv_bits,
-                            group_size=c.group_size or d.group_size,
-                            quantize_camera=bool(c.quantize_camera or d.quantize_camera), seed=d.seed)
+        cache = wire.cache_config_from_proto(c, cfg.default_cache)
     except ValueError as e:
         raise InvalidRequest(f"bad cache settings: {e}") from None
+    policy = cache.policy
     if cache.bounded and cache.max_tokens > cfg.max_cache_tokens:
         raise InvalidRequest(f"cache max_tokens {cache.max_tokens} exceeds the server's limit "
                              f"{cfg.max_cache_tokens}")
@@ -79,10 +107,10 @@ def parse_open(req: pb.SessionOpen, cfg: ServerConfig, patch_size: int, img_size
             raise InvalidRequest(f"cache.max_frames {c.max_frames} exceeds the server's limit "
                                  f"{cfg.max_full_frames} for the full policy")
     for o in req.outputs:
-        if o == pb.OUTPUT_UNSPECIFIED or not _enum_ok(pb.Output, o):
+        if o == pb.OUTPUT_UNSPECIFIED or not wire.OUTPUTS.known(o):
             raise InvalidRequest(f"unknown output value {o}")
     outputs = tuple(sorted(set(req.outputs))) or ALL_OUTPUTS
-    if not _enum_ok(pb.Precision, req.precision):
+    if not wire.PRECISIONS.known(req.precision):
         raise InvalidRequest(f"unknown precision value {req.precision}")
     precision = req.precision or pb.PRECISION_FLOAT32
     if len(req.client_label) > MAX_LABEL:
@@ -93,9 +121,9 @@ def parse_open(req: pb.SessionOpen, cfg: ServerConfig, patch_size: int, img_size
     if w * h > cfg.max_frame_pixels:
         raise InvalidRequest(f"frames of {w}x{h} = {w * h} pixels exceed the server's limit of "
                              f"{cfg.max_frame_pixels}")
-    if not _enum_ok(pb.ResizeMode, req.resize_mode):
+    if not wire.RESIZE_MODES.known(req.resize_mode):
         raise InvalidRequest(f"unknown resize mode value {req.resize_mode}")
-    mode = RESIZE_NAME.get(req.resize_mode, cfg.default_resize_mode)
+    mode = wire.RESIZE_MODES.name(req.resize_mode, default=cfg.default_resize_mode)
     target = req.target_size or cfg.default_target_size
     if mode != "none":
         if target % patch_size or target > 2 * img_size:
@@ -104,7 +132,7 @@ def parse_open(req: pb.SessionOpen, cfg: ServerConfig, patch_size: int, img_size
     elif w % patch_size or h % patch_size:
         raise InvalidRequest(f"resize mode NONE needs frames whose sides are multiples of {patch_size}, "
                              f"got {w}x{h}")
-    if not _enum_ok(pb.BackpressurePolicy, req.backpressure):
+    if not wire.BACKPRESSURE.known(req.backpressure):
         raise InvalidRequest(f"unknown backpressure policy value {req.backpressure}")
     timeout = req.admission_timeout_ms / 1000.0 if req.admission_timeout_ms else cfg.admission_timeout_s
     return SessionSpec(
@@ -114,18 +142,6 @@ def parse_open(req: pb.SessionOpen, cfg: ServerConfig, patch_size: int, img_size
         backpressure=req.backpressure or pb.BACKPRESSURE_POLICY_WAIT,
         wait_for_admission=req.wait_for_admission,
         admission_timeout_s=min(timeout, cfg.max_admission_timeout_s))
-
-
-def cache_settings_message(cache: CacheConfig, max_frames: int = 0) -> pb.CacheSettings:
-    return pb.CacheSettings(policy=POLICY_ENUM[cache.policy], max_tokens=cache.max_tokens,
-                            kv_bits=cache.kv_bits, pool_size=cache.pool_size, group_size=cache.group_size,
-                            max_frames=max_frames, quantize_camera=cache.quantize_camera)
-
-
-def _fill(tensor: pb.Tensor, array, dtype: int) -> None:
-    t = codec.encode_tensor(array, dtype)
-    tensor.data, tensor.dtype = t.data, t.dtype
-    tensor.shape.extend(t.shape)
 
 
 def result_message(spec: SessionSpec, outcome: Outcome) -> pb.ServerMessage:
@@ -145,25 +161,39 @@ def result_message(spec: SessionSpec, outcome: Outcome) -> pb.ServerMessage:
     dense = pb.DTYPE_FLOAT16 if spec.precision == pb.PRECISION_FLOAT16 else pb.DTYPE_FLOAT32
     wanted = set(spec.outputs)
     if pb.OUTPUT_DEPTH in wanted:
-        _fill(fr.depth, r.depth, dense)
+        wire.fill_tensor(fr.depth, r.depth, dense)
     if pb.OUTPUT_DEPTH_CONF in wanted:
-        _fill(fr.depth_conf, r.depth_conf, dense)
+        wire.fill_tensor(fr.depth_conf, r.depth_conf, dense)
     if pb.OUTPUT_WORLD_POINTS in wanted:
-        _fill(fr.world_points, r.world_points, dense)
+        wire.fill_tensor(fr.world_points, r.world_points, dense)
     if pb.OUTPUT_WORLD_POINTS_CONF in wanted:
-        _fill(fr.world_points_conf, r.world_points_conf, dense)
+        wire.fill_tensor(fr.world_points_conf, r.world_points_conf, dense)
     if pb.OUTPUT_CAMERA in wanted:
-        _fill(fr.camera.pose_enc, r.pose_enc, pb.DTYPE_FLOAT32)
-        _fill(fr.camera.extrinsic, r.extrinsic, pb.DTYPE_FLOAT32)
-        _fill(fr.camera.intrinsic, r.intrinsic, pb.DTYPE_FLOAT32)
+        wire.fill_tensor(fr.camera.pose_enc, r.pose_enc, pb.DTYPE_FLOAT32)
+        wire.fill_tensor(fr.camera.extrinsic, r.extrinsic, pb.DTYPE_FLOAT32)
+        wire.fill_tensor(fr.camera.intrinsic, r.intrinsic, pb.DTYPE_FLOAT32)
     return msg
+
+
+def accepted_message(service: ReconstructionService, session: ServerSession, waited_s: float) -> pb.ServerMessage:
+    """The `SessionAccepted` of a session admitted after `waited_s` seconds in the queue."""
+    spec, res, cfg = session.spec, session.reservation, service.cfg
+    assert res is not None
+    return pb.ServerMessage(accepted=pb.SessionAccepted(
+        session_id=session.id, granted_budget_bytes=res.total_bytes, cache_budget_bytes=res.cache_bytes,
+        workspace_bytes=res.workspace_bytes, cache=wire.cache_settings_message(spec.cache, spec.max_frames),
+        model=service.model_info, input_height=spec.input_hw[0], input_width=spec.input_hw[1],
+        outputs=spec.outputs, precision=spec.precision, max_pending_frames=cfg.max_pending_frames,
+        backpressure=spec.backpressure, idle_timeout_ms=int(cfg.idle_timeout_s * 1000),
+        admission_wait_ms=int(waited_s * 1000)))
 
 
 class ReconstructionService(pb_grpc.ReconstructionServicer):
     """Implements `xstreamvggt.v1.Reconstruction`."""
 
-    def __init__(self, cfg: ServerConfig, model: Any, device_name: str, admission: AdmissionController,
-                 registry: SessionRegistry, metrics, wake_worker, info_extra=None) -> None:
+    def __init__(self, cfg: ServerConfig, model: StreamVGGT, device_name: str, admission: AdmissionController,
+                 registry: SessionRegistry, metrics: Metrics, wake_worker: Callable[[], None],
+                 info_extra: Callable[[], dict[str, Any]] | None = None) -> None:
         self.cfg = cfg
         self.model = model
         self.model_cfg = model.cfg
@@ -173,6 +203,8 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         self.metrics = metrics
         self._wake_worker = wake_worker
         self._info_extra = info_extra or (lambda: {})
+        self._unopened = 0  # streams waiting for their SessionOpen (each holds a handler thread)
+        self._unopened_lock = threading.Lock()
         self.model_info = pb.ModelInfo(
             name=cfg.model.name, num_parameters=sum(p.numel() for p in model.parameters()),
             dtype=cfg.dtype, img_size=self.model_cfg.img_size, patch_size=self.model_cfg.patch_size,
@@ -212,7 +244,7 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                 max_send_message_bytes=self.cfg.max_message_bytes, max_cache_tokens=self.cfg.max_cache_tokens,
                 full_policy_allowed=self.cfg.allow_full_policy, max_full_frames=self.cfg.max_full_frames,
                 max_pending_frames=self.cfg.max_pending_frames,
-                default_cache=cache_settings_message(self.cfg.default_cache)))
+                default_cache=wire.cache_settings_message(self.cfg.default_cache)))
         if request.HasField("session"):
             try:
                 _spec, res = self._spec(request.session)
@@ -223,24 +255,35 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         return info
 
     # ---- streaming ----
-    def Stream(self, request_iterator: Iterator[pb.ClientMessage], context) -> Iterator[pb.ServerMessage]:
-        first = self._first_message(request_iterator)
-        if first is _NO_OPEN_IN_TIME:
-            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED,
-                          f"no SessionOpen within {self.cfg.idle_timeout_s:g} s (idle timeout)")
-        if first is None:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "the stream ended before a SessionOpen")
-        if isinstance(first, grpc.RpcError):
+    def Stream(self, request_iterator: Iterator[pb.ClientMessage],
+               context: grpc.ServicerContext) -> Iterator[pb.ServerMessage]:
+        try:
+            opened = self._open(request_iterator, context)
+        except OpenFailed as failed:
+            if failed.status is not None:
+                context.abort_with_status(failed.status)
             return
-        if first.WhichOneof("kind") != "open":
-            context.abort(grpc.StatusCode.FAILED_PRECONDITION,
-                          f"the first message must be a SessionOpen, got {first.WhichOneof('kind') or 'nothing'}")
+        yield opened.accepted
+        reader = threading.Thread(target=self._read, args=(opened.session, request_iterator, opened.cancelled),
+                                  name=f"xsv-reader-{opened.session.id}", daemon=True)
+        reader.start()
+        yield from self._pump(opened.session, context)
+
+    def _open(self, request_iterator: Iterator[pb.ClientMessage], context: grpc.ServicerContext) -> OpenedSession:
+        """Read and validate the SessionOpen, admit, build and register the session.
+
+        Raises OpenFailed with the status the call ends with (None: the client is gone)."""
+        first = self._first_message(request_iterator)
+        if isinstance(first, grpc.RpcError):
+            raise OpenFailed(None)
+        if isinstance(first, OpenFailed):
+            raise first
         try:
             spec, res = self._spec(first.open)
         except InvalidRequest as e:
             self.metrics.reject("invalid")
             event("session_refused", reason="invalid", message=e.message, label=first.open.client_label[:MAX_LABEL])
-            context.abort(e.code, e.message)
+            raise OpenFailed(rich_status(e.code, e.message)) from None
 
         session_id = uuid.uuid4().hex[:16]
         cancelled = threading.Event()
@@ -249,54 +292,49 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             waited = self.admission.admit(session_id, res.total_bytes, wait=spec.wait_for_admission,
                                           timeout_s=spec.admission_timeout_s, cancelled=cancelled)
         except Cancelled:
-            return
+            raise OpenFailed(None) from None
         except Refused as r:
             self.metrics.reject(r.reason)
             event("session_refused", reason=r.reason, message=r.message, label=spec.label,
                   budget_bytes=res.total_bytes)
-            code = grpc.StatusCode.UNAVAILABLE if r.reason == "draining" else grpc.StatusCode.RESOURCE_EXHAUSTED
-            context.abort_with_status(rich_status(code, r.message, r.retry_after_s))
+            raise OpenFailed(refused_status(r)) from None
 
-        try:
-            from xstreamvggt.session import StreamingSession
-
-            stream = StreamingSession(self.model, cache_config=spec.cache, dtype=self.cfg.dtype)
-        except (ValueError, NotImplementedError) as e:
-            self.admission.release(session_id)
-            self.metrics.reject("invalid")
-            code = grpc.StatusCode.UNIMPLEMENTED if isinstance(e, NotImplementedError) else \
-                grpc.StatusCode.INVALID_ARGUMENT
-            context.abort(code, f"cannot open the session: {e}")
-        except Exception as e:  # out of memory despite the reservation, or a library bug
-            self.admission.release(session_id)
-            log.exception("opening session %s failed", session_id)
-            context.abort(grpc.StatusCode.INTERNAL, f"cannot open the session: {e}")
-
-        session = Session(session_id, spec, res, stream, self.cfg.max_pending_frames, self.metrics,
-                          on_finalize=self._finalize, wake_worker=self._wake_worker)
+        session = ServerSession(session_id, spec, res, self._build_stream(session_id, spec),
+                                self.cfg.max_pending_frames, self.metrics, on_finalize=self._finalize,
+                                wake_worker=self._wake_worker)
         self.registry.add(session)
         context.add_callback(lambda: session.end(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED,
                                                  "the client cancelled or disconnected"))
         if cancelled.is_set():  # gone while we were opening
             session.end(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED, "the client cancelled")
-            return
+            raise OpenFailed(None)
         event("session_start", session_id=session_id, label=spec.label, budget_bytes=res.total_bytes,
               cache_bytes=res.cache_bytes, workspace_bytes=res.workspace_bytes, policy=spec.cache.policy,
               max_tokens=spec.cache.max_tokens, kv_bits=spec.cache.kv_bits,
               input=f"{spec.input_hw[1]}x{spec.input_hw[0]}", admission_wait_s=round(waited, 4),
               peer=context.peer())
+        return OpenedSession(session, accepted_message(self, session, waited), cancelled)
 
-        yield pb.ServerMessage(accepted=pb.SessionAccepted(
-            session_id=session_id, granted_budget_bytes=res.total_bytes, cache_budget_bytes=res.cache_bytes,
-            workspace_bytes=res.workspace_bytes, cache=cache_settings_message(spec.cache, spec.max_frames),
-            model=self.model_info, input_height=spec.input_hw[0], input_width=spec.input_hw[1],
-            outputs=spec.outputs, precision=spec.precision, max_pending_frames=self.cfg.max_pending_frames,
-            backpressure=spec.backpressure, idle_timeout_ms=int(self.cfg.idle_timeout_s * 1000),
-            admission_wait_ms=int(waited * 1000)))
+    def _build_stream(self, session_id: str, spec: SessionSpec) -> StreamingSession:
+        """The library session of an admitted stream; on failure its reservation goes back and
+        OpenFailed says why."""
+        from xstreamvggt.session import StreamingSession
 
-        reader = threading.Thread(target=self._read, args=(session, request_iterator, cancelled),
-                                  name=f"xsv-reader-{session_id}", daemon=True)
-        reader.start()
+        try:
+            return StreamingSession(self.model, cache_config=spec.cache, dtype=self.cfg.dtype)
+        except (ValueError, NotImplementedError) as e:
+            self.admission.release(session_id)
+            self.metrics.reject("invalid")
+            code = grpc.StatusCode.UNIMPLEMENTED if isinstance(e, NotImplementedError) else \
+                grpc.StatusCode.INVALID_ARGUMENT
+            raise OpenFailed(rich_status(code, f"cannot open the session: {e}")) from None
+        except Exception as e:  # out of memory despite the reservation, or a library bug
+            self.admission.release(session_id)
+            log.exception("opening session %s failed", session_id)
+            raise OpenFailed(rich_status(grpc.StatusCode.INTERNAL, f"cannot open the session: {e}")) from None
+
+    def _pump(self, session: ServerSession, context: grpc.ServicerContext) -> Iterator[pb.ServerMessage]:
+        """Send the session's outbox in order until its final status (which sets the call's status)."""
         encode_failed = False
         while True:
             item = session.outbox.get()
@@ -305,9 +343,9 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                     session.delivered()
                     continue
                 try:
-                    msg = result_message(spec, item)
+                    msg = result_message(session.spec, item)
                 except Exception as e:  # a bug on the way out: a clear status, and the session is freed
-                    log.exception("encoding a result of session %s failed", session_id)
+                    log.exception("encoding a result of session %s failed", session.id)
                     encode_failed = True
                     session.end(pb.END_REASON_ERROR, grpc.StatusCode.INTERNAL,
                                 f"cannot encode the result of frame {item.frame.sequence_number}: {e}")
@@ -320,16 +358,22 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             yield item
             if item.WhichOneof("kind") == "status":
                 info = session.end_info
-                if info.code != grpc.StatusCode.OK:
+                if info is not None and info.code != grpc.StatusCode.OK:
                     context.set_code(info.code)
                     context.set_details(info.message)
                 return
 
-    def _first_message(self, request_iterator):
-        """The first client message; None if the stream ended, the RpcError if the call broke,
-        `_NO_OPEN_IN_TIME` after `--idle-timeout` (a silent stream must not hold a handler thread,
-        and with it one of gRPC's concurrent-call slots, forever)."""
-        box: queue.Queue = queue.Queue(maxsize=1)
+    def _first_message(self, request_iterator: Iterator[pb.ClientMessage]) -> pb.ClientMessage | grpc.RpcError | OpenFailed:
+        """The first client message if it is a SessionOpen, the RpcError if the call broke, else
+        OpenFailed: the stream ended first, sent something else, sent nothing within
+        `--open-timeout`, or too many streams are waiting to open already (a silent stream must
+        not hold a handler thread, and with it one of gRPC's concurrent-call slots, for long)."""
+        with self._unopened_lock:
+            if self._unopened >= self.cfg.unopened_limit:
+                self.metrics.reject("unopened")
+                return OpenFailed(unopened_status(self.cfg))
+            self._unopened += 1
+        box: queue.Queue[pb.ClientMessage | grpc.RpcError | None] = queue.Queue(maxsize=1)
 
         def read_first() -> None:
             try:
@@ -343,11 +387,22 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
 
         threading.Thread(target=read_first, name="xsv-open-reader", daemon=True).start()
         try:
-            return box.get(timeout=self.cfg.idle_timeout_s or None)
+            first = box.get(timeout=self.cfg.open_timeout_s or None)
         except queue.Empty:
-            return _NO_OPEN_IN_TIME
+            return OpenFailed(rich_status(grpc.StatusCode.DEADLINE_EXCEEDED,
+                                          f"no SessionOpen within {self.cfg.open_timeout_s:g} s (open timeout)"))
+        finally:
+            with self._unopened_lock:
+                self._unopened -= 1
+        if first is None:
+            return OpenFailed(rich_status(grpc.StatusCode.INVALID_ARGUMENT, "the stream ended before a SessionOpen"))
+        if isinstance(first, pb.ClientMessage) and first.WhichOneof("kind") != "open":
+            return OpenFailed(rich_status(
+                grpc.StatusCode.FAILED_PRECONDITION,
+                f"the first message must be a SessionOpen, got {first.WhichOneof('kind') or 'nothing'}"))
+        return first
 
-    def _read(self, session: Session, request_iterator, cancelled: threading.Event) -> None:
+    def _read(self, session: ServerSession, request_iterator, cancelled: threading.Event) -> None:
         """Reader thread: validate, decode and queue the session's frames."""
         spec = session.spec
         h, w = spec.frame_hw
@@ -381,7 +436,7 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             log.exception("reader of session %s failed", session.id)
             session.end(pb.END_REASON_ERROR, grpc.StatusCode.INTERNAL, f"internal error reading the stream: {e}")
 
-    def _accept_frame(self, session: Session, frame: pb.Frame, w: int, h: int) -> bool:
+    def _accept_frame(self, session: ServerSession, frame: pb.Frame, w: int, h: int) -> bool:
         spec = session.spec
         arrived = time.monotonic()
         session.counters.received += 1
@@ -411,13 +466,13 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             return False
         return session.offer(PendingFrame(seq, frame.client_timestamp_us, image, arrived))
 
-    def _finalize(self, session: Session) -> None:
+    def _finalize(self, session: ServerSession) -> None:
         """Called once per session when its resources are free: return the reservation."""
         self.admission.release(session.id)
         self.registry.remove(session)
         info = session.end_info
         event("session_end", session_id=session.id, label=session.spec.label,
-              reason=END_REASON_LABEL[info.reason], code=info.code.name, message=info.message,
+              reason=wire.END_REASONS.label(info.reason), code=info.code.name, message=info.message,
               frames_received=session.counters.received, frames_processed=session.counters.processed,
               frames_dropped=session.frames_dropped,
               duration_s=round(time.monotonic() - session.started, 3))

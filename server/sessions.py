@@ -3,34 +3,72 @@ and the queue of messages going back to the client.
 
 Threads that touch a session: its gRPC handler (drains `outbox`), its reader (decodes frames and
 `offer`s them), the worker (`take` / `complete`), the reaper (idle timeouts) and drain. The
-session's lock orders them; `end()` is idempotent, and the session's resources (library caches,
-ledger reservation) are freed exactly once, when it has ended and the worker no longer uses it.
+session's lock orders them. Its lifecycle is one `SessionState`, changed only by `_to` (an invalid
+transition raises): `end()` is idempotent, and the session's resources (library caches, ledger
+reservation) are freed exactly once, when it has ended and the worker no longer holds a frame of it.
 """
 
 from __future__ import annotations
 
+import enum
 import logging
-import queue
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING
 
 import grpc
 
+from xstreamvggt import wire
 from xstreamvggt.cache.config import CacheConfig
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 
+if TYPE_CHECKING:
+    import torch
+
+    from xstreamvggt.session import FrameResult, StreamingSession
+
+    from .metrics import Metrics
+    from .sizing import Reservation
+
 log = logging.getLogger("xstreamvggt.server")
 
-END_REASON_LABEL = {
-    pb.END_REASON_CLIENT_END: "client_end",
-    pb.END_REASON_IDLE_TIMEOUT: "idle_timeout",
-    pb.END_REASON_CANCELLED: "cancelled",
-    pb.END_REASON_ERROR: "error",
-    pb.END_REASON_DRAIN: "drain",
+
+class SessionState(enum.Enum):
+    """Where a server session is in its life.
+
+    ACTIVE -> INPUT_DONE (the client closed its side) -> ENDED -> FINALIZED
+    ACTIVE | INPUT_DONE -> DRAINING (the server shuts down; a drain is reported as a drain
+    whatever the client's half-close state) -> ENDED
+    any live state -> ENDED (cancel, error, idle timeout); ENDED -> FINALIZED once the worker holds
+    no frame of the session (resources freed, the final status queued).
+    """
+
+    ACTIVE = "active"  # taking frames
+    INPUT_DONE = "input_done"  # no more frames will come: finish the queued ones, then end CLIENT_END
+    DRAINING = "draining"  # the server drains: take no new frames, finish the queued ones, then end DRAIN
+    ENDED = "ended"  # `end_info` is set; nothing more runs
+    FINALIZED = "finalized"  # resources freed, final status in the outbox
+
+    @property
+    def live(self) -> bool:
+        return self in _LIVE
+
+
+_LIVE = frozenset({SessionState.ACTIVE, SessionState.INPUT_DONE, SessionState.DRAINING})
+_TRANSITIONS: dict[SessionState, frozenset[SessionState]] = {
+    SessionState.ACTIVE: frozenset({SessionState.INPUT_DONE, SessionState.DRAINING, SessionState.ENDED}),
+    SessionState.INPUT_DONE: frozenset({SessionState.DRAINING, SessionState.ENDED}),
+    SessionState.DRAINING: frozenset({SessionState.ENDED}),
+    SessionState.ENDED: frozenset({SessionState.FINALIZED}),
+    SessionState.FINALIZED: frozenset(),
 }
+
+
+class InvalidTransition(RuntimeError):
+    """A session was asked to move to a state it cannot reach from its current one (a server bug)."""
 
 
 @dataclass(frozen=True)
@@ -57,7 +95,7 @@ class PendingFrame:
 
     sequence_number: int
     client_timestamp_us: int
-    image: Any  # [3, H, W] float32 torch tensor in [0, 1]
+    image: torch.Tensor  # [3, H, W] float32 in [0, 1]
     arrived: float  # time.monotonic()
 
 
@@ -66,7 +104,7 @@ class Outcome:
     """A library `FrameResult` with the server-side timings, queued for the handler to encode."""
 
     frame: PendingFrame
-    result: Any  # xstreamvggt.session.FrameResult
+    result: FrameResult
     queue_seconds: float
     compute_seconds: float
     batch_size: int
@@ -86,49 +124,116 @@ class Counters:
     dropped: int = 0
 
 
-class Session:
-    """One admitted stream."""
+OutboxItem = Outcome | pb.ServerMessage
 
-    def __init__(self, session_id: str, spec: SessionSpec, reservation, stream: Any,
-                 max_pending: int, metrics, on_finalize: Callable[["Session"], None],
-                 wake_worker: Callable[[], None]) -> None:
+
+def _coalesce(tail: OutboxItem | None, notice: pb.FrameDropped) -> bool:
+    """Merge `notice` into `tail` if that is a drop notice of the same reason; True if merged.
+
+    Consecutive drops with no result between them are consecutive frames of the session, so one
+    notice [first_sequence_number, sequence_number] with a count says the same as one per frame."""
+    if not isinstance(tail, pb.ServerMessage) or tail.WhichOneof("kind") != "dropped":
+        return False
+    held = tail.dropped
+    if held.reason != notice.reason:
+        return False
+    if held.count <= 1:
+        held.first_sequence_number = held.sequence_number
+        held.count = 1
+    held.count += max(notice.count, 1)
+    held.sequence_number = notice.sequence_number
+    held.message = f"{held.count} frames dropped: {notice.message}"
+    return True
+
+
+class Outbox:
+    """The messages going back to the client, in order: results (at most `max_pending` unread, see
+    `ServerSession.take`), drop notices (coalesced while unread, so a client that never reads
+    holds a bounded number of them) and the final status."""
+
+    def __init__(self) -> None:
+        self._items: deque[OutboxItem] = deque()
+        self._cond = threading.Condition()
+
+    def put(self, item: OutboxItem) -> None:
+        with self._cond:
+            self._items.append(item)
+            self._cond.notify()
+
+    def put_drop(self, notice: pb.FrameDropped) -> None:
+        with self._cond:
+            if not _coalesce(self._items[-1] if self._items else None, notice):
+                self._items.append(pb.ServerMessage(dropped=notice))
+            self._cond.notify()
+
+    def get(self, timeout: float | None = None) -> OutboxItem:
+        """The oldest message, waiting for one (raises TimeoutError after `timeout` seconds)."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: bool(self._items), timeout):
+                raise TimeoutError("no message")
+            return self._items.popleft()
+
+    def empty(self) -> bool:
+        with self._cond:
+            return not self._items
+
+    def snapshot(self) -> list[OutboxItem]:
+        """The messages waiting, oldest first (for gauges and tests)."""
+        with self._cond:
+            return list(self._items)
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+class ServerSession:
+    """One admitted stream: its state, frame queue and outbox."""
+
+    def __init__(self, session_id: str, spec: SessionSpec, reservation: Reservation | None,
+                 stream: StreamingSession, max_pending: int, metrics: Metrics,
+                 on_finalize: Callable[[ServerSession], None], wake_worker: Callable[[], None]) -> None:
         self.id = session_id
         self.spec = spec
         self.reservation = reservation
-        self.stream = stream  # xstreamvggt.session.StreamingSession
+        self.stream = stream
         self.max_pending = max_pending
         self.metrics = metrics
         self.counters = Counters()
-        self.outbox: queue.Queue = queue.Queue()
+        self.outbox = Outbox()
         self.started = time.monotonic()
         self.last_activity = self.started
         self.last_sequence: int | None = None
         self.cache_bytes = 0  # after the last step (for the in-use gauge)
         self.end_info: EndInfo | None = None
+        self._state = SessionState.ACTIVE
         self._frames: deque[PendingFrame] = deque()
         self._cond = threading.Condition()
-        self._busy = False  # the worker holds a frame of this session
-        self._held_drops: list = []  # FrameDropped notices waiting for the frame in flight (order)
+        self._in_flight: PendingFrame | None = None  # the frame the worker holds
+        self._held_drops: list[pb.ServerMessage] = []  # drop notices waiting for the frame in flight (order)
         self._undelivered = 0  # results in `outbox` not yet handed to gRPC (bounded by max_pending)
-        self._input_done = False
-        self._draining = False
-        self._finalized = False
         self._dropped_at_end = 0
         self._on_finalize = on_finalize
         self._wake_worker = wake_worker
 
     # ---- state ----
     @property
+    def state(self) -> SessionState:
+        return self._state
+
+    def _to(self, new: SessionState) -> None:
+        # lock held: the one place the state changes
+        if new not in _TRANSITIONS[self._state]:
+            raise InvalidTransition(f"session {self.id}: {self._state.value} -> {new.value}")
+        self._state = new
+
+    @property
     def ended(self) -> bool:
-        return self.end_info is not None
+        return not self._state.live
 
     @property
     def pending(self) -> int:
         return len(self._frames)
-
-    @property
-    def busy(self) -> bool:
-        return self._busy
 
     @property
     def frames_dropped(self) -> int:
@@ -142,7 +247,7 @@ class Session:
             self.last_activity = time.monotonic()
             if self.ended:
                 return False
-            if self._draining:
+            if self._state is SessionState.DRAINING:
                 self._drop(frame, pb.DROP_REASON_DRAINING, "the server is draining; frame not processed")
                 return True
             if self.spec.backpressure == pb.BACKPRESSURE_POLICY_DROP_OLDEST:
@@ -151,11 +256,12 @@ class Session:
                     self._drop(oldest, pb.DROP_REASON_QUEUE_FULL,
                                f"frame queue full ({self.max_pending}); oldest frame dropped")
             else:  # WAIT: block the reader, so gRPC flow control slows the client
-                while len(self._frames) >= self.max_pending and not self.ended and not self._draining:
+                while len(self._frames) >= self.max_pending and self._state in (SessionState.ACTIVE,
+                                                                                SessionState.INPUT_DONE):
                     self._cond.wait(0.5)
                 if self.ended:
                     return False
-                if self._draining:
+                if self._state is SessionState.DRAINING:
                     self._drop(frame, pb.DROP_REASON_DRAINING, "the server is draining; frame not processed")
                     return True
             self._frames.append(frame)
@@ -166,66 +272,71 @@ class Session:
         # lock held
         self.counters.dropped += 1
         self.metrics.frames_dropped.inc()
-        notice = pb.ServerMessage(dropped=pb.FrameDropped(
-            sequence_number=frame.sequence_number, reason=reason, message=message))
-        if self._busy:  # an earlier frame is in the model: report this one after its result
-            self._held_drops.append(notice)
+        notice = pb.FrameDropped(sequence_number=frame.sequence_number, reason=reason, message=message)
+        if self._in_flight is not None:  # an earlier frame is in the model: report this one after its result
+            if not _coalesce(self._held_drops[-1] if self._held_drops else None, notice):
+                self._held_drops.append(pb.ServerMessage(dropped=notice))
         else:
-            self.outbox.put(notice)
+            self.outbox.put_drop(notice)
 
     def _release_drops(self) -> None:
-        # lock held; the frame in flight is done (its result, if any, is in the outbox)
-        for notice in self._held_drops:
-            self.outbox.put(notice)
+        # lock held; the frame in flight is done (its result, if any, is in the outbox). Not merged
+        # with the outbox's tail: the frame in flight lies between (one notice per frame in flight).
+        for held in self._held_drops:
+            self.outbox.put(held)
         self._held_drops.clear()
 
     def finish_input(self) -> None:
-        """The client sent SessionClose or half-closed: end once the queued frames are done."""
+        """The client sent SessionClose or half-closed: end once the queued frames are done (a
+        drain under way stays a drain)."""
         with self._cond:
-            self._input_done = True
-            self._maybe_complete()
+            if self._state is SessionState.ACTIVE:
+                self._to(SessionState.INPUT_DONE)
+                self._maybe_complete()
 
     def start_drain(self) -> None:
         """Server shutdown: take no new frames, finish the queued ones, then end with DRAIN."""
         with self._cond:
-            self._draining = True
-            self._cond.notify_all()
-            self._maybe_complete()
+            if self._state in (SessionState.ACTIVE, SessionState.INPUT_DONE):
+                self._to(SessionState.DRAINING)
+                self._cond.notify_all()
+                self._maybe_complete()
 
     def _maybe_complete(self) -> None:
-        # lock held
-        if self.ended or self._busy or self._frames:
+        # lock held: a closing session whose last frame is done ends
+        if self._in_flight is not None or self._frames:
             return
-        if self._input_done:
+        if self._state is SessionState.INPUT_DONE:
             self._end_locked(pb.END_REASON_CLIENT_END, grpc.StatusCode.OK, "session closed by the client")
-        elif self._draining:
+        elif self._state is SessionState.DRAINING:
             self._end_locked(pb.END_REASON_DRAIN, grpc.StatusCode.UNAVAILABLE,
                              "the server is shutting down; reconnect to continue")
 
     # ---- worker side ----
     def take(self) -> PendingFrame | None:
-        """The oldest queued frame, marking the session busy; None if nothing to do, or if
-        `max_pending` results still wait for a client that is not reading them (so an unread
-        stream backs up into its bounded frame queue, not into unbounded result arrays)."""
+        """The oldest queued frame, now in flight; None if nothing to do, or if `max_pending`
+        results still wait for a client that is not reading them (so an unread stream backs up
+        into its bounded frame queue, not into unbounded result arrays)."""
         with self._cond:
-            if self.ended or self._busy or not self._frames or self._undelivered >= self.max_pending:
+            if (self.ended or self._in_flight is not None or not self._frames
+                    or self._undelivered >= self.max_pending):
                 return None
-            self._busy = True
-            frame = self._frames.popleft()
+            self._in_flight = self._frames.popleft()
             self._cond.notify_all()  # room for a waiting reader
-            return frame
+            return self._in_flight
 
     def complete(self, outcome: Outcome | None) -> None:
         """The worker is done with the frame from `take` (outcome None: it failed)."""
         with self._cond:
-            self._busy = False
+            self._in_flight = None
             if outcome is not None and not self.ended:
                 self.counters.processed += 1
-                self.cache_bytes = int(getattr(outcome.result, "cache_bytes", 0))
+                self.cache_bytes = int(outcome.result.cache_bytes)
                 self._undelivered += 1
                 self.outbox.put(outcome)
             self._release_drops()
-            self._maybe_complete()
+            if not self.ended:
+                self._maybe_complete()
             self._maybe_finalize()
 
     # ---- handler side ----
@@ -248,7 +359,8 @@ class Session:
         back by unread results. Frames waiting for a busy worker are not the client's fault."""
         with self._cond:
             waits_on_client = not self._frames or self._undelivered >= self.max_pending
-            if self._busy or not waits_on_client or time.monotonic() - self.last_activity <= idle_timeout_s:
+            if (self._in_flight is not None or not waits_on_client
+                    or time.monotonic() - self.last_activity <= idle_timeout_s):
                 return False
             return self._end_locked(pb.END_REASON_IDLE_TIMEOUT, grpc.StatusCode.DEADLINE_EXCEEDED,
                                     f"no frame sent or result read for {idle_timeout_s:g} s (idle timeout)")
@@ -256,57 +368,59 @@ class Session:
     def _end_locked(self, reason: int, code: grpc.StatusCode, message: str) -> bool:
         if self.ended:
             return False
+        self._to(SessionState.ENDED)
         self.end_info = EndInfo(reason, code, message)
-        dropped_queue = len(self._frames)
+        self._dropped_at_end = len(self._frames)
         self._frames.clear()  # frames of a failed or cancelled session are never run
         self._cond.notify_all()
-        self._dropped_at_end = dropped_queue
-        self.metrics.ended(END_REASON_LABEL[reason])
+        self.metrics.ended(wire.END_REASONS.label(reason))
         self._maybe_finalize()
         return True
 
     def _maybe_finalize(self) -> None:
         # lock held: free resources once ended and not in use by the worker; the final status
         # goes out only after that, so a client that saw it can count on the memory being back
-        if self.ended and not self._busy and not self._finalized:
-            self._finalized = True
-            self._release_drops()
-            try:
-                self.stream.close()
-            except Exception:  # a broken cache must not keep the reservation
-                log.exception("closing session %s failed", self.id)
-            self.cache_bytes = 0
-            self._on_finalize(self)
-            info = self.end_info
-            self.outbox.put(pb.ServerMessage(status=pb.SessionStatus(
-                reason=info.reason, code=info.code.value[0], message=info.message,
-                frames_received=self.counters.received, frames_processed=self.counters.processed,
-                frames_dropped=self.frames_dropped)))
+        if self._state is not SessionState.ENDED or self._in_flight is not None:
+            return
+        self._to(SessionState.FINALIZED)
+        self._release_drops()
+        try:
+            self.stream.close()
+        except Exception:  # a broken cache must not keep the reservation
+            log.exception("closing session %s failed", self.id)
+        self.cache_bytes = 0
+        self._on_finalize(self)
+        info = self.end_info
+        assert info is not None
+        self.outbox.put(pb.ServerMessage(status=pb.SessionStatus(
+            reason=info.reason, code=info.code.value[0], message=info.message,
+            frames_received=self.counters.received, frames_processed=self.counters.processed,
+            frames_dropped=self.frames_dropped)))
 
 
 class SessionRegistry:
     """The admitted sessions in admission order, and the worker's wake-up signal."""
 
     def __init__(self) -> None:
-        self._sessions: dict[str, Session] = {}
+        self._sessions: dict[str, ServerSession] = {}
         self._lock = threading.Lock()
         self._work = threading.Condition()
         self._work_flag = False
         self._draining = False
 
-    def add(self, session: Session) -> None:
+    def add(self, session: ServerSession) -> None:
         with self._lock:
             self._sessions[session.id] = session
             draining = self._draining
         if draining:  # admitted just before the drain began, registered just after
             session.start_drain()
 
-    def remove(self, session: Session) -> None:
+    def remove(self, session: ServerSession) -> None:
         with self._lock:
             self._sessions.pop(session.id, None)
         self.wake()
 
-    def snapshot(self) -> list[Session]:
+    def snapshot(self) -> list[ServerSession]:
         with self._lock:
             return list(self._sessions.values())
 

@@ -1,11 +1,11 @@
 """The batching worker: one thread per device that owns every forward pass.
 
-Each round it visits the ready sessions in round-robin order (the starting session rotates, so
-no session is starved when more are ready than fit in a batch), takes at most one frame from
-each, groups the frames by input size and runs each group through one batched
-`step_sessions` call (or one `step` per session when batching is off or a group has one
-frame). Order within a session holds because a session has at most one frame in flight and its
-queue is FIFO.
+Each round `RoundRobin` visits the sessions in admission order, starting after the last session the
+previous round visited, and takes at most one frame from each until the batch is full: with N
+ready sessions and batches of B every session gets a frame within ceil(N / B) rounds. The frames
+are grouped by input size and each group runs through one batched `step_sessions` call (or one
+`step` per session when batching is off or a group has one frame). Order within a session holds
+because a session has at most one frame in flight and its queue is FIFO.
 """
 
 from __future__ import annotations
@@ -14,27 +14,77 @@ import logging
 import threading
 import time
 from collections import defaultdict
-from typing import Any, Callable
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 import grpc
 
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 
-from .sessions import Outcome, PendingFrame, Session, SessionRegistry
+from .sessions import Outcome, PendingFrame, ServerSession, SessionRegistry
+
+if TYPE_CHECKING:
+    import torch
+
+    from xstreamvggt.session import FrameResult, StreamingSession
+
+    from .metrics import Metrics
 
 log = logging.getLogger("xstreamvggt.server")
+
+StepMany = Callable[[Sequence["StreamingSession"], Sequence["torch.Tensor"]], Sequence["FrameResult"]]
+
+
+class _Ready(Protocol):
+    id: str
+
+    def take(self) -> PendingFrame | None: ...
+
+
+S = TypeVar("S", bound=_Ready)
+
+
+class RoundRobin:
+    """Gathers one round: at most one frame from each session, at most `max_batch_size` frames.
+
+    The next round starts at the session after the last one this round visited (found again by
+    id when sessions come and go), so no ready session waits more than ceil(N / batch) rounds."""
+
+    def __init__(self, max_batch_size: int) -> None:
+        if max_batch_size < 1:
+            raise ValueError(f"max_batch_size must be >= 1, got {max_batch_size}")
+        self.max_batch_size = max_batch_size
+        self._next_id: str | None = None  # the session the next round starts with
+        self._next_index = 0  # its position, for when it has left
+
+    def gather(self, sessions: Sequence[S]) -> list[tuple[S, PendingFrame]]:
+        n = len(sessions)
+        if n == 0:
+            return []
+        ids = [s.id for s in sessions]
+        start = ids.index(self._next_id) if self._next_id in ids else self._next_index % n
+        batch: list[tuple[S, PendingFrame]] = []
+        visited = 0
+        while visited < n and len(batch) < self.max_batch_size:
+            session = sessions[(start + visited) % n]
+            visited += 1
+            frame = session.take()
+            if frame is not None:
+                batch.append((session, frame))
+        self._next_index = (start + visited) % n
+        self._next_id = ids[self._next_index]
+        return batch
 
 
 class BatchingWorker:
     """Runs the model for every session of `registry`.
 
-    step_one(session_stream, image) and step_many(streams, images) default to the library's
-    `StreamingSession.step` and `step_sessions(model, ...)`.
+    Single frames run through the session's own `StreamingSession.step(image)`; groups through
+    `step_many(streams, images)`, by default the library's `step_sessions(model, streams, images)`.
     """
 
-    def __init__(self, model: Any, registry: SessionRegistry, metrics, batching: bool = True,
-                 max_batch_size: int = 8, step_many: Callable | None = None,
-                 on_batch: Callable[[], None] = lambda: None) -> None:
+    def __init__(self, model: torch.nn.Module | None, registry: SessionRegistry, metrics: Metrics,
+                 batching: bool = True, max_batch_size: int = 8, step_many: StepMany | None = None) -> None:
         self.model = model
         self.registry = registry
         self.metrics = metrics
@@ -43,11 +93,10 @@ class BatchingWorker:
         if step_many is None:
             from xstreamvggt.session import step_sessions
 
-            def step_many(streams, images):
+            def step_many(streams: Sequence[StreamingSession], images: Sequence[torch.Tensor]) -> list[FrameResult]:
                 return step_sessions(model, streams, images)
         self._step_many = step_many
-        self._on_batch = on_batch
-        self._rr = 0
+        self._rounds = RoundRobin(max_batch_size)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="xsv-worker", daemon=True)
         self.batches = 0
@@ -76,38 +125,23 @@ class BatchingWorker:
                 if not batch:
                     self.registry.wait_for_work(0.05)
                     continue
-                groups: dict[tuple, list[tuple[Session, PendingFrame]]] = defaultdict(list)
+                groups: dict[tuple[int, ...], list[tuple[ServerSession, PendingFrame]]] = defaultdict(list)
                 for session, frame in batch:
                     groups[tuple(frame.image.shape)].append((session, frame))
                 for items in groups.values():
-                    if self.batching and len(items) > 1:
-                        self._run_batched(items)
-                    else:
-                        for item in items:
-                            self._run_batched([item])
-                self._on_batch()
+                    for chunk in ([items] if self.batching else [[item] for item in items]):
+                        self._step(chunk)
 
-    def _gather(self) -> list[tuple[Session, PendingFrame]]:
-        sessions = self.registry.snapshot()
-        if not sessions:
-            return []
-        start = self._rr % len(sessions)
-        self._rr += 1
-        batch = []
-        for session in sessions[start:] + sessions[:start]:
-            if len(batch) >= self.max_batch_size:
-                break
-            frame = session.take()
-            if frame is not None:
-                batch.append((session, frame))
-        return batch
+    def _gather(self) -> list[tuple[ServerSession, PendingFrame]]:
+        return self._rounds.gather(self.registry.snapshot())
 
-    def _run_batched(self, items: list[tuple[Session, PendingFrame]]) -> None:
+    def _step(self, items: list[tuple[ServerSession, PendingFrame]]) -> None:
+        """One forward pass over `items` (one frame per session, one input size)."""
         t0 = time.monotonic()
         sessions = [s for s, _ in items]
         try:
             if len(items) == 1:
-                results = [sessions[0].stream.step(items[0][1].image)]
+                results: Sequence[FrameResult] = [sessions[0].stream.step(items[0][1].image)]
             else:
                 results = self._step_many([s.stream for s in sessions], [f.image for _, f in items])
         except Exception as e:  # the model failed: these sessions end, the server carries on

@@ -104,6 +104,6 @@ def kinds(msgs):
 
 
 def array(tensor: pb.Tensor) -> np.ndarray:
-    from xstreamvggt_server.codec import decode_tensor
+    from xstreamvggt.wire import decode_tensor
 
     return decode_tensor(tensor)

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from xstreamvggt.cache.config import KV_BITS, POLICIES, CacheConfig
+from xstreamvggt.wire import CacheRequest
 from xstreamvggt.cli import bench_client, budget, build_parser, eval as eval_cli, main, options, reconstruct, serve
 from xstreamvggt.cli import stream
 from xstreamvggt.weights import ModelSource
@@ -70,11 +71,14 @@ def test_same_cache_flags_same_cache_config(name):
 def test_clients_send_what_was_given_and_leave_the_rest_to_the_server(name):
     prefix, _ = CACHE_COMMANDS[name]
     cfg = stream.session_config(parse([*prefix, *CACHE_FLAGS]), "folder", 10, (28, 28))
-    assert (cfg.policy, cfg.max_tokens, cfg.pool_size, cfg.kv_bits, cfg.group_size, cfg.quantize_camera) == \
+    c = cfg.cache
+    assert (c.policy, c.max_tokens, c.pool_size, c.kv_bits, c.group_size, c.quantize_camera) == \
         ("sliding", 512, 8, 8, 32, True)
     cfg = stream.session_config(parse(prefix), "folder", 10, (28, 28))
-    assert (cfg.policy, cfg.max_tokens, cfg.pool_size, cfg.kv_bits, cfg.group_size, cfg.quantize_camera) == \
-        (None, 0, 0, 0, 0, False)  # 0 / None: the server's default
+    assert cfg.cache == CacheRequest()  # nothing given: every field left to the server
+    m = cfg.to_proto().cache
+    assert (m.policy, m.max_tokens, m.pool_size, m.kv_bits, m.group_size, m.quantize_camera) == \
+        (0, 0, 0, 0, 0, False)  # 0 / UNSPECIFIED: the server's default
     assert cfg.target_size == 518 and cfg.resize == "crop"
 
 
@@ -95,7 +99,7 @@ def test_each_command_keeps_its_own_cache_defaults():
     for name in ("stream", "bench-client"):  # nothing given: nothing sent
         assert options.cache_settings_from_args(parse(CACHE_COMMANDS[name][0])) == {}
     cfg = stream.session_config(parse([*CACHE_COMMANDS["stream"][0], "--cache", "full"]), "folder", 5, (28, 28))
-    assert (cfg.policy, cfg.kv_bits, cfg.max_frames) == ("full", 16, 5)
+    assert (cfg.cache.policy, cfg.cache.kv_bits, cfg.cache.max_frames) == ("full", 16, 5)
 
 
 def test_serve_environment_follows_the_new_names(monkeypatch):

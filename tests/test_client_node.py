@@ -44,7 +44,7 @@ def _frame(i: int) -> np.ndarray:
 
 
 def test_node_client_streams_frames_and_matches_python(node_client, server):
-    from xstreamvggt_client import SessionConfig, XStreamClient
+    from xstreamvggt_client import CacheRequest, SessionConfig, XStreamClient
 
     node, work = node_client
     proc = subprocess.run([node, str(work / "stream_client.js"), server, str(PROTO), str(FRAMES), str(H), str(W)],
@@ -61,8 +61,8 @@ def test_node_client_streams_frames_and_matches_python(node_client, server):
     assert report["status"] == {"reason": "END_REASON_CLIENT_END", "code": 0, "frames_processed": FRAMES}
 
     # The same frames through the Python SDK give the same numbers (float32 on the wire, both sides).
-    cfg = SessionConfig(frame_size=(H, W), resize="none", precision="float32", policy="full", max_frames=FRAMES,
-                        kv_bits=16)
+    cfg = SessionConfig(frame_size=(H, W), resize="none", precision="float32",
+                        cache=CacheRequest(policy="full", max_frames=FRAMES, kv_bits=16))
     with XStreamClient(server) as client:
         py = list(client.stream([_frame(i) for i in range(FRAMES)], cfg))
     for n, p in zip(results, py):

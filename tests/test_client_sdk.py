@@ -19,6 +19,7 @@ from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt_client import (
     AdmissionRefused,
     AuthenticationFailed,
+    CacheRequest,
     DeadlineExceeded,
     InvalidRequest,
     ProtocolError,
@@ -313,11 +314,11 @@ def test_asyncio_drain_and_refusal_errors(serve):
 
 def test_config_names_are_validated_before_sending():
     with pytest.raises(ValueError, match="cache policy"):
-        SessionConfig(frame_size=(14, 14), policy="lru").to_proto()
+        SessionConfig(frame_size=(14, 14), cache=CacheRequest(policy="lru")).to_proto()
     with pytest.raises(ValueError, match="precision"):
         SessionConfig(frame_size=(14, 14), precision="int8").to_proto()
-    m = SessionConfig(frame_size=(28, 42), policy="xstream", max_tokens=100, kv_bits=4, precision="float16",
-                      resize="none", wait_for_admission=True, admission_timeout_s=1.5).to_proto()
+    m = SessionConfig(frame_size=(28, 42), cache=CacheRequest(policy="xstream", max_tokens=100, kv_bits=4),
+                      precision="float16", resize="none", wait_for_admission=True, admission_timeout_s=1.5).to_proto()
     assert (m.frame_height, m.frame_width, m.cache.max_tokens, m.cache.kv_bits) == (28, 42, 100, 4)
     assert m.precision == pb.PRECISION_FLOAT16 and m.resize_mode == pb.RESIZE_MODE_NONE
     assert m.admission_timeout_ms == 1500 and m.wait_for_admission
@@ -466,7 +467,7 @@ def test_negative_settings_and_deadlines_are_refused_by_name():
     with pytest.raises(ValueError, match="admission_timeout_s must be >= 0"):
         SessionConfig(frame_size=(14, 14), admission_timeout_s=-1).to_proto()
     with pytest.raises(ValueError, match="max_tokens must be >= 0"):
-        SessionConfig(frame_size=(14, 14), max_tokens=-3).to_proto()
+        SessionConfig(frame_size=(14, 14), cache=CacheRequest(max_tokens=-3)).to_proto()
     with XStreamClient("127.0.0.1:1") as client:
         with pytest.raises(ValueError, match="timeout must be > 0"):
             client.open_session(SessionConfig(frame_size=(14, 14)), timeout=-2)

@@ -270,8 +270,7 @@ def test_hostile_clients_never_harm_a_parallel_session(model):
 def _outcomes_waiting(session) -> int:
     from xstreamvggt_server.sessions import Outcome
 
-    with session.outbox.mutex:
-        return sum(isinstance(item, Outcome) for item in session.outbox.queue)
+    return sum(isinstance(item, Outcome) for item in session.outbox.snapshot())
 
 
 def test_a_client_that_never_reads_results_holds_bounded_memory(model):
@@ -302,10 +301,10 @@ def test_a_client_that_never_reads_results_holds_bounded_memory(model):
         channel.close()
 
 
-def test_a_stream_that_never_sends_its_open_is_ended_by_the_idle_timeout(model):
+def test_a_stream_that_never_sends_its_open_is_ended_by_the_open_timeout(model):
     """A silent stream would otherwise hold a handler thread (and a gRPC concurrency slot, which
-    health checks share) forever."""
-    with running_server(model, idle_timeout_s=0.5) as srv:
+    health checks share) forever. The open deadline is its own setting, not --idle-timeout."""
+    with running_server(model, open_timeout_s=0.5, idle_timeout_s=60.0) as srv:
         stub, channel = stub_for(srv)
         req = Requests()  # never fed
         t0 = time.monotonic()

@@ -1,4 +1,4 @@
-"""Session lifecycle races without a model: every way a session ends frees it exactly once, and a
+"""Server session lifecycle races without a model: every way a session ends frees it exactly once, and a
 session that joins the registry while the server drains is drained too."""
 
 from __future__ import annotations
@@ -11,9 +11,10 @@ import grpc
 import torch
 
 from xstreamvggt.v1 import reconstruction_pb2 as pb
+from xstreamvggt_client.wire import dropped_range
 from xstreamvggt_server.admission import AdmissionController, Ledger
 from xstreamvggt_server.metrics import Metrics
-from xstreamvggt_server.sessions import Outcome, PendingFrame, Session, SessionRegistry, SessionSpec
+from xstreamvggt_server.sessions import Outcome, PendingFrame, ServerSession, SessionRegistry, SessionSpec
 
 
 class _Stream:
@@ -38,7 +39,7 @@ def _frame(seq: int) -> PendingFrame:
     return PendingFrame(seq, 0, torch.zeros(3, 14, 14), time.monotonic())
 
 
-def _statuses(session: Session) -> list:
+def _statuses(session: ServerSession) -> list:
     out = []
     while not session.outbox.empty():
         item = session.outbox.get()
@@ -51,7 +52,7 @@ def test_a_session_added_after_drain_started_is_drained():
     registry, metrics = SessionRegistry(), Metrics()
     registry.drain()  # SIGTERM lands between this session's admission and its registration
     ended = []
-    s = Session("late", _spec(), None, _Stream(), 4, metrics, on_finalize=ended.append, wake_worker=lambda: None)
+    s = ServerSession("late", _spec(), None, _Stream(), 4, metrics, on_finalize=ended.append, wake_worker=lambda: None)
     registry.add(s)
     # nothing queued: it ends with DRAIN at once, frees itself, and takes no frame
     assert s.ended and s.end_info.reason == pb.END_REASON_DRAIN and ended == [s]
@@ -73,7 +74,7 @@ def test_every_ending_path_frees_the_session_exactly_once_under_races():
         def finalize(session, key=key):
             freed.append(admission.release(key))
 
-        s = Session(key, _spec(rng.choice([pb.BACKPRESSURE_POLICY_WAIT, pb.BACKPRESSURE_POLICY_DROP_OLDEST])),
+        s = ServerSession(key, _spec(rng.choice([pb.BACKPRESSURE_POLICY_WAIT, pb.BACKPRESSURE_POLICY_DROP_OLDEST])),
                     None, stream, 2, metrics, on_finalize=finalize, wake_worker=lambda: None)
         for i in range(rng.randrange(3)):
             s.offer(_frame(i))
@@ -131,7 +132,7 @@ def test_a_failed_forward_pass_ends_its_sessions_once_and_the_worker_carries_on(
     def make(key, stream, queued=0):
         admission.admit(key, 1000)
         released[key] = []
-        s = Session(key, _spec(), None, stream, 4, metrics,
+        s = ServerSession(key, _spec(), None, stream, 4, metrics,
                     on_finalize=lambda s: (released[s.id].append(admission.release(s.id)), registry.remove(s)),
                     wake_worker=registry.wake)
         for i in range(queued):  # queued before the worker can see the session
@@ -181,19 +182,20 @@ def test_a_failed_forward_pass_ends_its_sessions_once_and_the_worker_carries_on(
     assert metrics.sessions_ended.labels(reason="error")._value.get() == 3
 
 
-def _outbox_sequence(session: Session) -> list[tuple[str, int]]:
+def _outbox_sequence(session: ServerSession) -> list[tuple[str, int]]:
     out = []
     while not session.outbox.empty():
         item = session.outbox.get()
         if isinstance(item, Outcome):
             out.append(("result", item.frame.sequence_number))
         elif item.WhichOneof("kind") == "dropped":
-            out.append(("dropped", item.dropped.sequence_number))
+            first, last = dropped_range(item.dropped)  # a coalesced notice stands for consecutive frames
+            out.extend(("dropped", seq) for seq in range(first, last + 1))
     return out
 
 
 def test_drop_oldest_reports_drops_in_sequence_order_after_the_frame_in_flight():
-    s = Session("s", _spec(pb.BACKPRESSURE_POLICY_DROP_OLDEST), None, _Stream(), 1, Metrics(),
+    s = ServerSession("s", _spec(pb.BACKPRESSURE_POLICY_DROP_OLDEST), None, _Stream(), 1, Metrics(),
                 on_finalize=lambda s: None, wake_worker=lambda: None)
     s.offer(_frame(0))
     f0 = s.take()  # frame 0 is in the model

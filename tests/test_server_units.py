@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from xstreamvggt import wire
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt_server import codec
 from xstreamvggt_server.admission import AdmissionController, Cancelled, Ledger, Refused
@@ -153,14 +154,14 @@ def test_tensor_round_trip_all_dtypes():
     rng = np.random.default_rng(0)
     x = rng.standard_normal((5, 7, 3)).astype(np.float32)
     for dt in (pb.DTYPE_FLOAT32, pb.DTYPE_FLOAT16, pb.DTYPE_FLOAT64):
-        back = codec.decode_tensor(codec.encode_tensor(x, dt))
+        back = wire.decode_tensor(wire.encode_tensor(x, dt))
         assert back.shape == x.shape
         np.testing.assert_allclose(back, x, rtol=1e-3 if dt == pb.DTYPE_FLOAT16 else 0)
-    t = codec.encode_tensor(x)
+    t = wire.encode_tensor(x)
     assert t.data[:4] == x.reshape(-1)[:1].astype("<f4").tobytes()  # little-endian on the wire
     bad = pb.Tensor(data=b"123", shape=[2], dtype=pb.DTYPE_FLOAT32)
     with pytest.raises(ValueError, match="bytes"):
-        codec.decode_tensor(bad)
+        wire.decode_tensor(bad)
 
 
 def test_decode_frames_and_their_errors():
@@ -345,7 +346,7 @@ def test_worker_is_fair_keeps_order_and_batches_by_size():
     import torch
 
     from xstreamvggt_server.metrics import Metrics
-    from xstreamvggt_server.sessions import Outcome, PendingFrame, Session, SessionRegistry, SessionSpec
+    from xstreamvggt_server.sessions import Outcome, PendingFrame, ServerSession, SessionRegistry, SessionSpec
     from xstreamvggt_server.worker import BatchingWorker
 
     log: list = []
@@ -363,7 +364,7 @@ def test_worker_is_fair_keeps_order_and_batches_by_size():
     sessions = []
     for k in range(4):
         size = 28 if k == 3 else 14  # one session with another input size
-        s = Session(f"s{k}", spec, None, _FakeStream(log, f"s{k}"), max_pending=8, metrics=metrics,
+        s = ServerSession(f"s{k}", spec, None, _FakeStream(log, f"s{k}"), max_pending=8, metrics=metrics,
                     on_finalize=finalized.append, wake_worker=registry.wake)
         for j in range(3):
             s.offer(PendingFrame(j, 0, torch.zeros(3, size, size), time.monotonic()))

@@ -16,6 +16,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ..cache.config import KV_BITS, POLICIES  # torch-free
 from . import CLIError
 
 if TYPE_CHECKING:
@@ -24,10 +25,8 @@ if TYPE_CHECKING:
     from ..cache.config import CacheConfig
     from ..weights import ModelSource
 
-# The same values as xstreamvggt.cache.config.POLICIES / KV_BITS and server.config.DTYPES, written
-# out so that building the parser does not import torch (tests/test_cli_options.py keeps them equal).
-POLICIES = ("full", "xstream", "sliding", "random")
-KV_BITS = (2, 4, 8, 16)
+# The same values as server.config.DTYPES, written out so that building the parser does not
+# import the server (tests/test_cli_options.py keeps them equal).
 DTYPES = ("float32", "bfloat16", "float16")
 RESIZE_MODES = ("crop", "pad", "none")
 
@@ -163,8 +162,7 @@ def add_cache_options(group, defaults: "CacheConfig | None", add: ArgparseAdder 
 def cache_settings_from_args(args: argparse.Namespace) -> dict:
     """The cache fields the flags set, as `CacheConfig` field names; with --cache and no --kv-bits,
     kv_bits follows `default_kv_bits`."""
-    given = {"policy": args.cache, "max_tokens": args.cache_tokens, "pool_size": args.pool_size,
-             "kv_bits": args.kv_bits, "group_size": args.group_size, "quantize_camera": args.quantize_camera}
+    given = {field: getattr(args, flag.removeprefix("--").replace("-", "_")) for field, flag in CACHE_FLAGS.items()}
     out = {k: v for k, v in given.items() if v is not None}
     if "policy" in out and "kv_bits" not in out:
         out["kv_bits"] = default_kv_bits(out["policy"])
@@ -187,9 +185,9 @@ def cache_config_from_args(args: argparse.Namespace, defaults: "CacheConfig | No
         raise CLIError(f"{CACHE_FLAGS[field]}: {message}" if field else message) from None
 
 
-# CacheConfig field -> the flag that sets it (error messages name both)
-CACHE_FLAGS = {"max_tokens": "--cache-tokens", "pool_size": "--pool-size", "kv_bits": "--kv-bits",
-               "group_size": "--group-size"}
+# CacheConfig field -> the flag that sets it (`add_cache_options` adds them; error messages name both)
+CACHE_FLAGS = {"policy": "--cache", "max_tokens": "--cache-tokens", "pool_size": "--pool-size",
+               "kv_bits": "--kv-bits", "group_size": "--group-size", "quantize_camera": "--quantize-camera"}
 
 
 # ---------------------------------------------------------------- model input size

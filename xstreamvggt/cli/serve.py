@@ -128,6 +128,9 @@ def register(subparsers) -> None:
     add(g, "--max-frame-pixels", type=int, default=4096 * 4096, help="largest frame, width*height")
     add(g, "--max-pending-frames", type=int, default=4, help="frame queue per session")
     add(g, "--idle-timeout", type=float, default=60.0, help="end a session after this many idle seconds")
+    add(g, "--open-timeout", type=float, default=5.0, help="seconds a stream has to send its SessionOpen")
+    add(g, "--max-unopened-streams", type=int, default=0,
+        help="streams waiting for their SessionOpen at once; more are refused (0 = a quarter of --grpc-threads)")
     add(g, "--drain-grace", type=float, default=30.0, help="seconds SIGTERM waits for sessions to finish")
 
     g = p.add_argument_group("worker")
@@ -169,6 +172,7 @@ def config_from_args(args):
             max_full_frames=args.max_full_frames, default_target_size=size,
             default_resize_mode=args.resize, max_frame_pixels=args.max_frame_pixels,
             max_pending_frames=args.max_pending_frames, idle_timeout_s=args.idle_timeout,
+            open_timeout_s=args.open_timeout, max_unopened_streams=args.max_unopened_streams,
             drain_grace_s=args.drain_grace, batching=args.batching, max_batch_size=args.max_batch_size,
             torch_threads=args.torch_threads,
             max_message_bytes=args.max_message_bytes, grpc_threads=args.grpc_threads, tls=tls,

@@ -103,7 +103,7 @@ def make_client(args: argparse.Namespace):
 
 def session_config(args: argparse.Namespace, source_kind: str, frame_count: int | None, frame_size=None):
     """A SessionConfig from the session flags."""
-    from xstreamvggt_client import SessionConfig
+    from xstreamvggt_client import CacheRequest, SessionConfig
 
     size = size_from_args(args)
     cache_config_from_args(args)  # the same checks as every subcommand, before anything is sent
@@ -119,13 +119,7 @@ def session_config(args: argparse.Namespace, source_kind: str, frame_count: int 
         raise CLIError("--cache full needs the number of frames: pass --cache-frames or --max-frames")
     return SessionConfig(
         frame_size=frame_size,
-        policy=cache.get("policy"),
-        max_tokens=cache.get("max_tokens", 0),
-        kv_bits=cache.get("kv_bits", 0),
-        pool_size=cache.get("pool_size", 0),
-        group_size=cache.get("group_size", 0),
-        quantize_camera=cache.get("quantize_camera", False),
-        max_frames=max_frames if args.cache == "full" or args.cache_frames else 0,
+        cache=CacheRequest(**cache, max_frames=max_frames if args.cache == "full" or args.cache_frames else 0),
         precision=args.precision,
         resize=resize,
         target_size=size,

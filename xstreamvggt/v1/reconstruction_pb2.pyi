@@ -282,14 +282,18 @@ class FrameResult(_message.Message):
     def __init__(self, sequence_number: _Optional[int] = ..., frame_index: _Optional[int] = ..., client_timestamp_us: _Optional[int] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_conf: _Optional[_Union[Tensor, _Mapping]] = ..., world_points: _Optional[_Union[Tensor, _Mapping]] = ..., world_points_conf: _Optional[_Union[Tensor, _Mapping]] = ..., camera: _Optional[_Union[Camera, _Mapping]] = ..., queue_seconds: _Optional[float] = ..., compute_seconds: _Optional[float] = ..., batch_size: _Optional[int] = ..., cache_len_global: _Optional[_Iterable[int]] = ..., cache_len_camera: _Optional[_Iterable[int]] = ..., cache_bytes: _Optional[int] = ...) -> None: ...
 
 class FrameDropped(_message.Message):
-    __slots__ = ("sequence_number", "reason", "message")
+    __slots__ = ("sequence_number", "reason", "message", "count", "first_sequence_number")
     SEQUENCE_NUMBER_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
     MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    COUNT_FIELD_NUMBER: _ClassVar[int]
+    FIRST_SEQUENCE_NUMBER_FIELD_NUMBER: _ClassVar[int]
     sequence_number: int
     reason: DropReason
     message: str
-    def __init__(self, sequence_number: _Optional[int] = ..., reason: _Optional[_Union[DropReason, str]] = ..., message: _Optional[str] = ...) -> None: ...
+    count: int
+    first_sequence_number: int
+    def __init__(self, sequence_number: _Optional[int] = ..., reason: _Optional[_Union[DropReason, str]] = ..., message: _Optional[str] = ..., count: _Optional[int] = ..., first_sequence_number: _Optional[int] = ...) -> None: ...
 
 class SessionStatus(_message.Message):
     __slots__ = ("reason", "code", "message", "frames_received", "frames_processed", "frames_dropped")
