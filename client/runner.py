@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from xstreamvggt_client.errors import XStreamError
 from xstreamvggt_client.export import ExportOptions, auto_voxel_size, frame_points, write_outputs
 from xstreamvggt_client.recording import Recording
 from xstreamvggt_client.sinks.pointcloud import confidence_mask, select_points, to_uint8_rgb, voxel_downsample
@@ -141,6 +142,7 @@ def run_stream(job: StreamJob) -> dict:
 
         bar = tqdm(total=source.num_frames, unit="frame", desc="stream", file=sys.stderr, dynamic_ncols=True)
     t0 = time.monotonic()
+    interrupted: XStreamError | None = None  # the session failed (e.g. the server drained): keep what arrived
     try:
         for r in job.client.stream(frames(), cfg, timeout=job.timeout, session_out=sessions):
             image, name = pending.pop(r.sequence_number)
@@ -157,6 +159,8 @@ def run_stream(job: StreamJob) -> dict:
                 elapsed = time.monotonic() - t0
                 bar.set_postfix(fps=f"{len(recording) / elapsed:.2f}", latency_ms=f"{1000 * r.latency_s:.0f}")
                 bar.update(1)
+    except XStreamError as e:
+        interrupted = e
     finally:
         if bar is not None:
             bar.close()
@@ -165,7 +169,7 @@ def run_stream(job: StreamJob) -> dict:
     wall = time.monotonic() - t0
     session = sessions[0] if sessions else None
     if not len(recording):
-        raise ValueError("the server returned no results")
+        raise interrupted or ValueError("the server returned no results")
 
     arrays = recording.arrays()
     written = write_outputs(job.out_dir, arrays, recording.names, job.export)
@@ -174,7 +178,11 @@ def run_stream(job: StreamJob) -> dict:
     if job.rosbag:
         written["rosbag"] = str(job.rosbag)
     summary = build_summary(job, session, recording, arrays, wall, written, cfg)
+    if interrupted is not None:
+        summary["error"] = str(interrupted)
     (job.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if interrupted is not None:
+        raise interrupted  # after writing the partial outputs: the caller still fails
     return summary
 
 

@@ -105,3 +105,85 @@ def test_drain_turns_health_off_and_refuses_new_sessions(monkeypatch):
         assert srv.metrics.admission_rejections.labels(reason="draining")._value.get() == 1
         assert srv.metrics.sessions_ended.labels(reason="drain")._value.get() == 1
         channel.close()
+
+
+def _slow_steps(monkeypatch, seconds: float) -> None:
+    from xstreamvggt.session import StreamingSession
+
+    original = StreamingSession.step
+
+    def slow_step(self, frame, **kw):
+        time.sleep(seconds)
+        return original(self, frame, **kw)
+
+    monkeypatch.setattr(StreamingSession, "step", slow_step)
+
+
+def _drain_once_input_done(srv, stop: threading.Event) -> None:
+    """Drain the server as soon as its one session has taken the client's half-close."""
+    from xstreamvggt_server.sessions import SessionState
+
+    deadline = time.monotonic() + 30
+    while not stop.is_set() and time.monotonic() < deadline:
+        sessions = srv.registry.snapshot()
+        if sessions and sessions[0].state is SessionState.INPUT_DONE:
+            srv.drain()
+            return
+        time.sleep(0.005)
+
+
+def test_a_drain_after_the_client_half_closed_is_a_drain_for_the_sdk(monkeypatch):
+    """The SDK's `stream()` half-closes after its last frame; a drain after that still ends the
+    session with UNAVAILABLE + END_REASON_DRAIN, and the SDK raises SessionDrained after the
+    results it got (complete and in order)."""
+    from xstreamvggt_client import CacheRequest, SessionConfig, SessionDrained, XStreamClient
+
+    _slow_steps(monkeypatch, 0.3)
+    frames = [f.transpose(1, 2, 0) for f in tiny_frames()]
+    with running_server(drain_grace_s=10, max_pending_frames=8) as srv:
+        stop = threading.Event()
+        drainer = threading.Thread(target=_drain_once_input_done, args=(srv, stop))
+        drainer.start()
+        got, sessions = [], []
+        try:
+            with XStreamClient(f"127.0.0.1:{srv.port}") as client:
+                cfg = SessionConfig(resize="none", cache=CacheRequest(policy="full", kv_bits=16, max_frames=6))
+                with pytest.raises(SessionDrained):
+                    for r in client.stream(frames, cfg, session_out=sessions):
+                        got.append(r.sequence_number)
+        finally:
+            stop.set()
+            drainer.join(30)
+        end = sessions[0].end
+        assert end.reason == "drain" and end.code == grpc.StatusCode.UNAVAILABLE.value[0]
+        assert got == list(range(len(got))) and end.frames_processed == len(got)
+        assert srv.metrics.sessions_ended.labels(reason="drain")._value.get() == 1
+        assert srv.metrics.sessions_ended.labels(reason="client_end")._value.get() == 0
+
+
+def test_stream_cli_exits_nonzero_on_a_drain_and_writes_what_it_received(monkeypatch, tmp_path, capsys):
+    import json
+
+    from server_helpers import TINY as tiny
+    from xstreamvggt.cli import main as cli
+
+    _slow_steps(monkeypatch, 0.3)
+    with running_server(drain_grace_s=10, max_pending_frames=8) as srv:
+        stop = threading.Event()
+        drainer = threading.Thread(target=_drain_once_input_done, args=(srv, stop))
+        drainer.start()
+        out = tmp_path / "out"
+        try:
+            rc = cli(["stream", str(tiny / "inputs.npz"), "--server", f"127.0.0.1:{srv.port}", "--out", str(out),
+                      "--cache", "full", "--no-progress", "--retries", "1"])
+        finally:
+            stop.set()
+            drainer.join(30)
+    err = capsys.readouterr().err
+    assert rc == 2 and "drained" in err and "partial outputs" in err and "Traceback" not in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] >= 1 and "drained" in summary["error"]
+    import numpy as np
+
+    with np.load(out / "results.npz") as z:
+        assert len(z["depth"]) == summary["frames"]

@@ -321,6 +321,36 @@ def test_a_stream_that_never_sends_its_open_is_ended_by_the_open_timeout(model):
         channel.close()
 
 
+def test_streams_that_have_not_opened_are_capped_and_refused_with_retry_info(model):
+    """Silent streams beyond --max-unopened-streams are refused at once (RESOURCE_EXHAUSTED +
+    RetryInfo + a message) instead of each holding a handler thread; a real session still opens."""
+    from xstreamvggt.v1.status_details import retry_after_seconds
+
+    with running_server(model, open_timeout_s=3.0, max_unopened_streams=2, retry_after_s=0.25) as srv:
+        stub, channel = stub_for(srv)
+        silent = [Requests() for _ in range(2)]
+        calls = [stub.Stream(req, timeout=10) for req in silent]
+        deadline = time.monotonic() + 5
+        while srv.service._unopened < 2:  # both reached the open step and wait for their open
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        third = Requests()
+        with pytest.raises(grpc.RpcError) as e:
+            next(stub.Stream(third, timeout=10))
+        third.close()
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "SessionOpen" in e.value.details()
+        assert retry_after_seconds(e.value) == pytest.approx(0.25)
+        assert srv.metrics.admission_rejections.labels(reason="unopened")._value.get() == 1
+        for req in silent:  # the two silent streams open now and are served
+            req.put(open_msg(max_frames=1))
+            req.put(pixels_frame(tiny_frames()[0], 0))
+            req.close()
+        for call in calls:
+            msgs, code = collect(call)
+            assert code == grpc.StatusCode.OK and [m.WhichOneof("kind") for m in msgs] == ["accepted", "result", "status"]
+        channel.close()
+
+
 def test_a_client_that_stops_reading_and_sending_is_reaped_by_the_idle_timeout(model):
     """Its frames stay queued behind its unread results, yet it makes no progress: after
     --idle-timeout it ends (IDLE_TIMEOUT) and its reservation goes back to the pool."""

@@ -169,7 +169,10 @@ def run(args: argparse.Namespace) -> int:
     )
     try:
         summary = run_stream(job)
-    except (XStreamError, SourceError, RuntimeError, ValueError) as e:
+    except XStreamError as e:  # run_stream wrote what arrived before the failure (if anything)
+        partial = f" (partial outputs in {out})" if (out / "summary.json").is_file() else ""
+        raise CLIError(f"{e}{partial}") from None
+    except (SourceError, RuntimeError, ValueError) as e:
         raise CLIError(str(e)) from None
     finally:
         client.close()
