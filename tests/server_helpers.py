@@ -87,6 +87,16 @@ class Requests:
         return item
 
 
+def seqs_of(m: pb.ServerMessage) -> list[int]:
+    """The sequence numbers a result or drop notice stands for (a coalesced notice covers a run of
+    consecutive frames [first_sequence_number, sequence_number]; the tests send consecutive numbers)."""
+    if m.WhichOneof("kind") == "result":
+        return [m.result.sequence_number]
+    d = m.dropped
+    first = d.first_sequence_number if d.count > 1 else d.sequence_number
+    return list(range(first, d.sequence_number + 1))
+
+
 def collect(call):
     """All messages of a finished stream, and its final gRPC code."""
     msgs = []

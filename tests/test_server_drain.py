@@ -11,7 +11,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from server_helpers import CLIENT_OPTIONS, TINY, Requests, collect, open_msg, pixels_frame, running_server, \
-    stub_for, tiny_frames
+    seqs_of, stub_for, tiny_frames
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt_server.launcher import ServerProcess
 from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
@@ -48,7 +48,7 @@ def test_sigterm_finishes_inflight_frames_tells_clients_and_exits():
         status = rest[-1].status
         assert status.reason == pb.END_REASON_DRAIN and "shutting down" in status.message
         done = [m.result.sequence_number for m in rest if m.WhichOneof("kind") == "result"]
-        dropped = [m.dropped.sequence_number for m in rest if m.WhichOneof("kind") == "dropped"]
+        dropped = [seq for m in rest if m.WhichOneof("kind") == "dropped" for seq in seqs_of(m)]
         # frames sent before the drain are finished or reported, never lost; order kept
         assert sorted(done + dropped) == [1, 2, 3] and done == sorted(done)
         assert status.frames_processed == 1 + len(done)

@@ -16,7 +16,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from conftest import make_test_certificates
 from server_helpers import (FULL16, Requests, array, collect, kinds, open_msg, pixels_frame, running_server,
-                            stub_for, tiny_frames)
+                            seqs_of, stub_for, tiny_frames)
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 
 pytestmark = pytest.mark.timeout(120)
@@ -281,10 +281,9 @@ def test_drop_oldest_reports_every_dropped_frame(model):
         channel.close()
     assert code == grpc.StatusCode.OK
     done = [m.result.sequence_number for m in out if m.WhichOneof("kind") == "result"]
-    dropped = [m.dropped.sequence_number for m in out if m.WhichOneof("kind") == "dropped"]
+    dropped = [seq for m in out if m.WhichOneof("kind") == "dropped" for seq in seqs_of(m)]
     assert sorted(done + dropped) == list(range(n))  # every frame accounted for exactly once
-    arrival = [m.result.sequence_number if m.WhichOneof("kind") == "result" else m.dropped.sequence_number
-               for m in out if m.WhichOneof("kind") in ("result", "dropped")]
+    arrival = [seq for m in out if m.WhichOneof("kind") in ("result", "dropped") for seq in seqs_of(m)]
     assert arrival == list(range(n))  # a drop notice comes in its frame's place
     assert done == sorted(done) and dropped, "expected drops with a 1-frame queue"
     assert all(m.dropped.reason == pb.DROP_REASON_QUEUE_FULL for m in out if m.WhichOneof("kind") == "dropped")
