@@ -195,8 +195,8 @@ def test_build_stage_makes_a_wheel_with_every_package(tmp_path):
         setuptools_version = tuple(int(x) for x in version("setuptools").split(".")[:2])
     except PackageNotFoundError:
         setuptools_version = (0, 0)
-    if setuptools_version < (70, 1):
-        pytest.skip("setuptools >= 70.1 (dev extra) is needed to build the wheel offline")
+    if setuptools_version < (77, 0):
+        pytest.skip("setuptools >= 77 (dev extra) is needed to build the wheel offline")
     ctx = tmp_path / "src"
     ctx.mkdir()
     for src in _copied_into_build_stage():
