@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 TORCH_VERSION ?= 2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test test-fast bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The fast lane (<= 60 s on 2 cores): no end-to-end, deployment-tool or GPU tests.
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow and not deploy and not gpu"
 
 clean:
 	rm -rf $(VENV) demo_out

@@ -135,6 +135,8 @@ class StreamResult:
     @property
     def camera_to_world(self) -> np.ndarray:
         """[3, 4] pose of the camera in the first camera's frame: [R^T | -R^T t]."""
+        if self.extrinsic is None:
+            raise ValueError("the camera output was not requested (SessionConfig.outputs)")
         R, t = self.extrinsic[:, :3].astype(np.float64), self.extrinsic[:, 3].astype(np.float64)
         return np.concatenate([R.T, (-R.T @ t)[:, None]], axis=1)
 

@@ -21,7 +21,6 @@ from typing import TYPE_CHECKING, Any
 import grpc
 
 from xstreamvggt import __version__, wire
-from xstreamvggt.cache.config import CacheConfig
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 
@@ -363,7 +362,8 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                     context.set_details(info.message)
                 return
 
-    def _first_message(self, request_iterator: Iterator[pb.ClientMessage]) -> pb.ClientMessage | grpc.RpcError | OpenFailed:
+    def _first_message(self, request_iterator: Iterator[pb.ClientMessage]
+                       ) -> pb.ClientMessage | grpc.RpcError | OpenFailed:
         """The first client message if it is a SessionOpen, the RpcError if the call broke, else
         OpenFailed: the stream ended first, sent something else, sent nothing within
         `--open-timeout`, or too many streams are waiting to open already (a silent stream must
@@ -471,6 +471,7 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         self.admission.release(session.id)
         self.registry.remove(session)
         info = session.end_info
+        assert info is not None  # finalized sessions have ended
         event("session_end", session_id=session.id, label=session.spec.label,
               reason=wire.END_REASONS.label(info.reason), code=info.code.name, message=info.message,
               frames_received=session.counters.received, frames_processed=session.counters.processed,

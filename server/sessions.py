@@ -77,14 +77,14 @@ class SessionSpec:
 
     cache: CacheConfig
     max_frames: int  # 0 = unlimited
-    outputs: tuple[int, ...]  # pb.Output values, sorted
-    precision: int  # pb.PRECISION_FLOAT32 or pb.PRECISION_FLOAT16
+    outputs: tuple[pb.Output, ...]  # sorted
+    precision: pb.Precision  # PRECISION_FLOAT32 or PRECISION_FLOAT16
     label: str
     frame_hw: tuple[int, int]
     input_hw: tuple[int, int]
     resize_mode: str  # crop | pad | none
     target_size: int
-    backpressure: int  # pb.BACKPRESSURE_POLICY_WAIT or _DROP_OLDEST
+    backpressure: pb.BackpressurePolicy  # WAIT or DROP_OLDEST
     wait_for_admission: bool
     admission_timeout_s: float
 
@@ -112,7 +112,7 @@ class Outcome:
 
 @dataclass
 class EndInfo:
-    reason: int  # pb.EndReason
+    reason: pb.EndReason
     code: grpc.StatusCode
     message: str
 
@@ -268,7 +268,7 @@ class ServerSession:
         self._wake_worker()
         return True
 
-    def _drop(self, frame: PendingFrame, reason: int, message: str) -> None:
+    def _drop(self, frame: PendingFrame, reason: pb.DropReason, message: str) -> None:
         # lock held
         self.counters.dropped += 1
         self.metrics.frames_dropped.inc()
@@ -348,7 +348,7 @@ class ServerSession:
         self._wake_worker()
 
     # ---- ending ----
-    def end(self, reason: int, code: grpc.StatusCode, message: str) -> bool:
+    def end(self, reason: pb.EndReason, code: grpc.StatusCode, message: str) -> bool:
         """End the session (idempotent). Returns True if this call ended it."""
         with self._cond:
             return self._end_locked(reason, code, message)
@@ -365,7 +365,7 @@ class ServerSession:
             return self._end_locked(pb.END_REASON_IDLE_TIMEOUT, grpc.StatusCode.DEADLINE_EXCEEDED,
                                     f"no frame sent or result read for {idle_timeout_s:g} s (idle timeout)")
 
-    def _end_locked(self, reason: int, code: grpc.StatusCode, message: str) -> bool:
+    def _end_locked(self, reason: pb.EndReason, code: grpc.StatusCode, message: str) -> bool:
         if self.ended:
             return False
         self._to(SessionState.ENDED)

@@ -158,7 +158,7 @@ class BatchingWorker:
         self.metrics.compute_latency.observe(dt)
         self.metrics.batch_size.observe(n)
         self.metrics.frames_processed.inc(n)
-        for (session, frame), result in zip(items, results):
+        for (session, frame), result in zip(items, results, strict=True):
             queue_s = t0 - frame.arrived
             self.metrics.queue_latency.observe(queue_s)
             session.complete(Outcome(frame=frame, result=result, queue_seconds=queue_s,

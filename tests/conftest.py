@@ -15,6 +15,21 @@ TINY = REFERENCE / "tiny"
 EXAMPLE_BUILDING = SHARED / "data" / "example_building"
 
 
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """Skip, with the reason, a test whose marker names what this machine lacks:
+    `@pytest.mark.deploy("nginx", ...)` needs those executables on PATH, `@pytest.mark.gpu` a CUDA
+    device. (`make test-fast` deselects both markers and `slow`; `make test` runs everything.)"""
+    for mark in item.iter_markers(name="deploy"):
+        missing = [tool for tool in mark.args if shutil.which(tool) is None]
+        if missing:
+            pytest.skip(f"needs {', '.join(missing)} on PATH (not installed here)")
+    if item.get_closest_marker("gpu") is not None:
+        import torch
+
+        if not torch.cuda.is_available():
+            pytest.skip("needs a CUDA device")
+
+
 @pytest.fixture(scope="session")
 def tiny_dir() -> Path:
     if not TINY.is_dir():

@@ -13,6 +13,8 @@ import pytest
 from conftest import REPO
 from test_client_e2e import start_server
 
+pytestmark = pytest.mark.deploy("node", "npm")
+
 NODE_DIR = REPO / "tests" / "node"
 PROTO = REPO / "proto" / "xstreamvggt" / "v1" / "reconstruction.proto"
 FRAMES, H, W = 3, 70, 98

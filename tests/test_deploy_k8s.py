@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+pytestmark = pytest.mark.deploy  # deployment artifacts and tools (each test skips without its tool)
+
 REPO = Path(__file__).resolve().parents[1]
 K8S = REPO / "deploy" / "k8s"
 KUBERNETES_VERSION = "1.29.0"  # oldest version we support: native gRPC probes are GA since 1.27

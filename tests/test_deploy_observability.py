@@ -12,6 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+pytestmark = pytest.mark.deploy  # deployment artifacts and tools (each test skips without its tool)
+
 REPO = Path(__file__).resolve().parents[1]
 PROM = REPO / "deploy" / "prometheus"
 DASHBOARD = REPO / "deploy" / "grafana" / "dashboards" / "xstreamvggt.json"
@@ -322,7 +324,7 @@ def test_real_prometheus_evaluates_dashboard_and_alerts(live_server, tmp_path):
         assert value("Session memory: reserved vs capacity") > 0
         assert value("Device memory allocated") > 0
         rejected = {s["metric"]["reason"]: float(s["value"][1]) for s in results["Admission rejections by reason"][0]}
-        assert set(rejected) == {"memory", "compute", "draining", "queue_full", "queue_timeout", "invalid"}
+        assert set(rejected) == {"memory", "compute", "draining", "queue_full", "queue_timeout", "invalid", "unopened"}
 
         # every alert rule evaluates cleanly against real series; none fires on a healthy server
         def rules_evaluated() -> bool:

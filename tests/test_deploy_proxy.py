@@ -30,6 +30,8 @@ from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt_client.errors import effective_status, retry_after_seconds
 from xstreamvggt_client.wire import SessionEnd
 
+pytestmark = pytest.mark.deploy  # deployment artifacts and tools (each test skips without its tool)
+
 REPO = Path(__file__).resolve().parents[1]
 PROXY = REPO / "deploy" / "proxy"
 FRAME_HW = (28, 28)  # tiny model, two patches a side: fast on a shared CPU

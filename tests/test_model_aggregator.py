@@ -152,6 +152,7 @@ def test_positional_table_kept_for_native_grid(tiny):
     assert torch.equal(resized[:, 0], dino.pos_embed[:, 0])  # cls keeps entry 0
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 def test_cuda_autocast_stays_close(tiny, dtype):

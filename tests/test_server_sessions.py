@@ -188,7 +188,7 @@ def test_every_ready_session_gets_a_frame_within_ceil_n_over_batch_rounds(n, bat
     sizes = _run_rounds(RoundRobin(batch), sessions, 5 * bound)
     assert all(size == min(n, batch) for size in sizes)  # full batches: nobody is skipped for nothing
     for s in sessions:
-        gaps = [b - a for a, b in zip([-1, *s.served], s.served)]
+        gaps = [b - a for a, b in zip([-1, *s.served], s.served, strict=False)]
         assert s.served and s.served[0] < bound and max(gaps) <= bound, (s.id, s.served)
         assert len(set(s.served)) == len(s.served)  # at most one frame per session per round
 
@@ -206,7 +206,7 @@ def test_fair_rounds_hold_when_some_sessions_are_idle_and_sessions_come_and_go()
     bound = math.ceil(len(ready) / 4)
     _run_rounds(gatherer, sessions, 4 * bound)
     for s in ready:
-        gaps = [b - a for a, b in zip([-1, *s.served], s.served)]
+        gaps = [b - a for a, b in zip([-1, *s.served], s.served, strict=False)]
         assert max(gaps) <= bound + 1, (s.id, s.served)  # one round of slack for the change of the list
     for s in sessions:
         if not s.ready:

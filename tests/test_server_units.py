@@ -237,22 +237,31 @@ EXPECTED_METRICS = [
 ]
 
 
-def test_metrics_names_and_promtool(tmp_path):
+def _exposition() -> str:
     from xstreamvggt_server.metrics import Metrics
 
     m = Metrics()
     m.reject("memory")
     m.ended("drain")
     m.batch_size.observe(3)
-    text = m.exposition().decode()
+    return m.exposition().decode()
+
+
+def test_metrics_names():
+    from xstreamvggt_server.metrics import Metrics
+
+    text = _exposition()
     for name in EXPECTED_METRICS:
         assert name in text, name
     assert 'xstreamvggt_admission_rejections_total{reason="memory"} 1.0' in text
     with pytest.raises(ValueError):
-        m.reject("bogus")
+        Metrics().reject("bogus")
+
+
+@pytest.mark.deploy("promtool")
+def test_metrics_pass_promtool():
+    text = _exposition()
     promtool = shutil.which("promtool")
-    if promtool is None:
-        pytest.skip("promtool not installed (Debian package prometheus; CI installs it)")
     out = subprocess.run([promtool, "check", "metrics"], input=text, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
 

@@ -17,26 +17,27 @@ Imports numpy, the generated stubs and `xstreamvggt.cache.config` only: never to
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Generic, TypeVar, cast
 
 import numpy as np
-from google.protobuf.internal.enum_type_wrapper import EnumTypeWrapper
 
 from xstreamvggt.cache.config import CacheConfig
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 
-
 # ---------------------------------------------------------------- enum tables
 
-class EnumTable:
+E = TypeVar("E", bound=int)  # a generated enum type (pb.CachePolicy, ...): an int subclass for type checkers
+
+
+class EnumTable(Generic[E]):
     """Names <-> values of one proto enum, UNSPECIFIED (0) excluded: `CACHE_POLICY_FULL` -> "full"."""
 
-    def __init__(self, enum: EnumTypeWrapper, prefix: str, what: str) -> None:
+    def __init__(self, enum: type[E], prefix: str, what: str) -> None:
         self.enum = enum
         self.what = what
-        self._value = {name.removeprefix(prefix).lower(): value
-                       for name, value in enum.items() if value != 0}
-        self._name = {v: k for k, v in self._value.items()}
+        self._value: dict[str, E] = {name.removeprefix(prefix).lower(): cast(E, value)
+                                     for name, value in enum.items() if value != 0}  # type: ignore[attr-defined]
+        self._name: dict[int, str] = {v: k for k, v in self._value.items()}
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -44,12 +45,12 @@ class EnumTable:
         return tuple(self._value)
 
     @property
-    def values(self) -> tuple[int, ...]:
-        return tuple(self._name)
+    def values(self) -> tuple[E, ...]:
+        return tuple(self._value.values())
 
     def known(self, value: int) -> bool:
         """True for a value of the enum, UNSPECIFIED included (a newer peer may send others)."""
-        return value in self.enum.values()
+        return value in self.enum.values()  # type: ignore[attr-defined]
 
     def name(self, value: int, default: str | None = None) -> str:
         """The name of `value`; `default` for UNSPECIFIED. Raises ValueError for an unknown value,
@@ -64,10 +65,10 @@ class EnumTable:
         """The name of a set value (metric labels, logs); "unspecified" for 0, the number if unknown."""
         return self._name.get(value, "unspecified" if value == 0 else str(value))
 
-    def value(self, name: str | None) -> int:
+    def value(self, name: str | None) -> E:
         """The enum value of `name` (None -> UNSPECIFIED, the peer's default); ValueError naming the choices."""
         if name is None:
-            return 0
+            return cast(E, 0)
         if name not in self._value:
             raise ValueError(f"unknown {self.what} {name!r}; choose one of {', '.join(self._value)}")
         return self._value[name]
@@ -85,7 +86,7 @@ DTYPE_NAMES = EnumTable(pb.DType, "DTYPE_", "tensor dtype")
 
 # ---------------------------------------------------------------- tensors
 
-DTYPES: dict[int, np.dtype] = {
+DTYPES: dict[int, np.dtype[Any]] = {
     pb.DTYPE_FLOAT16: np.dtype("<f2"),
     pb.DTYPE_FLOAT32: np.dtype("<f4"),
     pb.DTYPE_FLOAT64: np.dtype("<f8"),
@@ -94,13 +95,13 @@ DTYPES: dict[int, np.dtype] = {
 }
 
 
-def encode_tensor(array: Any, dtype: int = pb.DTYPE_FLOAT32) -> pb.Tensor:
+def encode_tensor(array: Any, dtype: pb.DType = pb.DTYPE_FLOAT32) -> pb.Tensor:
     """numpy array (or anything `np.asarray` takes) -> `Tensor` of the wire dtype `dtype`."""
     data = np.ascontiguousarray(array, dtype=DTYPES[dtype])
     return pb.Tensor(data=data.tobytes(), shape=list(data.shape), dtype=dtype)
 
 
-def fill_tensor(tensor: pb.Tensor, array: Any, dtype: int = pb.DTYPE_FLOAT32) -> None:
+def fill_tensor(tensor: pb.Tensor, array: Any, dtype: pb.DType = pb.DTYPE_FLOAT32) -> None:
     """Encode `array` into the (sub-message) `tensor` in place."""
     tensor.CopyFrom(encode_tensor(array, dtype))
 
