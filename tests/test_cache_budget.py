@@ -67,6 +67,7 @@ def test_bounded_budget_is_the_limit_of_the_per_frame_formula():
         assert series == sorted(series) and series[-1] == bound
 
 
+@pytest.mark.slow
 def test_real_caches_of_the_big_model_match_the_budget():
     cfg = CacheConfig("xstream", 2048, 16, kv_bits=4, group_size=64)
     sc = build_stream_cache(BIG, cfg, "cpu", torch.float16)
@@ -134,6 +135,7 @@ def test_cli_errors_are_one_line(extra, msg, capsys):
     assert msg in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_cli_error_exit_status_in_a_real_process():
     p = subprocess.run([sys.executable, "-m", "xstreamvggt", "budget", "--cache", "full"],
                        capture_output=True, text=True)

@@ -111,6 +111,7 @@ def test_prune_small_matches_reference(model, images, tiny_dir):
     assert_close_per_frame(arrays, ref, range(len(images)))
 
 
+@pytest.mark.slow
 def test_official_fake_quant_frame0_and_early_frames(model, images, tiny_dir):
     ref = np.load(tiny_dir / "outputs_prune_quant.npz")
     cfg = CacheConfig("xstream", 100, 16, kv_bits=4, group_size=64, fake_quant=True)
@@ -122,6 +123,7 @@ def test_official_fake_quant_frame0_and_early_frames(model, images, tiny_dir):
     assert_close_per_frame(arrays, ref, [1, 2], tol=3e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("group", [64, 16])  # 16: almost nothing left in the full-precision residual
 def test_real_int4_no_worse_than_official_simulation(model, images, tiny_dir, group):
     prune = np.load(tiny_dir / "outputs_prune.npz")

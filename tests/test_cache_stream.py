@@ -32,8 +32,9 @@ def model():
 
 CONFIGS = [
     CacheConfig("xstream", 64, 16, kv_bits=4, group_size=16),
-    CacheConfig("xstream", 12, 16, kv_bits=4, group_size=16, quantize_camera=True),  # L_max < 2N
-    CacheConfig("sliding", 50, kv_bits=2, group_size=32),
+    pytest.param(CacheConfig("xstream", 12, 16, kv_bits=4, group_size=16, quantize_camera=True),  # L_max < 2N
+                 marks=pytest.mark.slow),
+    pytest.param(CacheConfig("sliding", 50, kv_bits=2, group_size=32), marks=pytest.mark.slow),
     pytest.param(CacheConfig("xstream", 64, 16, kv_bits=16), marks=pytest.mark.slow),
     pytest.param(CacheConfig("random", 80, kv_bits=8, group_size=16, seed=3), marks=pytest.mark.slow),
 ]

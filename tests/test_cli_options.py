@@ -241,6 +241,7 @@ def test_bench_client_reuses_the_stream_session_flags():
     assert bench_client.add_session_args is stream.add_session_args
 
 
+@pytest.mark.slow
 def test_a_closed_stdout_is_not_a_traceback():
     # `xstreamvggt budget | head -0`: the reader is gone before the first line is written
     p = subprocess.Popen([sys.executable, "-m", "xstreamvggt", "budget"], stdout=subprocess.PIPE,

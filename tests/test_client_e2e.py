@@ -16,6 +16,8 @@ from conftest import EXAMPLE_BUILDING, REPO, TINY, make_test_certificates
 from xstreamvggt.cli import main as cli
 from xstreamvggt_server.launcher import ServerProcess
 
+pytestmark = pytest.mark.slow  # a real `xstreamvggt serve` process
+
 SIZE = 126  # model input width for the photos: 126 x 98 keeps the CPU run short
 
 

@@ -258,6 +258,7 @@ def test_oracle_scores_perfectly(name, tmp_path):
         assert m["points_gt"] == N_FRAMES * mh * mw
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(WRITERS))
 def test_cli_runs_tiny_model_end_to_end(name, tmp_path, tiny_dir, capsys):
     task, writer = WRITERS[name]
@@ -368,6 +369,7 @@ def test_non_positive_frame_selection_is_refused(flag, value, tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_a_data_set_run_in_parts_reports_every_finished_sequence(tmp_path, capsys):
     """--sequences may differ between runs into one folder: the last run's results.json and
     table cover every sequence finished there, not only the last part."""

@@ -30,6 +30,7 @@ def test_bad_config_entry_is_named_in_one_line(entry, tmp_path, capsys):
     assert len(err.strip().splitlines()) == 1, err
 
 
+@pytest.mark.slow
 def test_efficiency_cli_measures_bounded_vs_full_and_marks_oom(tmp_path, tiny_dir, capsys):
     out = tmp_path / "eff"
     rc = main(["eval", "efficiency", "--model-config", str(TINY / "config.json"), "--weights",

@@ -94,6 +94,7 @@ def test_frame_zero_and_later_token_variants_are_used(tiny):
     assert _rel_err(torch.stack(tokens, 1)[0].numpy(), ref["agg_tokens"][0]) > 1e-2
 
 
+@pytest.mark.slow
 def test_batch_of_streams_equals_separate_runs(tiny):
     """Two streams at different positions (frame 0 vs frame 3) in one batched call."""
     cfg, agg, images, _ = tiny

@@ -63,6 +63,7 @@ def test_dpt_head_matches_reference_per_frame(tiny, name, key):
             assert rel_err(conf[0], ref[key + "_conf"][s]) <= REL_TOL
 
 
+@pytest.mark.slow
 def test_dpt_head_batch_and_chunking_give_the_same_numbers(tiny):
     cfg, weights, ref, image_hw, order = tiny
     head = load_head(DPTHead(cfg.point_head), "point_head", weights, order)
@@ -93,6 +94,7 @@ def test_camera_head_streams_reference_with_its_cache(tiny):
     assert cache.camera_lengths() == [24, 24]
 
 
+@pytest.mark.slow
 def test_camera_head_keeps_batched_streams_apart(tiny):
     """Two streams in one batch: stream 0 runs the reference sequence, stream 1 starts two
     frames later on the same frames; each must match a stream run on its own."""
@@ -180,6 +182,7 @@ def track_inputs(dtype=torch.float32):
     return tokens, (h, w), queries
 
 
+@pytest.mark.slow
 def test_track_head_outputs_and_pinned_query_frame():
     head = small_track_head()
     tokens, hw, queries = track_inputs()
@@ -193,6 +196,7 @@ def test_track_head_outputs_and_pinned_query_frame():
     assert not torch.allclose(tracks[-1][:, 1:], queries[:, None].expand(-1, 2, -1, -1))
 
 
+@pytest.mark.slow
 def test_track_head_is_equivariant_to_query_order():
     head = small_track_head().double()
     tokens, hw, queries = track_inputs(torch.float64)

@@ -21,6 +21,7 @@ def tiny_model_args(tiny_dir):
     return ["--model-config", str(tiny_dir / "config.json"), "--weights", str(tiny_dir / "weights.safetensors")]
 
 
+@pytest.mark.slow
 def test_issue_command_reproduces_reference_arrays(tmp_path, tiny_dir, tiny_model_args, capsys):
     out = tmp_path / "out.npz"
     assert main(["reconstruct", str(tiny_dir / "inputs.npz"), *tiny_model_args, "--out", str(out)]) == 0
@@ -40,6 +41,7 @@ def test_issue_command_reproduces_reference_arrays(tmp_path, tiny_dir, tiny_mode
     assert "wrote" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_runs_on_the_nine_example_photos(tmp_path, tiny_model_args):
     out = tmp_path / "building.npz"
     assert main(["reconstruct", str(EXAMPLE_BUILDING), *tiny_model_args, "--size", "154",
@@ -57,6 +59,7 @@ def test_runs_on_the_nine_example_photos(tmp_path, tiny_model_args):
     assert (got["depth"] > 0).all() and (got["depth_conf"] >= 1).all()
 
 
+@pytest.mark.slow
 def test_random_model_is_loudly_labelled_untrained(tmp_path, tiny_dir, capsys):
     out = tmp_path / "r.npz"
     assert main(["reconstruct", str(tiny_dir / "inputs.npz"), "--random-model", "tiny", "--max-frames", "2",
@@ -65,6 +68,7 @@ def test_random_model_is_loudly_labelled_untrained(tmp_path, tiny_dir, capsys):
     assert np.load(out)["depth"].shape == (2, 70, 98, 1)
 
 
+@pytest.mark.slow
 def test_video_input(tmp_path, tiny_model_args):
     iio = pytest.importorskip("imageio.v3")
     pytest.importorskip("imageio_ffmpeg")
@@ -145,6 +149,7 @@ def test_bad_model_and_option_choices(tmp_path, tiny_dir, tiny_model_args, capsy
     ("prune", ["--cache", "xstream", "--cache-tokens", "100", "--pool-size", "16", "--kv-bits", "16"]),
     ("prune_small", ["--cache", "xstream", "--cache-tokens", "12", "--pool-size", "16", "--kv-bits", "16"]),
 ])
+@pytest.mark.slow
 def test_cache_flags_reach_the_cache(tmp_path, tiny_dir, tiny_model_args, mode, flags):
     """The xstream flags reproduce the official XStreamVGGT runs (the CLI passes its CacheConfig through)."""
     out = tmp_path / f"{mode}.npz"
@@ -177,6 +182,7 @@ def test_image_folder_applies_exif_orientation(tmp_path):
     assert np.abs(frames[0].image.numpy() - frames[1].image.numpy()).max() < 0.1
 
 
+@pytest.mark.slow
 def test_unwritable_output_is_one_clear_error(tmp_path, tiny_dir, tiny_model_args, capsys, monkeypatch):
     inp = str(tiny_dir / "inputs.npz")
     a_file = tmp_path / "file.npz"

@@ -16,7 +16,7 @@ from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt_server.launcher import ServerProcess
 from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # real servers on loopback
 
 
 def _start_server_process() -> ServerProcess:

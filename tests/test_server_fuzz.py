@@ -20,7 +20,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from server_helpers import Requests, collect, open_msg, pixels_frame, running_server, stub_for, tiny_frames
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # real servers on loopback
 
 STREAM = "/xstreamvggt.v1.Reconstruction/Stream"
 DEADLINE_S = 10.0  # any single hostile call must be answered well within this

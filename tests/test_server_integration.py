@@ -19,7 +19,7 @@ from server_helpers import (FULL16, Requests, array, collect, kinds, open_msg, p
                             seqs_of, stub_for, tiny_frames)
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # real servers on loopback
 
 
 @pytest.fixture(scope="module")

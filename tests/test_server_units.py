@@ -315,6 +315,7 @@ def test_cli_flags_and_env(monkeypatch, tiny_dir):
         _parse(model)
 
 
+@pytest.mark.slow
 def test_serve_command_reports_bad_setup_in_one_line(tmp_path, tiny_dir):
     import subprocess
     import sys

@@ -40,6 +40,7 @@ def _rel_err(ours: np.ndarray, ref: np.ndarray) -> float:
     return float(np.abs(ours.astype(np.float64) - ref).max() / np.abs(ref).max())
 
 
+@pytest.mark.slow
 def test_session_reproduces_official_full_outputs_per_frame(model, images, ref):
     s = StreamingSession(model, FULL)
     worst: dict[str, float] = {}
@@ -70,6 +71,7 @@ def test_frame_result_camera_matches_geometry(model, images):
     assert r.agg_tokens is None and r.dino_patch_tokens is None
 
 
+@pytest.mark.slow
 def test_step_sessions_batch_equals_separate_runs(model, images):
     a, b = StreamingSession(model), StreamingSession(model)
     sep_a, sep_b = StreamingSession(model), StreamingSession(model)
@@ -89,6 +91,7 @@ def test_step_sessions_batch_equals_separate_runs(model, images):
     assert a.frames_seen == 4 and b.frames_seen == 3
 
 
+@pytest.mark.slow
 def test_reset_restarts_the_stream(model, images, ref):
     s = StreamingSession(model)
     s.step(images[3])
@@ -137,6 +140,7 @@ def test_half_precision_needs_cuda(model):
         StreamingSession(model, dtype="int8")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype,tol", [(torch.bfloat16, 0.1), (torch.float16, 0.01)])
 def test_half_autocast_path_keeps_heads_float32(model, images, ref, dtype, tol):
     """The CUDA precision path (aggregator under autocast, heads float32), exercised with CPU autocast."""

@@ -166,6 +166,7 @@ def test_hub_id_detection(tmp_path):
     assert not is_hub_id(str(existing))
 
 
+@pytest.mark.slow
 def test_offline_hub_download_gives_one_clear_message(tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf")}
     code = ("from xstreamvggt.weights import resolve_checkpoint, WeightsError\n"
