@@ -94,7 +94,13 @@ class AsyncSession(SessionCore):
 
     def __init__(self, client: AsyncXStreamClient, config: SessionConfig, timeout: float | None) -> None:
         super().__init__(client, config, timeout)
-        self._call = None
+        self._call: grpc.aio.StreamStreamCall | None = None
+
+    def _live(self) -> grpc.aio.StreamStreamCall:
+        """The call of an opened session."""
+        if self._call is None:
+            raise XStreamError("the session is not open (await open() first)")
+        return self._call
 
     async def open(self) -> SessionInfo:
         """Send the open and wait for SessionAccepted, retrying refusals per the client's policy."""
@@ -122,7 +128,7 @@ class AsyncSession(SessionCore):
         msg = self._frame(frame, timestamp, sequence_number)
         self._record_sent(msg.frame.sequence_number)
         try:
-            await self._call.write(msg)
+            await self._live().write(msg)
         except grpc.RpcError as e:
             raise from_rpc_error(e, "sending a frame", self.end) from None
         except asyncio.InvalidStateError:
@@ -135,8 +141,8 @@ class AsyncSession(SessionCore):
             return
         self._closed = True
         try:
-            await self._call.write(pb.ClientMessage(close=pb.SessionClose()))
-            await self._call.done_writing()
+            await self._live().write(pb.ClientMessage(close=pb.SessionClose()))
+            await self._live().done_writing()
         except (grpc.RpcError, asyncio.InvalidStateError):
             pass  # already ended: results() reports why
 
@@ -153,14 +159,14 @@ class AsyncSession(SessionCore):
         """
         try:
             while True:
-                msg = await self._call.read()
+                msg = await self._live().read()
                 if msg is grpc.aio.EOF:
                     break
                 r = self._on_message(msg)
                 if r is not None:
                     yield r
-            if await self._call.code() != grpc.StatusCode.OK:
-                raise await _status_error(self._call)
+            if await self._live().code() != grpc.StatusCode.OK:
+                raise await _status_error(self._live())
         except ProtocolError:
             self.cancel()  # the server is not speaking the protocol: end the call, free its session
             raise

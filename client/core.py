@@ -102,8 +102,8 @@ class SessionCore:
         self._deadline = None if timeout is None else time.monotonic() + timeout
         self._next_seq = 0
         self._sent_at: dict[int, float] = {}
-        self._closed = False
-        self._finished = False
+        self._closed: bool = False
+        self._finished: bool = False
 
     # ---- opening ----
     def _open_message(self) -> pb.ClientMessage:
