@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.deploy  # deployment artifacts and tools (each test skips without its tool)
+
 REPO = Path(__file__).resolve().parents[1]
 DOCKER = REPO / "deploy" / "docker"
 DOCKERFILE = DOCKER / "Dockerfile"
@@ -196,8 +198,8 @@ def test_build_stage_makes_a_wheel_with_every_package(tmp_path):
         setuptools_version = tuple(int(x) for x in version("setuptools").split(".")[:2])
     except PackageNotFoundError:
         setuptools_version = (0, 0)
-    if setuptools_version < (70, 1):
-        pytest.skip("setuptools >= 70.1 (dev extra) is needed to build the wheel offline")
+    if setuptools_version < (77, 0):
+        pytest.skip("setuptools >= 77 (dev extra) is needed to build the wheel offline")
     ctx = tmp_path / "src"
     ctx.mkdir()
     for src in _copied_into_build_stage():

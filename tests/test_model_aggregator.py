@@ -94,6 +94,7 @@ def test_frame_zero_and_later_token_variants_are_used(tiny):
     assert _rel_err(torch.stack(tokens, 1)[0].numpy(), ref["agg_tokens"][0]) > 1e-2
 
 
+@pytest.mark.slow
 def test_batch_of_streams_equals_separate_runs(tiny):
     """Two streams at different positions (frame 0 vs frame 3) in one batched call."""
     cfg, agg, images, _ = tiny
@@ -152,6 +153,7 @@ def test_positional_table_kept_for_native_grid(tiny):
     assert torch.equal(resized[:, 0], dino.pos_embed[:, 0])  # cls keeps entry 0
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 def test_cuda_autocast_stays_close(tiny, dtype):

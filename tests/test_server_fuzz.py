@@ -21,7 +21,7 @@ from server_helpers import (Requests, collect, open_msg, pixels_frame, running_s
                             tiny_frames)
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # real servers on loopback
 
 STREAM = "/xstreamvggt.v1.Reconstruction/Stream"
 DEADLINE_S = 10.0  # any single hostile call must be answered well within this
@@ -273,8 +273,7 @@ def test_hostile_clients_never_harm_a_parallel_session(model):
 def _outcomes_waiting(session) -> int:
     from xstreamvggt_server.sessions import Outcome
 
-    with session.outbox.mutex:
-        return sum(isinstance(item, Outcome) for item in session.outbox.queue)
+    return sum(isinstance(item, Outcome) for item in session.outbox.snapshot())
 
 
 def test_a_client_that_never_reads_results_holds_bounded_memory(model):
@@ -305,10 +304,10 @@ def test_a_client_that_never_reads_results_holds_bounded_memory(model):
         channel.close()
 
 
-def test_a_stream_that_never_sends_its_open_is_ended_by_the_idle_timeout(model):
+def test_a_stream_that_never_sends_its_open_is_ended_by_the_open_timeout(model):
     """A silent stream would otherwise hold a handler thread (and a gRPC concurrency slot, which
-    health checks share) forever."""
-    with running_server(model, idle_timeout_s=0.5) as srv:
+    health checks share) forever. The open deadline is its own setting, not --idle-timeout."""
+    with running_server(model, open_timeout_s=0.5, idle_timeout_s=60.0) as srv:
         stub, channel = stub_for(srv)
         req = Requests()  # never fed
         t0 = time.monotonic()
@@ -322,6 +321,36 @@ def test_a_stream_that_never_sends_its_open_is_ended_by_the_idle_timeout(model):
             assert time.monotonic() < deadline, "open reader thread leaked"
             time.sleep(0.02)
         req.close()
+        channel.close()
+
+
+def test_streams_that_have_not_opened_are_capped_and_refused_with_retry_info(model):
+    """Silent streams beyond --max-unopened-streams are refused at once (RESOURCE_EXHAUSTED +
+    RetryInfo + a message) instead of each holding a handler thread; a real session still opens."""
+    from xstreamvggt.v1.status_details import retry_after_seconds
+
+    with running_server(model, open_timeout_s=3.0, max_unopened_streams=2, retry_after_s=0.25) as srv:
+        stub, channel = stub_for(srv)
+        silent = [Requests() for _ in range(2)]
+        calls = [stub.Stream(req, timeout=10) for req in silent]
+        deadline = time.monotonic() + 5
+        while srv.service._unopened < 2:  # both reached the open step and wait for their open
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        third = Requests()
+        with pytest.raises(grpc.RpcError) as e:
+            next(stub.Stream(third, timeout=10))
+        third.close()
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "SessionOpen" in e.value.details()
+        assert retry_after_seconds(e.value) == pytest.approx(0.25)
+        assert srv.metrics.admission_rejections.labels(reason="unopened")._value.get() == 1
+        for req in silent:  # the two silent streams open now and are served
+            req.put(open_msg(max_frames=1))
+            req.put(pixels_frame(tiny_frames()[0], 0))
+            req.close()
+        for call in calls:
+            msgs, code = collect(call)
+            assert code == grpc.StatusCode.OK and [m.WhichOneof("kind") for m in msgs] == ["accepted", "result", "status"]
         channel.close()
 
 
