@@ -203,7 +203,7 @@ def test_every_refusal_reason_is_a_metric_label():
     from xstreamvggt_server.admission import ADMISSION_REASONS
     from xstreamvggt_server.metrics import REJECTION_REASONS, Metrics
 
-    assert set(ADMISSION_REASONS) | {"invalid", "grpc_concurrency"} == set(REJECTION_REASONS)
+    assert set(ADMISSION_REASONS) | {"invalid", "unopened", "grpc_concurrency"} == set(REJECTION_REASONS)
     text = Metrics().exposition().decode()
     for reason in REJECTION_REASONS:
         assert f'xstreamvggt_admission_rejections_total{{reason="{reason}"}} 0.0' in text

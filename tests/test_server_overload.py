@@ -77,7 +77,8 @@ class HealthProbe:
 def test_200_silent_streams_never_starve_health(model):
     from xstreamvggt_server.status import retry_after_seconds
 
-    with running_server(model, health_port=0, retry_after_s=0.5) as srv:
+    # the unopened-stream cap would refuse most of them first: lift it, so the Stream slots are what bites
+    with running_server(model, health_port=0, retry_after_s=0.5, max_unopened_streams=SILENT) as srv:
         assert srv.health_port and srv.health_port != srv.port
         probe = HealthProbe(srv.health_port).start()
         stub, channel = stub_for(srv)
