@@ -54,9 +54,12 @@ def test_full_needs_max_frames_and_grows_linearly():
     with pytest.raises(ValueError, match="max_frames"):
         cache_budget(BIG, cfg, TPF)
     b1 = cache_budget(BIG, cfg, TPF, max_frames=1).total_bytes
-    b10 = cache_budget(BIG, cfg, TPF, max_frames=10).total_bytes
-    assert b10 == 10 * b1
-    assert 95e9 < cache_budget(BIG, cfg, TPF, max_frames=1000).total_bytes < 110e9  # ~100 MB a frame
+    b10 = cache_budget(BIG, cfg, TPF, max_frames=10)
+    # x1.5 geometric capacity: rows 1041, 2082, 3123, 4685, 7028, 10542 for the 10 x 1041 needed;
+    # the camera trunk 1, 2, 3, 5, 8, 12, 18, 27, 41 for 40 steps
+    assert b10.parts == {"global.kv": 24 * 2 * 16 * 10542 * 64 * 2, "camera.kv": 4 * 2 * 16 * 41 * 128 * 2}
+    assert 10 * b1 <= b10.total_bytes <= 1.5 * 10 * b1  # linear within the growth factor
+    assert 95e9 < cache_budget(BIG, cfg, TPF, max_frames=1000).total_bytes < 1.5 * 110e9  # ~100 MB a frame, x1.5
 
 
 def test_bounded_budget_is_the_limit_of_the_per_frame_formula():
@@ -88,7 +91,8 @@ def test_real_caches_of_the_big_model_match_the_budget():
     bound = cache_budget(BIG, cfg, TPF, 2)
     glob = sum(c.nbytes() for c in sc.global_layers) + sc.workspace.nbytes()
     assert glob == sum(v for k, v in bound.parts.items() if not k.startswith("camera"))  # globals full
-    assert sc.nbytes() < bound.total_bytes  # the camera trunk fills up only after 512 frames
+    # static shapes: every buffer, the camera trunk's too, has its final size from the first frame
+    assert sc.nbytes() == bound.total_bytes
 
 
 def test_cli_text_and_json(capsys):

@@ -2,32 +2,34 @@
 
     cache_budget(model_cfg, cache_cfg, tokens_per_frame, dtype_bytes=2, max_frames=None)
 
-For a layer that receives n tokens per update (global layers: the tokens of a frame;
-camera trunk: 1 token per refinement step, `num_iterations` per frame) the policy stores at
-most S = max_stored(n) tokens (`xstream`/`random`: max(L_max, 2n); `sliding`:
-max(L_max, n); `full`: n per update, unbounded). After u updates it stores
-s(u) = min(u n, S), and its attention window is w(u) = s(u - 1) + n rows. The storage grows
-its buffers to exactly what it needs and never shrinks them, so after u updates a layer holds
+Torch-free (the size rules are the specs of `specs.py`). For each layer kind (global layers: the
+tokens of a frame per update; camera trunk: 1 token per refinement step, `num_iterations`
+updates per frame) the policy spec gives the capacity the storage allocates
+(`specs.layer_capacity`): a bounded policy stores at most S = max_stored(n) tokens
+(`xstream`/`random`: max(L_max, 2n); `sliding`: max(L_max, n)) and allocates an arena of S
+tokens and a window of S + n rows once, at the first update; `full` grows both geometrically
+(x1.5) to u n rows after u updates. The layer's storage spec turns that capacity into bytes:
 
-- 16-bit: K and V of w(u) rows: 2 H w(u) D dtype_bytes;
-- packed (b bits, group G): `sizing.packed_parts(H, D, s(u), b, G, dtype_bytes)` (codes,
-  float16 scales/zeros with room for max_key_groups(s(u), G) key groups, the key residual);
-  plus one dequantization workspace per stream of 2 H w(u) D dtype_bytes for its largest
-  packed layer.
+- dense (16-bit): K and V of the window: 2 H rows D dtype_bytes;
+- packed (b bits, group G): `sizing.packed_parts(H, D, S, b, G, dtype_bytes)` (codes, float16
+  scales/zeros for max_key_groups(S, G) key groups, the key residual, the group index); plus one
+  dequantization workspace per stream, 2 H rows D dtype_bytes for its largest packed layer.
 
-With `max_frames=None` (bounded policies only) u goes to infinity: the bound for a stream of
-any length; with `max_frames=F` it is the bytes after F frames (and so, being monotone, an
-upper bound for every shorter stream). The server reserves exactly `total_bytes`.
+With `max_frames=None` (bounded policies only) the bound holds for a stream of any length; with
+`max_frames=F` it is the bytes after F frames (for a bounded policy the same for every F >= 1).
+The server reserves exactly `total_bytes`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-from ..config import ModelConfig
 from .config import CacheConfig
-from .policy import max_stored_tokens
-from .sizing import dense_bytes, packed_parts
+from .specs import layer_capacity, policy_spec, storage_spec
+
+if TYPE_CHECKING:
+    from ..config import ModelConfig
 
 
 @dataclass(frozen=True)
@@ -38,14 +40,6 @@ class CacheBudget:
     total_bytes: int
     parts: dict[str, int]
     tokens: dict[str, int] = field(default_factory=dict)
-
-
-def _stored(policy: str, max_tokens: int, n: int, updates: int | None) -> int:
-    cap = max_stored_tokens(policy, max_tokens, n)
-    if updates is None:
-        assert cap is not None
-        return cap
-    return updates * n if cap is None else min(updates * n, cap)
 
 
 def cache_budget(model_cfg: ModelConfig, cache_cfg: CacheConfig, tokens_per_frame: int,
@@ -70,24 +64,20 @@ def cache_budget(model_cfg: ModelConfig, cache_cfg: CacheConfig, tokens_per_fram
     parts: dict[str, int] = {}
     tokens: dict[str, int] = {}
     workspace = 0
-    packed = cache_cfg.kv_bits < 16 and not cache_cfg.fake_quant
+    policy = policy_spec(cache_cfg.policy)
 
     def add(kind: str, layers: int, heads: int, head_dim: int, n: int, per_frame: int, quantized: bool) -> None:
         nonlocal workspace
         if layers == 0:
             return
         u = None if max_frames is None else max_frames * per_frame
-        s = _stored(cache_cfg.policy, cache_cfg.max_tokens, n, u)
-        s_prev = _stored(cache_cfg.policy, cache_cfg.max_tokens, n, None if u is None else u - 1)
-        w = s_prev + n
-        tokens[kind] = s
-        if quantized and packed:
-            for name, b in packed_parts(heads, head_dim, s, cache_cfg.kv_bits, cache_cfg.group_size,
-                                        dtype_bytes).items():
-                parts[f"{kind}.{name}"] = layers * b
-            workspace = max(workspace, dense_bytes(heads, head_dim, w, dtype_bytes))
-        else:
-            parts[f"{kind}.kv"] = layers * dense_bytes(heads, head_dim, w, dtype_bytes)
+        cap = layer_capacity(cache_cfg.policy, cache_cfg.max_tokens, n, u)
+        bound = policy.max_stored(cache_cfg.max_tokens, n)
+        tokens[kind] = bound if u is None else policy.stored_after(cache_cfg.max_tokens, n, u)  # type: ignore[assignment]
+        spec = storage_spec(cache_cfg, quantized)
+        for name, b in spec.parts(heads, head_dim, cap, dtype_bytes).items():
+            parts[f"{kind}.{name}"] = layers * b
+        workspace = max(workspace, spec.workspace_bytes(heads, head_dim, cap, dtype_bytes))
 
     agg = model_cfg.aggregator
     add("global", agg.depth, agg.num_heads, agg.head_dim, tokens_per_frame, 1, True)

@@ -11,7 +11,8 @@ from .base import StreamCache
 from .config import CacheConfig
 from .layer import PolicyCache
 from .policy import make_policy
-from .storage import DenseStorage, PackedStorage, SimulatedQuantStorage, Storage, Workspace
+from .specs import storage_kind
+from .storage import STORAGES, Storage, Workspace
 
 
 @dataclass
@@ -32,11 +33,8 @@ class CompressedStreamCache(StreamCache):
 
 
 def _storage(cache_cfg: CacheConfig, quantized: bool, ws: Workspace, device, dtype) -> Storage:
-    if not quantized or cache_cfg.kv_bits == 16:
-        return DenseStorage(device, dtype)
-    if cache_cfg.fake_quant:
-        return SimulatedQuantStorage(device, dtype, cache_cfg.kv_bits, cache_cfg.group_size)
-    return PackedStorage(device, dtype, cache_cfg.kv_bits, cache_cfg.group_size, ws)
+    """The layer's storage, of the kind `specs.storage_kind` gives (the budget asks the same rule)."""
+    return STORAGES[storage_kind(cache_cfg, quantized)].build(cache_cfg, device, dtype, ws)
 
 
 def build_stream_cache(model_cfg: ModelConfig, cache_cfg: CacheConfig,

@@ -32,7 +32,7 @@ class PolicyCache(LayerCache):
         if k.ndim != 4 or k.shape[0] != 1 or k.shape != v.shape:
             raise ValueError(f"expected k, v [1, H, N, D] of one shape, got {list(k.shape)} and {list(v.shape)}")
         self._n = k.shape[2]
-        return self.storage.window(k, v)
+        return self.storage.window(k, v, self.policy.max_stored(self._n))
 
     def after_attention(self, q: Tensor) -> None:
         if self._n is None:

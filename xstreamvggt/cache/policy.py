@@ -2,8 +2,13 @@
 
 A policy sees, after attention, the `total` tokens of a layer (the `stored` ones followed
 by the `n_new` tokens of the current update) and returns the sorted rows to keep, or
-`None` to keep them all. Every policy keeps at most `max_stored(n_new)` tokens, which is
-what the storage and the memory budget are sized from.
+`None` to keep them all. Every policy keeps at most `max_stored(n_new)` tokens (the rule lives
+in its torch-free spec, `specs.POLICY_SPECS`), which is what the storage and the memory budget
+are sized from, and always keeps the current update's `n_new` rows (the storages rely on it).
+
+Device-resident: whether to prune and how many rows stay are functions of `total` and `n_new`
+only (Python ints, known in closed form per frame); which rows stay is a fixed-size index
+tensor on the keys' device (no host round trip). `POLICIES` is the registry, name -> class.
 
 Reference behaviour (shared/reference/README.md items 15-19): `xstream` prunes only when
 the layer holds more than L_max tokens (after attention, so the frame that overflows
@@ -15,10 +20,12 @@ first and last N rows stay (2N > L_max tokens).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, ClassVar
 
 import torch
 from torch import Tensor
+
+from .specs import PolicySpec, policy_spec
 
 KeysFn = Callable[[], Tensor]
 
@@ -32,14 +39,22 @@ class PruneRecord:
 
 
 class Policy:
-    """Base class. Subclasses implement `max_stored` and `select`."""
+    """Base class. Subclasses name their spec and implement `select`."""
+
+    name: ClassVar[str] = ""
 
     def __init__(self, max_tokens: int) -> None:
         self.max_tokens = max_tokens
+        self.spec: PolicySpec = policy_spec(self.name)
 
     def max_stored(self, n_new: int) -> int | None:
         """Most tokens kept after an update of `n_new` tokens (None: unbounded)."""
-        raise NotImplementedError
+        return self.spec.max_stored(self.max_tokens, n_new)
+
+    @classmethod
+    def build(cls, max_tokens: int, *, pool_size: int, num_special: int, seed: int) -> Policy:
+        """The policy from the cache settings (each class takes the ones it uses)."""
+        return cls(max_tokens)
 
     def select(self, total: int, n_new: int, keys: KeysFn, q: Tensor) -> Tensor | None:
         """Rows of `[0, total)` to keep (sorted, int64), or None for all.
@@ -55,11 +70,10 @@ class Policy:
 class FullPolicy(Policy):
     """StreamVGGT: keep everything."""
 
-    def __init__(self) -> None:
-        super().__init__(0)
+    name = "full"
 
-    def max_stored(self, n_new: int) -> int | None:
-        return None
+    def __init__(self, max_tokens: int = 0) -> None:
+        super().__init__(max_tokens)
 
     def select(self, total, n_new, keys, q):
         return None
@@ -68,20 +82,18 @@ class FullPolicy(Policy):
 class _FirstLastMiddle(Policy):
     """Keep the first and last `n_new` rows and the best-ranked middle rows up to L_max."""
 
-    def max_stored(self, n_new: int) -> int:
-        return max(self.max_tokens, 2 * n_new)
-
     def select(self, total, n_new, keys, q):
-        if total <= self.max_stored(n_new):
+        if total <= max(self.max_tokens, 2 * n_new):
             return None  # within budget, or nothing beyond the protected rows to drop
         k = max(0, self.max_tokens - 2 * n_new)
-        first = torch.arange(n_new, dtype=torch.long)
-        last = torch.arange(total - n_new, total, dtype=torch.long)
+        device = q.device if q is not None else None
+        first = torch.arange(n_new, dtype=torch.long, device=device)
+        last = torch.arange(total - n_new, total, dtype=torch.long, device=device)
         if k == 0:
             return torch.cat([first, last])
         scores = self.middle_scores(total, n_new, keys, q)
-        top = torch.topk(scores, k).indices.cpu() + n_new
-        return torch.cat([first, torch.sort(top).values, last])
+        top = torch.topk(scores, k).indices.to(torch.long) + n_new
+        return torch.cat([first, torch.sort(top).values.to(first.device), last])
 
     def middle_scores(self, total: int, n_new: int, keys: KeysFn, q: Tensor) -> Tensor:
         """`[total - 2 n_new]` score per middle row; the largest are kept."""
@@ -97,10 +109,16 @@ class XStreamPolicy(_FirstLastMiddle):
     over the pooled queries.
     """
 
+    name = "xstream"
+
     def __init__(self, max_tokens: int, pool_size: int = 16, num_special: int = 5) -> None:
         super().__init__(max_tokens)
         self.pool_size = pool_size
         self.num_special = num_special
+
+    @classmethod
+    def build(cls, max_tokens, *, pool_size, num_special, seed):
+        return cls(max_tokens, pool_size, num_special)
 
     def pooled_queries(self, q: Tensor) -> Tensor:
         """`[1, H, N, D]` -> `[P, D]` head-averaged pooled queries (float32)."""
@@ -123,46 +141,54 @@ class XStreamPolicy(_FirstLastMiddle):
 
 
 class RandomPolicy(_FirstLastMiddle):
-    """Ablation: like `xstream` but the middle rows are drawn uniformly at random (seeded)."""
+    """Ablation: like `xstream` but the middle rows are drawn uniformly at random (seeded).
+
+    The generator lives on the host (reproducible across devices); its draws are copied over."""
+
+    name = "random"
 
     def __init__(self, max_tokens: int, seed: int = 0) -> None:
         super().__init__(max_tokens)
         self.seed = seed
         self.reset()
 
+    @classmethod
+    def build(cls, max_tokens, *, pool_size, num_special, seed):
+        return cls(max_tokens, seed)
+
     def reset(self) -> None:
         self._gen = torch.Generator().manual_seed(self.seed)
 
     def middle_scores(self, total, n_new, keys, q):
-        return torch.rand(total - 2 * n_new, generator=self._gen)
+        scores = torch.rand(total - 2 * n_new, generator=self._gen)
+        return scores if q is None else scores.to(q.device)
 
 
 class SlidingPolicy(Policy):
     """Ablation: the most recent max(L_max, n_new) tokens (the current update always stays)."""
 
-    def max_stored(self, n_new: int) -> int:
-        return max(self.max_tokens, n_new)
+    name = "sliding"
 
     def select(self, total, n_new, keys, q):
-        keep = self.max_stored(n_new)
+        keep = max(self.max_tokens, n_new)
         if total <= keep:
             return None
-        return torch.arange(total - keep, total, dtype=torch.long)
+        return torch.arange(total - keep, total, dtype=torch.long, device=q.device if q is not None else None)
+
+
+# The policy registry: CacheConfig name -> class (each class's spec holds its size rule).
+POLICIES: dict[str, type[Policy]] = {"full": FullPolicy, "xstream": XStreamPolicy, "sliding": SlidingPolicy,
+                                     "random": RandomPolicy}
 
 
 def make_policy(name: str, max_tokens: int, pool_size: int = 16, num_special: int = 5, seed: int = 0) -> Policy:
     """Policy by its CacheConfig name."""
-    if name == "full":
-        return FullPolicy()
-    if name == "xstream":
-        return XStreamPolicy(max_tokens, pool_size, num_special)
-    if name == "sliding":
-        return SlidingPolicy(max_tokens)
-    if name == "random":
-        return RandomPolicy(max_tokens, seed)
-    raise ValueError(f"unknown cache policy {name!r}")
+    cls = POLICIES.get(name)
+    if cls is None:
+        raise ValueError(f"unknown cache policy {name!r}")
+    return cls.build(max_tokens, pool_size=pool_size, num_special=num_special, seed=seed)
 
 
 def max_stored_tokens(name: str, max_tokens: int, n_new: int) -> int | None:
     """`max_stored` of a policy by name, without building it (used by the budget)."""
-    return make_policy(name, max_tokens).max_stored(n_new)
+    return policy_spec(name).max_stored(max_tokens, n_new)

@@ -7,11 +7,16 @@ capacity and R rows of attention window (stored + current update):
 - packed storage: key codes and value codes `[H, S, D*b/8]` uint8; value scale and zero
   `[H, S, D/Gv]` float16 (Gv = min(G, D)); key scale and zero `[H, M, D]` float16 for at most
   M = max_key_groups(S, G) key groups; the key residual `[H, min(G-1, S), D]` in the model
-  dtype (tokens of a not yet full key group); plus the stream's shared dequantization
-  workspace, K and V `[H, R, D]` in the model dtype, sized for its largest user.
+  dtype (tokens of a not yet full key group); the key-group index (int64: the group of each
+  arena slot `[S]`, size and generation of each group `[2, M]`, 4 counters), which keeps the
+  group bookkeeping on the device; plus the stream's shared dequantization workspace, K and V
+  `[H, R, D]` in the model dtype, sized for its largest user.
 """
 
 from __future__ import annotations
+
+INDEX_BYTES = 8     # int64 entries of the key-group index
+INDEX_COUNTERS = 4  # quantized tokens, groups, re-quantized tokens, max generation
 
 
 def max_key_groups(tokens: int, group_size: int) -> int:
@@ -49,12 +54,15 @@ def packed_parts(heads: int, head_dim: int, tokens: int, bits: int, group_size: 
                  dtype_bytes: int) -> dict[str, int]:
     """Bytes of a packed layer with an arena of `tokens` tokens, by part (no workspace)."""
     if tokens <= 0:
-        return {"key_codes": 0, "key_scales": 0, "key_residual": 0, "value_codes": 0, "value_scales": 0}
+        return {"key_codes": 0, "key_scales": 0, "key_residual": 0, "key_index": 0, "value_codes": 0,
+                "value_scales": 0}
     codes = heads * tokens * head_dim * bits // 8
+    groups = max_key_groups(tokens, group_size)
     return {
         "key_codes": codes,
-        "key_scales": 2 * heads * max_key_groups(tokens, group_size) * head_dim * 2,
+        "key_scales": 2 * heads * groups * head_dim * 2,
         "key_residual": heads * min(group_size - 1, tokens) * head_dim * dtype_bytes,
+        "key_index": INDEX_BYTES * (tokens + 2 * groups + INDEX_COUNTERS),
         "value_codes": codes,
         "value_scales": 2 * heads * tokens * (head_dim // value_group(head_dim, group_size)) * 2,
     }

@@ -2,30 +2,42 @@
 
 A storage holds `num_tokens` tokens. Per update it is used in three steps:
 
-1. `window(k, v) -> (K, V)` `[1, H, T + N, D]`: the stored tokens (dequantized where
-   packed) followed by the current update's own `k`, `v` at full precision.
+1. `window(k, v, bound) -> (K, V)` `[1, H, T + N, D]`: the stored tokens (dequantized where
+   packed) followed by the current update's own `k`, `v` at full precision. `bound` is the
+   policy's max_stored(N) (None: unbounded).
 2. `policy_keys()`: the keys a policy scores (what attention just used).
-3. `commit(keep)`: keep the rows `keep` (sorted, over the T + N window; None = all) and
-   store the surviving new tokens.
+3. `commit(keep)`: keep the rows `keep` (sorted, over the T + N window; None = all; the last N
+   rows, the current update, are always among them) and store the new tokens.
 
-Buffers grow to exactly what is needed and never shrink (so the bytes held after F frames
-follow a closed form, `budget.py`); bounded policies stop growing after a few frames.
-`nbytes()` is what the tensors occupy.
+Static shapes: a bounded storage allocates its buffers once, at the first update, at the size
+its spec gives (`specs.layer_capacity`: S = bound tokens, S + N window rows) and never again; an
+unbounded one (`full`) grows them x1.5 (`specs.grown_capacity`; amortised O(1) copies per frame).
+`num_tokens` is a Python int and a pure function of the frame count; everything that depends
+on which tokens were kept (packed key groups) lives in device tensors, so a steady-state
+update makes no host round trip. `nbytes()` is what the tensors occupy.
+
+`STORAGES` is the registry, kind (`specs.storage_kind`) -> class.
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING, Callable
 
 import torch
 from torch import Tensor
 
 from . import quant
 from .sizing import check_packable, max_key_groups, value_group
+from .specs import grown_capacity
+
+if TYPE_CHECKING:
+    from .config import CacheConfig
 
 
 class Workspace:
     """Dequantization scratch shared by every packed layer of one stream.
 
-    Layers run one after the other, so one buffer (sized for the largest window) serves
+    Layers run one after the other, so one buffer (sized for the largest window capacity) serves
     them all; a layer holds it from `window` to `commit`, and another layer taking it in
     between is a bug that raises instead of corrupting attention.
     """
@@ -35,15 +47,19 @@ class Workspace:
         self.buf: Tensor | None = None
         self.owner: object | None = None
 
-    def acquire(self, owner: object, heads: int, rows: int, head_dim: int) -> tuple[Tensor, Tensor]:
+    def acquire(self, owner: object, heads: int, rows: int, head_dim: int,
+                capacity_rows: int | None = None) -> tuple[Tensor, Tensor]:
+        """K and V views `[1, heads, rows, head_dim]` (contiguous); the buffer is sized for
+        `capacity_rows` (default `rows`), the owner's window capacity, and never shrinks."""
         if self.owner is not None and self.owner is not owner:
             raise RuntimeError("cache workspace still held by another layer: call after_attention "
                                "before the next layer's update")
         n = heads * rows * head_dim
+        cap = heads * max(rows, capacity_rows or 0) * head_dim
         if self.buf is None or self.buf.numel() < 2 * n:
-            # grow to exactly the new need; the old contents are not needed
+            # grow to the owner's capacity; the old contents are not needed
             self.buf = None
-            self.buf = torch.empty(2 * n, device=self.device, dtype=self.dtype)
+            self.buf = torch.empty(2 * cap, device=self.device, dtype=self.dtype)
         self.owner = owner
         return (self.buf[:n].view(1, heads, rows, head_dim), self.buf[n:2 * n].view(1, heads, rows, head_dim))
 
@@ -63,7 +79,13 @@ class Storage:
 
     num_tokens: int
 
-    def window(self, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+    @classmethod
+    def build(cls, cache_cfg: CacheConfig, device: torch.device | str, dtype: torch.dtype,
+              workspace: Workspace) -> Storage:
+        """The storage from the cache settings (each kind takes the ones it uses)."""
+        raise NotImplementedError
+
+    def window(self, k: Tensor, v: Tensor, bound: int | None = None) -> tuple[Tensor, Tensor]:
         raise NotImplementedError
 
     def policy_keys(self) -> Tensor:
@@ -79,12 +101,22 @@ class Storage:
         raise NotImplementedError
 
 
-def _grown(buf: Tensor | None, rows: int, dim: int, keep: int, shape_fn, device, dtype) -> Tensor:
-    """`buf` with at least `rows` along `dim` (exact growth), its first `keep` rows kept."""
-    if buf is not None and buf.shape[dim] >= rows:
+def _capacity(current: int, need: int, bound: int | None, rows_over_bound: int) -> int:
+    """Rows to allocate: a bounded layer its final size (`bound + rows_over_bound`) at once, an
+    unbounded one geometric growth."""
+    if bound is not None:
+        return max(need, bound + rows_over_bound, current)
+    return grown_capacity(current, need)
+
+
+def _resized(buf: Tensor | None, rows: int, dim: int, shape_fn: Callable[[int], tuple[int, ...]],
+             device: torch.device, dtype: torch.dtype) -> Tensor:
+    """`buf` with exactly `rows` along `dim`, its old contents copied to the front."""
+    if buf is not None and buf.shape[dim] == rows:
         return buf
-    new = torch.empty(shape_fn(rows), device=device, dtype=dtype)
-    if buf is not None and keep:
+    new = torch.zeros(shape_fn(rows), device=device, dtype=dtype)
+    if buf is not None:
+        keep = min(rows, buf.shape[dim])
         new.narrow(dim, 0, keep).copy_(buf.narrow(dim, 0, keep))
     return new
 
@@ -96,35 +128,48 @@ class DenseStorage(Storage):
         self.device, self.dtype = torch.device(device), dtype
         self.reset()
 
+    @classmethod
+    def build(cls, cache_cfg, device, dtype, workspace):
+        return cls(device, dtype)
+
     def reset(self) -> None:
         self.k: Tensor | None = None
         self.v: Tensor | None = None
         self.num_tokens = 0
         self._rows = 0
 
-    def window(self, k, v):
+    @property
+    def cap(self) -> int:
+        """Window rows allocated."""
+        return 0 if self.k is None else self.k.shape[2]
+
+    def window(self, k, v, bound=None):
         _, h, n, d = k.shape
         t = self.num_tokens
         rows = t + n
-        shape = lambda r: (1, h, r, d)  # noqa: E731
-        self.k = _grown(self.k, rows, 2, t, shape, self.device, self.dtype)
-        self.v = _grown(self.v, rows, 2, t, shape, self.device, self.dtype)
+        if rows > self.cap:
+            cap = _capacity(self.cap, rows, bound, n)
+            shape = lambda r: (1, h, r, d)  # noqa: E731
+            self.k = _resized(self.k, cap, 2, shape, self.device, self.dtype)
+            self.v = _resized(self.v, cap, 2, shape, self.device, self.dtype)
+        assert self.k is not None and self.v is not None
         self.k[:, :, t:rows].copy_(k)
         self.v[:, :, t:rows].copy_(v)
         self._rows = rows
         return self.k[:, :, :rows], self.v[:, :, :rows]
 
     def policy_keys(self):
+        assert self.k is not None
         return self.k[:, :, :self._rows]
 
     def commit(self, keep):
         if keep is None:
             self.num_tokens = self._rows
             return
-        idx = keep.to(self.device)
-        m = idx.numel()
-        self.k[:, :, :m] = self.k[:, :, idx]
-        self.v[:, :, :m] = self.v[:, :, idx]
+        assert self.k is not None and self.v is not None
+        m = keep.numel()
+        self.k[:, :, :m] = self.k.index_select(2, keep)
+        self.v[:, :, :m] = self.v.index_select(2, keep)
         self.num_tokens = m
 
     def nbytes(self):
@@ -144,8 +189,13 @@ class SimulatedQuantStorage(DenseStorage):
         self.bits, self.group_size = bits, group_size
         self._fq: tuple[Tensor, Tensor] | None = None
 
+    @classmethod
+    def build(cls, cache_cfg, device, dtype, workspace):
+        return cls(device, dtype, cache_cfg.kv_bits, cache_cfg.group_size)
+
     def _fake(self) -> tuple[Tensor, Tensor]:
         if self._fq is None:
+            assert self.k is not None and self.v is not None
             k, v = self.k[:, :, :self._rows], self.v[:, :, :self._rows]
             self._fq = (quant.fake_quantize_official(k, self.bits, self.group_size, per_channel=True),
                         quant.fake_quantize_official(v, self.bits, self.group_size, per_channel=False))
@@ -157,6 +207,7 @@ class SimulatedQuantStorage(DenseStorage):
     def commit(self, keep):
         fk, fv = self._fake()
         self._fq = None
+        assert self.k is not None and self.v is not None
         self.k[:, :, :self._rows].copy_(fk)
         self.v[:, :, :self._rows].copy_(fv)
         super().commit(keep)
@@ -165,22 +216,31 @@ class SimulatedQuantStorage(DenseStorage):
 class PackedStorage(Storage):
     """Low-bit K/V: codes bit-packed into uint8, scales and zero-points in float16.
 
-    Keys: per channel over groups of <= G consecutive stored tokens (`[H, groups, D]` scale and
-    zero). New keys wait in a full-precision residual (< G tokens, the newest ones) until G of
-    them fill a group, so no group's min/max ever sees padding. Values: per token over groups
-    of Gv = min(G, D) channels, quantized as soon as they are stored.
+    Keys: per channel over groups of <= G consecutive stored tokens (`[H, M, D]` scale and zero
+    for at most M = max_key_groups(S, G) groups). New keys wait in a full-precision residual
+    (< G tokens, the newest ones) until G of them fill a group, so no group's min/max ever sees
+    padding. Values: per token over groups of Gv = min(G, D) channels, quantized as soon as
+    they are stored.
 
     Each token is quantized once, from full precision, when stored. Pruning removes code rows
     but leaves the survivors' codes and their group's scale/zero untouched: a group may end up
     with fewer than G members, and nothing is re-quantized. Re-quantization happens only in one
-    case: when the key-group table would exceed its fixed capacity M = max_key_groups(S, G)
-    (S = token capacity), neighbouring groups with combined size <= G are merged: their tokens
-    are dequantized and quantized again with the merged group's min/max. Among mergeable pairs
-    the one whose tokens have been re-quantized the fewest times goes first. Bound: every
-    merge removes one group and every group is created holding G fresh tokens, so merges <=
-    (tokens stored) / G and re-quantizations of tokens <= tokens stored: on average at most
-    one per stored token over the whole stream (the official simulation re-quantizes every
-    token every frame). `requant_events`, `tokens_stored` and `max_generation` report it.
+    case: when the key-group table would exceed its fixed capacity M, neighbouring groups with
+    combined size <= G are merged: their tokens are dequantized and quantized again with the
+    merged group's min/max. Among mergeable pairs the one whose tokens have been re-quantized
+    the fewest times goes first (then the smaller, then the earlier). Bound: every merge removes
+    one group and every group is created holding G fresh tokens, so merges <= (tokens stored) / G
+    and re-quantizations of tokens <= tokens stored: on average at most one per stored token
+    over the whole stream (the official simulation re-quantizes every token every frame). A
+    mergeable pair always exists when one is needed (see `sizing.max_key_groups`).
+
+    Device-resident bookkeeping (no host round trip per update): the arena slot order is the
+    token order, quantized keys first, then the residual; `gid[s]` is the key group of slot s,
+    `gtab` `[2, M]` the size and generation of each group, `ctr` = (quantized tokens, groups,
+    re-quantized tokens, max generation). Eviction and merges are fixed-shape gathers, scatters
+    and masks; the merge loop runs a fixed (G - 1 + N) // G times per update, each pass a no-op
+    when no merge is needed. `requant_events`, `tokens_stored`, `max_generation`, `groups`,
+    `nres` and `num_quantized` report the state (reading them syncs; they are for tests).
     """
 
     def __init__(self, device, dtype, bits: int, group_size: int, workspace: Workspace) -> None:
@@ -191,40 +251,67 @@ class PackedStorage(Storage):
         self.ws = workspace
         self.reset()
 
+    @classmethod
+    def build(cls, cache_cfg, device, dtype, workspace):
+        return cls(device, dtype, cache_cfg.kv_bits, cache_cfg.group_size, workspace)
+
     # ---- state
     def reset(self) -> None:
-        self.kcodes = self.kscale = self.kzero = self.kres = None
-        self.vcodes = self.vscale = self.vzero = None
-        self.cap = 0                 # token capacity of the arenas
-        self.num_tokens = 0          # stored tokens (quantized keys + residual)
-        self.nres = 0                # tokens in the key residual (the newest ones)
-        self.groups: list[int] = []  # key group sizes, in token order
-        self.gens: list[int] = []    # times the tokens of each group were re-quantized (max)
-        self.requant_events = 0
+        self.kcodes: Tensor | None = None
+        self.kscale: Tensor | None = None
+        self.kzero: Tensor | None = None
+        self.kres: Tensor | None = None
+        self.vcodes: Tensor | None = None
+        self.vscale: Tensor | None = None
+        self.vzero: Tensor | None = None
+        self.gid: Tensor | None = None   # [S] int64 key group of each arena slot
+        self.gtab: Tensor | None = None  # [2, M] int64 size, generation of each key group
+        self.ctr: Tensor | None = None   # [4] int64 quantized tokens, groups, re-quantized tokens, max gen
+        self.cap = 0                     # token capacity of the arenas
+        self._wcap = 0                   # window rows the workspace is sized for
+        self.num_tokens = 0              # stored tokens (quantized keys + residual)
         self.tokens_stored = 0
-        self.max_generation = 0
         self._h = self._d = self._n = 0
         self._win: tuple[Tensor, Tensor] | None = None
         self.ws.release(self)
 
-    @property
-    def num_quantized(self) -> int:
-        return self.num_tokens - self.nres
+    def _tensors(self) -> tuple[Tensor | None, ...]:
+        return (self.kcodes, self.kscale, self.kzero, self.kres, self.gid, self.gtab, self.ctr,
+                self.vcodes, self.vscale, self.vzero)
 
     def nbytes(self):
-        ts = (self.kcodes, self.kscale, self.kzero, self.kres, self.vcodes, self.vscale, self.vzero)
-        return sum(t.numel() * t.element_size() for t in ts if t is not None)
+        return sum(t.numel() * t.element_size() for t in self._tensors() if t is not None)
+
+    def _counter(self, i: int) -> int:
+        return 0 if self.ctr is None else int(self.ctr[i])
+
+    @property
+    def num_quantized(self) -> int:
+        return self._counter(0)
+
+    @property
+    def nres(self) -> int:
+        """Tokens in the key residual (the newest ones)."""
+        return self.num_tokens - self.num_quantized
+
+    @property
+    def groups(self) -> list[int]:
+        """Key group sizes, in token order."""
+        if self.gtab is None:
+            return []
+        return self.gtab[0, :self._counter(1)].tolist()
+
+    @property
+    def requant_events(self) -> int:
+        return self._counter(2)
+
+    @property
+    def max_generation(self) -> int:
+        return self._counter(3)
 
     # ---- helpers
-    def _gid(self) -> Tensor:
-        sizes = torch.tensor(self.groups, dtype=torch.long, device=self.device)
-        return torch.repeat_interleave(torch.arange(len(self.groups), device=self.device), sizes)
-
-    def _dequant_keys(self, rows: slice | Tensor, gid: Tensor) -> Tensor:
-        codes = quant.unpack(self.kcodes[:, rows], self.bits)
-        return quant.dequantize(codes, self.kscale[:, gid], self.kzero[:, gid], torch.float32)
-
     def _dequant_values(self, t: int) -> Tensor:
+        assert self.vcodes is not None and self.vscale is not None and self.vzero is not None
         codes = quant.unpack(self.vcodes[:, :t], self.bits)  # [H, t, D]
         h, _, d = codes.shape
         gv = value_group(d, self.G)
@@ -232,38 +319,49 @@ class PackedStorage(Storage):
                              self.vzero[:, :t, :, None], torch.float32)
         return x.view(h, t, d)
 
-    def _ensure_capacity(self, tokens: int) -> None:
-        """Grow every arena to hold `tokens` tokens (exactly; contents kept)."""
+    def _ensure_capacity(self, tokens: int, bound: int | None) -> None:
+        """Arenas for `tokens` tokens: a bounded layer allocates `bound` once, `full` grows x1.5."""
         if tokens <= self.cap:
             return
+        cap = _capacity(self.cap, tokens, bound, 0)
         h, d, G, bits = self._h, self._d, self.G, self.bits
         gv = value_group(d, G)
-        dev = self.device
-        t, nq, ng = self.num_tokens, self.num_quantized, len(self.groups)
-        self.kcodes = _grown(self.kcodes, tokens, 1, nq, lambda r: (h, r, d * bits // 8), dev, torch.uint8)
-        self.vcodes = _grown(self.vcodes, tokens, 1, t, lambda r: (h, r, d * bits // 8), dev, torch.uint8)
-        self.vscale = _grown(self.vscale, tokens, 1, t, lambda r: (h, r, d // gv), dev, torch.float16)
-        self.vzero = _grown(self.vzero, tokens, 1, t, lambda r: (h, r, d // gv), dev, torch.float16)
-        m = max_key_groups(tokens, G)
-        self.kscale = _grown(self.kscale, m, 1, ng, lambda r: (h, r, d), dev, torch.float16)
-        self.kzero = _grown(self.kzero, m, 1, ng, lambda r: (h, r, d), dev, torch.float16)
-        self.kres = _grown(self.kres, min(G - 1, tokens), 1, self.nres, lambda r: (h, r, d), dev, self.dtype)
-        self.cap = tokens
+        dev, u8, f16, i64 = self.device, torch.uint8, torch.float16, torch.long
+        m = max_key_groups(cap, G)
+        self.kcodes = _resized(self.kcodes, cap, 1, lambda r: (h, r, d * bits // 8), dev, u8)
+        self.vcodes = _resized(self.vcodes, cap, 1, lambda r: (h, r, d * bits // 8), dev, u8)
+        self.vscale = _resized(self.vscale, cap, 1, lambda r: (h, r, d // gv), dev, f16)
+        self.vzero = _resized(self.vzero, cap, 1, lambda r: (h, r, d // gv), dev, f16)
+        self.kscale = _resized(self.kscale, m, 1, lambda r: (h, r, d), dev, f16)
+        self.kzero = _resized(self.kzero, m, 1, lambda r: (h, r, d), dev, f16)
+        self.kres = _resized(self.kres, min(G - 1, cap), 1, lambda r: (h, r, d), dev, self.dtype)
+        self.gid = _resized(self.gid, cap, 0, lambda r: (r,), dev, i64)
+        self.gtab = _resized(self.gtab, m, 1, lambda r: (2, r), dev, i64)
+        if self.ctr is None:
+            self.ctr = torch.zeros(4, device=dev, dtype=i64)
+        self.cap = cap
 
     # ---- the three steps
-    def window(self, k, v):
+    def window(self, k, v, bound=None):
         _, h, n, d = k.shape
         if self._h == 0:
             check_packable(d, self.bits)
             value_group(d, self.G)
             self._h, self._d = h, d
-        t, nq = self.num_tokens, self.num_quantized
-        K, V = self.ws.acquire(self, h, t + n, d)
-        if nq:
-            K[0, :, :nq] = self._dequant_keys(slice(0, nq), self._gid())
-        if self.nres:
-            K[0, :, nq:t] = self.kres[:, :self.nres]
+        t = self.num_tokens
+        self._ensure_capacity(t + n if bound is None else min(t + n, bound), bound)
+        self._wcap = _capacity(self._wcap, t + n, bound, n)
+        K, V = self.ws.acquire(self, h, t + n, d, self._wcap)
         if t:
+            assert self.kcodes is not None and self.kscale is not None and self.kzero is not None
+            assert self.kres is not None and self.gid is not None and self.ctr is not None
+            nq = self.ctr[0]
+            gid = self.gid[:t]
+            keys = quant.dequantize(quant.unpack(self.kcodes[:, :t], self.bits), self.kscale.index_select(1, gid),
+                                    self.kzero.index_select(1, gid), torch.float32)
+            slots = torch.arange(t, device=self.device)
+            residual = self.kres.index_select(1, (slots - nq).clamp(0, self.kres.shape[1] - 1))
+            K[0, :, :t] = torch.where((slots < nq)[None, :, None], keys, residual)
             V[0, :, :t] = self._dequant_values(t)
         K[0, :, t:] = k[0]
         V[0, :, t:] = v[0]
@@ -272,103 +370,158 @@ class PackedStorage(Storage):
         return K, V
 
     def policy_keys(self):
+        assert self._win is not None
         return self._win[0]
 
     def commit(self, keep):
+        assert self._win is not None
         K, V = self._win
-        t = self.num_tokens
-        if keep is None:
-            new_k, new_v = K[0, :, t:], V[0, :, t:]
-        else:
-            keep = keep.to(self.device)
-            old = keep[keep < t]
-            new = keep[keep >= t]
-            new_k, new_v = K[0, :, new], V[0, :, new]
-            if old.numel() < t:
-                self._evict(old)
-        if new_k.shape[1]:
-            self._append(new_k, new_v)  # reads the window: release it only afterwards
+        t, n = self.num_tokens, self._n
+        if keep is not None:
+            old = keep.numel() - n  # the policy keeps the whole current update
+            if old < t:
+                self._evict(keep[:old])
+        self._append(K[0, :, t:], V[0, :, t:])  # reads the window: release it only afterwards
         self._win = None
         self.ws.release(self)
 
     # ---- eviction: drop rows, keep everyone else's codes and scales as they are
     def _evict(self, old: Tensor) -> None:
-        nq = self.num_quantized
-        q_keep = old[old < nq]
-        r_keep = old[old >= nq] - nq
-        if self.groups:
-            gid = self._gid()
-            counts = torch.bincount(gid[q_keep], minlength=len(self.groups)).tolist()
-            alive = [i for i, c in enumerate(counts) if c > 0]
-            if len(alive) < len(self.groups):
-                a = torch.tensor(alive, dtype=torch.long, device=self.device)
-                self.kscale[:, :len(alive)] = self.kscale[:, a]
-                self.kzero[:, :len(alive)] = self.kzero[:, a]
-            self.groups = [counts[i] for i in alive]
-            self.gens = [self.gens[i] for i in alive]
-        m = q_keep.numel()
-        self.kcodes[:, :m] = self.kcodes[:, q_keep]
-        if self.nres:
-            self.kres[:, :r_keep.numel()] = self.kres[:, r_keep]
-        self.nres = r_keep.numel()
-        s = old.numel()
-        self.vcodes[:, :s] = self.vcodes[:, old]
-        self.vscale[:, :s] = self.vscale[:, old]
-        self.vzero[:, :s] = self.vzero[:, old]
-        self.num_tokens = s
+        """Keep the stored rows `old` (sorted, `[m]` int64 on the device)."""
+        assert self.kcodes is not None and self.kscale is not None and self.kzero is not None
+        assert self.kres is not None and self.gid is not None and self.gtab is not None and self.ctr is not None
+        assert self.vcodes is not None and self.vscale is not None and self.vzero is not None
+        m = old.numel()
+        M, R = self.gtab.shape[1], self.kres.shape[1]
+        dev = self.device
+        if m == 0:
+            self.gtab.zero_()
+            self.ctr = torch.stack([self.ctr[0] * 0, self.ctr[1] * 0, self.ctr[2], self.ctr[3]])
+            self.num_tokens = 0
+            return
+        nq = self.ctr[0]
+        is_q = old < nq  # sorted: the quantized survivors come first, then the residual ones
+        nq2 = is_q.sum()
+        # the residual survivors, old[nq2:], keep their order at the front of the residual
+        src = old.index_select(0, (nq2 + torch.arange(R, device=dev)).clamp(max=m - 1))
+        self.kres.copy_(self.kres.index_select(1, (src - nq).clamp(0, R - 1)))
+        self.kcodes[:, :m] = self.kcodes.index_select(1, old)
+        g_old = self.gid.index_select(0, old)
+        # groups that lost every member leave the table; the others keep their order
+        count = torch.zeros(M, device=dev, dtype=torch.long).scatter_add_(0, g_old, is_q.long())
+        alive = count > 0
+        ng2 = alive.sum()
+        order = torch.sort(alive.logical_not().to(torch.int32), stable=True).indices
+        self.kscale.copy_(self.kscale.index_select(1, order))
+        self.kzero.copy_(self.kzero.index_select(1, order))
+        live = torch.arange(M, device=dev) < ng2
+        self.gtab = torch.where(live, torch.stack([count, self.gtab[1]]).index_select(1, order), 0)
+        new_id = torch.cumsum(alive, 0) - 1
+        self.gid[:m] = torch.where(is_q, new_id.index_select(0, g_old), 0)
+        self.vcodes[:, :m] = self.vcodes.index_select(1, old)
+        self.vscale[:, :m] = self.vscale.index_select(1, old)
+        self.vzero[:, :m] = self.vzero.index_select(1, old)
+        self.ctr = torch.stack([nq2, ng2, self.ctr[2], self.ctr[3]])
+        self.num_tokens = m
 
     # ---- append: values now, keys in whole groups of G (the rest waits in the residual)
     def _append(self, k: Tensor, v: Tensor) -> None:
-        h, m, d = k.shape
-        G = self.G
-        t, nq = self.num_tokens, self.num_quantized
-        self._ensure_capacity(t + m)
+        assert self.kcodes is not None and self.kscale is not None and self.kzero is not None
+        assert self.kres is not None and self.gid is not None and self.gtab is not None and self.ctr is not None
+        assert self.vcodes is not None and self.vscale is not None and self.vzero is not None
+        h, n, d = k.shape
+        G, bits, dev = self.G, self.bits, self.device
+        t = self.num_tokens
         gv = value_group(d, G)
-        codes, scale, zero = quant.quantize(v.reshape(h, m, d // gv, gv), self.bits, dim=-1)
-        self.vcodes[:, t:t + m] = quant.pack(codes.view(h, m, d), self.bits)
-        self.vscale[:, t:t + m] = scale[..., 0]
-        self.vzero[:, t:t + m] = zero[..., 0]
+        codes, scale, zero = quant.quantize(v.reshape(h, n, d // gv, gv), bits, dim=-1)
+        self.vcodes[:, t:t + n] = quant.pack(codes.view(h, n, d), bits)
+        self.vscale[:, t:t + n] = scale[..., 0]
+        self.vzero[:, t:t + n] = zero[..., 0]
 
-        pending = torch.cat([self.kres[:, :self.nres].to(k.dtype), k], dim=1) if self.nres else k
-        f = pending.shape[1] // G
-        if f:
-            self._make_room(len(self.groups) + f - max_key_groups(self.cap, G))
-            ng = len(self.groups)
-            blocks = pending[:, :f * G].reshape(h, f, G, d)
-            codes, scale, zero = quant.quantize(blocks, self.bits, dim=2)
-            self.kcodes[:, nq:nq + f * G] = quant.pack(codes.reshape(h, f * G, d), self.bits)
-            self.kscale[:, ng:ng + f] = scale[:, :, 0]
-            self.kzero[:, ng:ng + f] = zero[:, :, 0]
-            self.groups += [G] * f
-            self.gens += [0] * f
-        rest = pending[:, f * G:]
-        self.nres = rest.shape[1]
-        if self.nres:
-            self.kres[:, :self.nres] = rest.to(self.dtype)
-        self.num_tokens = t + m
-        self.tokens_stored += m
+        # pending keys: the residual's nres valid rows, then the new ones, moved to the front
+        R = self.kres.shape[1]
+        nq, ng = self.ctr[0], self.ctr[1]
+        nres = t - nq
+        P = R + n
+        j = torch.arange(P, device=dev)
+        pending = torch.cat([self.kres, k.to(self.dtype)], dim=1)
+        pending = pending.index_select(1, torch.where(j < nres, j, j - nres + R).clamp(max=P - 1))
+        f = (nres + n) // G  # whole groups to quantize now (device); at most P // G
+        fmax = P // G
+        first: Tensor | int = 0  # pending rows quantized now
+        if fmax:
+            M = self.gtab.shape[1]
+            for _ in range(fmax):
+                self._merge_one(self.ctr[1] + f > M)
+            ng = self.ctr[1]
+            blocks = pending[:, :fmax * G].reshape(h, fmax, G, d)
+            codes, scale, zero = quant.quantize(blocks, bits, dim=2)
+            packed = quant.pack(codes.reshape(h, fmax * G, d), bits)
+            rel = torch.arange(self.cap, device=dev) - nq
+            put = (rel >= 0) & (rel < f * G)
+            rel = rel.clamp(0, fmax * G - 1)
+            self.kcodes.copy_(torch.where(put[None, :, None], packed.index_select(1, rel), self.kcodes))
+            self.gid.copy_(torch.where(put, ng + rel // G, self.gid))
+            pos = torch.arange(M, device=dev) - ng
+            new = (pos >= 0) & (pos < f)
+            pos = pos.clamp(0, fmax - 1)
+            self.kscale.copy_(torch.where(new[None, :, None], scale[:, :, 0].index_select(1, pos), self.kscale))
+            self.kzero.copy_(torch.where(new[None, :, None], zero[:, :, 0].index_select(1, pos), self.kzero))
+            fresh = torch.tensor([G, 0], device=dev, dtype=torch.long)[:, None]
+            self.gtab = torch.where(new, fresh, self.gtab)
+            first = f * G
+            nq, ng = nq + first, ng + f
+        self.kres.copy_(pending.index_select(1, (first + torch.arange(R, device=dev)).clamp(max=P - 1)))
+        self.ctr = torch.stack([nq, ng, self.ctr[2], self.ctr[3]])
+        self.num_tokens = t + n
+        self.tokens_stored += n
 
-    def _make_room(self, merges: int) -> None:
-        """Merge `merges` pairs of neighbouring key groups (combined size <= G), re-quantizing them."""
-        for _ in range(max(0, merges)):
-            cands = [(max(self.gens[i], self.gens[i + 1]), self.groups[i] + self.groups[i + 1], i)
-                     for i in range(len(self.groups) - 1) if self.groups[i] + self.groups[i + 1] <= self.G]
-            if not cands:  # cannot happen: see sizing.max_key_groups
-                raise RuntimeError("key-group table full and no mergeable neighbours")
-            gen, size, i = min(cands)
-            start = sum(self.groups[:i])
-            rows = slice(start, start + size)
-            gid = torch.tensor([i] * self.groups[i] + [i + 1] * self.groups[i + 1], device=self.device)
-            x = self._dequant_keys(rows, gid)  # [H, size, D]
-            codes, scale, zero = quant.quantize(x, self.bits, dim=1)
-            self.kcodes[:, rows] = quant.pack(codes, self.bits)
-            ng = len(self.groups)
-            self.kscale[:, i] = scale[:, 0]
-            self.kzero[:, i] = zero[:, 0]
-            if i + 2 < ng:
-                self.kscale[:, i + 1:ng - 1] = self.kscale[:, i + 2:ng].clone()
-                self.kzero[:, i + 1:ng - 1] = self.kzero[:, i + 2:ng].clone()
-            self.groups[i:i + 2] = [size]
-            self.gens[i:i + 2] = [gen + 1]
-            self.requant_events += size
-            self.max_generation = max(self.max_generation, gen + 1)
+    def _merge_one(self, needed: Tensor) -> None:
+        """Merge the best mergeable pair of neighbouring key groups if `needed` (0-d bool), re-quantizing
+        its tokens; otherwise leave everything as it is. Fixed shapes, no host round trip."""
+        assert self.kcodes is not None and self.kscale is not None and self.kzero is not None
+        assert self.gid is not None and self.gtab is not None and self.ctr is not None
+        G, S, dev = self.G, self.cap, self.device
+        M = self.gtab.shape[1]
+        if M < 2:
+            return  # one group: nothing to merge (and never needed)
+        sizes, gens = self.gtab[0], self.gtab[1]
+        ng = self.ctr[1]
+        i = torch.arange(M - 1, device=dev)
+        pair = sizes[:-1] + sizes[1:]
+        gen = torch.maximum(gens[:-1], gens[1:])
+        ok = (i + 1 < ng) & (pair <= G)
+        key = torch.where(ok, (gen * (G + 1) + pair) * M + i, torch.iinfo(torch.long).max)
+        best = key.argmin(dim=0, keepdim=True)  # [1]
+        do = needed & ok.any()
+        size, g_new = pair.index_select(0, best)[0], gen.index_select(0, best)[0] + 1
+        best = best[0]
+        a = torch.arange(M, device=dev)
+        start = torch.where(a < best, sizes, 0).sum()
+        w = min(G, S)
+        rows = (start + torch.arange(w, device=dev)) % S  # distinct slots (w <= S)
+        member = torch.arange(w, device=dev) < size
+        gid = self.gid.index_select(0, rows)
+        old_codes = self.kcodes.index_select(1, rows)
+        x = quant.dequantize(quant.unpack(old_codes, self.bits), self.kscale.index_select(1, gid),
+                             self.kzero.index_select(1, gid), torch.float32)
+        x = torch.where(member[None, :, None], x, x[:, :1])  # non-members repeat a member: same min/max
+        codes, scale, zero = quant.quantize(x, self.bits, dim=1)
+        write = (member & do)[None, :, None]
+        self.kcodes.index_copy_(1, rows, torch.where(write, quant.pack(codes, self.bits), old_codes))
+        # the table: entry `best` becomes the merged group, the ones after it move down by one
+        src = (a + (a > best).long()).clamp(max=M - 1)
+        at = (a == best)[None, :, None]
+        self.kscale.copy_(torch.where(do, torch.where(at, scale, self.kscale.index_select(1, src)), self.kscale))
+        self.kzero.copy_(torch.where(do, torch.where(at, zero, self.kzero.index_select(1, src)), self.kzero))
+        tab = torch.where(a == best, torch.stack([size, g_new])[:, None], self.gtab.index_select(1, src))
+        tab = torch.where(a >= ng - 1, 0, tab)
+        self.gtab = torch.where(do, tab, self.gtab)
+        self.gid.sub_((do & (self.gid > best)).long())
+        self.ctr = torch.stack([self.ctr[0], ng - do.long(), self.ctr[2] + torch.where(do, size, 0),
+                                torch.where(do, torch.maximum(self.ctr[3], g_new), self.ctr[3])])
+
+
+# The storage registry: kind (specs.storage_kind) -> class.
+STORAGES: dict[str, type[Storage]] = {"dense": DenseStorage, "simulated": SimulatedQuantStorage,
+                                      "packed": PackedStorage}

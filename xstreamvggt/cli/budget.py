@@ -41,7 +41,7 @@ def _human(n: int) -> str:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from ..cache import cache_budget
+    from ..cache.budget import cache_budget
     from ..config import ModelConfig
 
     try:
