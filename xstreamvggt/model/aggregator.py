@@ -16,7 +16,7 @@ from ..cache.base import StreamCache
 from ..config import ModelConfig
 from .dinov2 import DinoVisionTransformer
 from .layers import Block
-from .rope import RotaryPositionEmbedding2D, patch_positions
+from .rope import GridPositions, RotaryPositionEmbedding2D
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -104,7 +104,7 @@ class Aggregator(nn.Module):
         x = (images.float() - self._resnet_mean.float()) / self._resnet_std.float()
         patch_tokens = self.patch_embed(x.to(compute_dtype))
         tokens = torch.cat([self._special_tokens(caches, patch_tokens.dtype), patch_tokens], dim=1)
-        pos = patch_positions(rows, cols, self.patch_start_idx, B, device=images.device)
+        pos = GridPositions(rows, cols, self.patch_start_idx)  # RoPE caches its tables per grid
 
         frame_out: list[Tensor] = []
         global_out: list[Tensor] = []

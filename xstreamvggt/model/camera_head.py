@@ -96,8 +96,3 @@ class CameraHead(nn.Module):
             raw_pose = delta if raw_pose is None else raw_pose + delta
             outputs.append(activate_pose(raw_pose, self.cfg.trans_act, self.cfg.quat_act, self.cfg.fl_act)[:, 0])
         return outputs
-
-    def forward(self, tokens_last_layer: Tensor, caches: Sequence[StreamCache],
-                num_iterations: int | None = None) -> list[Tensor]:
-        """Same as `forward_step`."""
-        return self.forward_step(tokens_last_layer, caches, num_iterations)

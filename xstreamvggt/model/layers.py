@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..cache.base import LayerCache
+from .rope import GridPositions
 
 
 class Mlp(nn.Module):
@@ -60,14 +61,16 @@ class Attention(nn.Module):
         self.proj = nn.Linear(dim, dim, bias=proj_bias)
         self.rope = rope
 
-    def forward(self, x: Tensor, pos: Tensor | None = None,
+    def forward(self, x: Tensor, pos: Tensor | GridPositions | None = None,
                 caches: Sequence[LayerCache] | None = None) -> Tensor:
-        """`x` `[B, N, C]`, `pos` `[B, N, 2]` int (needed when RoPE is set) -> `[B, N, C]`.
+        """`x` `[B, N, C]`, `pos` `[B, N, 2]` int or a `GridPositions` (needed when RoPE is set)
+        -> `[B, N, C]`.
 
         Without `caches` the N tokens attend to each other (no mask). With `caches` (one
         `LayerCache` per batch element) element b's tokens attend to `caches[b]`'s stored
-        tokens plus themselves: `K, V = cache.update(k_b, v_b)`, attention, then
-        `cache.after_attention(q_b)`; layouts `[1, heads, tokens, head_dim]`.
+        tokens plus themselves: `K, V = cache.update(k_b, v_b)` for every b, one attention call
+        for the batch (see `_cached_attention`), then `cache.after_attention(q_b)`; cache
+        layouts `[1, heads, tokens, head_dim]`.
         """
         B, N, C = x.shape
         qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
@@ -83,16 +86,39 @@ class Attention(nn.Module):
         if caches is None:
             out = F.scaled_dot_product_attention(q, k, v)
         else:
-            if len(caches) != B:
-                raise ValueError(f"got {len(caches)} caches for a batch of {B}")
-            outs = []
-            for b, cache in enumerate(caches):
-                qb = q[b:b + 1]
-                K, V = cache.update(k[b:b + 1], v[b:b + 1])
-                outs.append(F.scaled_dot_product_attention(qb, K.to(qb.dtype), V.to(qb.dtype)))
-                cache.after_attention(qb)
-            out = torch.cat(outs, dim=0)
+            out = _cached_attention(q, k, v, caches)
         return self.proj(out.transpose(1, 2).reshape(B, N, C))
+
+
+def _cached_attention(q: Tensor, k: Tensor, v: Tensor, caches: Sequence[LayerCache]) -> Tensor:
+    """Attention of `q` `[B, H, N, D]` over each element's cache window, as ONE SDPA call.
+
+    Windows of equal length (bounded caches at steady state) are stacked; unequal ones are
+    zero-padded to the longest with a key mask (padding gets zero weight). One element attends
+    to its window in place (no copy).
+    """
+    B = q.shape[0]
+    if len(caches) != B:
+        raise ValueError(f"got {len(caches)} caches for a batch of {B}")
+    windows = [cache.update(k[b:b + 1], v[b:b + 1]) for b, cache in enumerate(caches)]
+    if B == 1:
+        K, V = windows[0]
+        out = F.scaled_dot_product_attention(q, K.to(q.dtype), V.to(q.dtype))
+    else:
+        lengths = [K.shape[2] for K, _ in windows]
+        longest = max(lengths)
+        mask = None
+        if min(lengths) != longest:
+            windows = [(F.pad(K, (0, 0, 0, longest - n)), F.pad(V, (0, 0, 0, longest - n)))
+                       for (K, V), n in zip(windows, lengths)]
+            keys = torch.arange(longest, device=q.device)
+            mask = torch.stack([keys < n for n in lengths])[:, None, None, :]  # [B, 1, 1, T]
+        K = torch.cat([K for K, _ in windows]).to(q.dtype)
+        V = torch.cat([V for _, V in windows]).to(q.dtype)
+        out = F.scaled_dot_product_attention(q, K, V, attn_mask=mask)
+    for b, cache in enumerate(caches):
+        cache.after_attention(q[b:b + 1])
+    return out
 
 
 class Block(nn.Module):
@@ -114,7 +140,7 @@ class Block(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio), bias=ffn_bias)
         self.ls2 = LayerScale(dim, init_values) if init_values else nn.Identity()
 
-    def forward(self, x: Tensor, pos: Tensor | None = None,
+    def forward(self, x: Tensor, pos: Tensor | GridPositions | None = None,
                 caches: Sequence[LayerCache] | None = None) -> Tensor:
         """`x` `[B, N, C]` -> `[B, N, C]`; `pos`/`caches` as in `Attention.forward`."""
         x = x + self.ls1(self.attn(self.norm1(x), pos=pos, caches=caches))

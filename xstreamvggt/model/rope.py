@@ -12,8 +12,25 @@ Angles are always computed in float32 (as the official code does, also in float6
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class GridPositions:
+    """The positions of `patch_positions(rows, cols, num_special, ...)`, for every frame of a batch,
+    described instead of listed: RoPE looks its cos/sin tables up by grid (built once per grid,
+    device and dtype) instead of recomputing them on every call."""
+
+    rows: int
+    cols: int
+    num_special: int
+
+    @property
+    def num_tokens(self) -> int:
+        return self.num_special + self.rows * self.cols
 
 
 def patch_positions(rows: int, cols: int, num_special: int, batch: int,
@@ -41,6 +58,8 @@ class RotaryPositionEmbedding2D(nn.Module):
     def __init__(self, base: float = 100.0) -> None:
         super().__init__()
         self.base = float(base)
+        # (rows, cols, num_special, half, device, dtype) -> (cos, sin) per axis, [1, 1, N, half] each
+        self._tables: dict[tuple, tuple[tuple[Tensor, Tensor], tuple[Tensor, Tensor]]] = {}
 
     def _cos_sin(self, coord: Tensor, dim: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         """cos/sin `[B, 1, N, dim]` for integer coordinates `coord` `[B, N]`."""
@@ -50,8 +69,19 @@ class RotaryPositionEmbedding2D(nn.Module):
         angles = torch.cat([angles, angles], dim=-1).to(dtype)
         return angles.cos()[:, None], angles.sin()[:, None]
 
-    def forward(self, x: Tensor, pos: Tensor) -> Tensor:
-        """Rotate `x` `[B, heads, N, D]` by positions `pos` `[B, N, 2]` (row, col).
+    def _grid_tables(self, grid: GridPositions, half: int, device: torch.device,
+                     dtype: torch.dtype) -> tuple[tuple[Tensor, Tensor], tuple[Tensor, Tensor]]:
+        key = (grid.rows, grid.cols, grid.num_special, half, str(device), dtype)
+        tables = self._tables.get(key)
+        if tables is None:
+            pos = patch_positions(grid.rows, grid.cols, grid.num_special, 1, device=device)
+            tables = (self._cos_sin(pos[..., 0], half, dtype), self._cos_sin(pos[..., 1], half, dtype))
+            self._tables[key] = tables
+        return tables
+
+    def forward(self, x: Tensor, pos: Tensor | GridPositions) -> Tensor:
+        """Rotate `x` `[B, heads, N, D]` by positions `pos` `[B, N, 2]` (row, col), or by the
+        positions of a `GridPositions` (the same for every batch element; tables cached).
 
         The rotation runs in float32 (float64 for float64 input) and the result is
         returned in `x.dtype`, so bf16/fp16 inputs keep accurate angles.
@@ -61,8 +91,11 @@ class RotaryPositionEmbedding2D(nn.Module):
         work = torch.float64 if x.dtype == torch.float64 else torch.float32
         half = x.shape[-1] // 2
         xw = x.to(work)
+        if isinstance(pos, GridPositions):
+            tables = self._grid_tables(pos, half, x.device, work)
+        else:
+            tables = (self._cos_sin(pos[..., 0], half, work), self._cos_sin(pos[..., 1], half, work))
         parts = []
-        for axis, xa in enumerate(xw.split(half, dim=-1)):
-            cos, sin = self._cos_sin(pos[..., axis], half, work)
+        for (cos, sin), xa in zip(tables, xw.split(half, dim=-1)):
             parts.append(xa * cos + _rotate_half(xa) * sin)
         return torch.cat(parts, dim=-1).to(x.dtype)
