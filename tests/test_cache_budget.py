@@ -153,3 +153,33 @@ def test_budget_and_cache_refuse_settings_they_cannot_size():
     # otherwise fail in the middle of the first frame's attention
     with pytest.raises(ValueError, match="fake_quant needs head_dim 64"):
         build_stream_cache(BIG, CacheConfig("xstream", 100, kv_bits=4, group_size=100, fake_quant=True))
+
+
+def test_budget_and_its_command_load_no_torch():
+    code = ("import sys\n"
+            "import xstreamvggt.cache.budget\n"
+            "from xstreamvggt.cli import main\n"
+            "assert main(['budget', '--json']) == 0\n"
+            "assert main(['budget', '--cache', 'full', '--max-frames', '3', '--kv-bits', '16']) == 0\n"
+            "print('torch' in sys.modules)\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_one_registry_per_kind_covers_every_setting():
+    from xstreamvggt.cache.config import POLICIES
+    from xstreamvggt.cache.policy import POLICIES as POLICY_CLASSES
+    from xstreamvggt.cache.specs import POLICY_SPECS, STORAGE_SPECS, storage_kind
+    from xstreamvggt.cache.storage import STORAGES
+
+    assert set(POLICY_CLASSES) == set(POLICY_SPECS) == set(POLICIES)
+    assert all(cls.name == name for name, cls in POLICY_CLASSES.items())
+    assert set(STORAGES) == set(STORAGE_SPECS)
+    kinds = {storage_kind(CacheConfig(kv_bits=b, fake_quant=f), q) for b in (4, 16) for f in (False, True)
+             for q in (False, True) if not (f and b == 16)}
+    assert kinds == set(STORAGES)
+    # the factory builds the kind the budget sizes
+    sc = build_stream_cache(BIG, CacheConfig("xstream", 2048, kv_bits=4))
+    assert type(sc.global_layers[0].storage) is STORAGES["packed"]
+    assert type(sc.camera_layers[0].storage) is STORAGES["dense"]

@@ -144,3 +144,44 @@ def test_block_is_pre_norm_with_layerscale():
     y = y + 0.5 * blk.mlp(blk.norm2(y))
     torch.testing.assert_close(blk(x), y, rtol=0, atol=1e-6)
     assert blk.norm1.eps == 1e-6
+
+
+def test_equal_cache_lengths_run_as_one_attention_call(monkeypatch):
+    torch.manual_seed(5)
+    attn = Attention(32, 2, qk_norm=True, rope=RotaryPositionEmbedding2D()).eval()
+    past = [(torch.randn(1, 2, 6, 16), torch.randn(1, 2, 6, 16)) for _ in range(3)]
+    x = torch.randn(3, 5, 32)
+    pos = patch_positions(2, 2, 1, 3)
+    # reference: each element on its own (one call each)
+    separate = torch.cat([attn(x[b:b + 1], pos[b:b + 1], [RecordingCache(*past[b])]) for b in range(3)])
+    calls = []
+    sdpa = F.scaled_dot_product_attention
+
+    def counting(*args, **kw):
+        calls.append(args[1].shape)
+        return sdpa(*args, **kw)
+
+    monkeypatch.setattr(F, "scaled_dot_product_attention", counting)
+    caches = [RecordingCache(*p) for p in past]
+    out = attn(x, pos, caches)
+    assert calls == [(3, 2, 11, 16)]  # the whole batch in one call
+    assert torch.equal(out, separate)  # and the same numbers as separate runs
+    calls.clear()
+    ragged = [RecordingCache(*past[0]), RecordingCache(), RecordingCache(*past[2])]
+    attn(x, pos, ragged)
+    assert calls == [(3, 2, 11, 16)]  # unequal lengths: one padded, masked call
+    assert [c.num_tokens for c in ragged] == [11, 5, 11]
+
+
+def test_rope_tables_are_built_once_per_grid():
+    from xstreamvggt.model.rope import GridPositions
+
+    rope = RotaryPositionEmbedding2D(100.0)
+    x = torch.randn(2, 2, 1 + 6, 8)
+    grid = GridPositions(2, 3, 1)
+    want = rope(x, patch_positions(2, 3, 1, 2))
+    assert torch.equal(rope(x, grid), want)  # same numbers as from explicit positions
+    assert torch.equal(rope(x * 2, grid), rope(x * 2, patch_positions(2, 3, 1, 2)))
+    assert len(rope._tables) == 1  # one cached table for this grid, device and dtype
+    rope(x.double(), grid)
+    assert len(rope._tables) == 2  # float64 input rotates with float64 tables
