@@ -33,6 +33,11 @@ _FP16_MIN_SCALE = 2.0 ** -14
 _ZERO_LIMIT = 2048.0
 
 
+def _as(x: Tensor, dtype: torch.dtype) -> Tensor:
+    """`x` in `dtype` (no op when it already is: the streaming step counts its dispatches)."""
+    return x if x.dtype == dtype else x.to(dtype)
+
+
 def quantize(x: Tensor, bits: int, dim: int, clamp_zero: bool = False) -> tuple[Tensor, Tensor, Tensor]:
     """Quantize `x` with one (scale, zero) per slice reduced along `dim`.
 
@@ -41,7 +46,7 @@ def quantize(x: Tensor, bits: int, dim: int, clamp_zero: bool = False) -> tuple[
     the zero point to [0, 2^b - 1] like the official code (default: to +-2048, see above).
     """
     levels = (1 << bits) - 1
-    xf = x.float()
+    xf = _as(x, torch.float32)
     lo = xf.amin(dim=dim, keepdim=True)
     hi = xf.amax(dim=dim, keepdim=True)
     scale = ((hi - lo) / levels).clamp_min(_FP16_MIN_SCALE)
@@ -59,7 +64,8 @@ def quantize(x: Tensor, bits: int, dim: int, clamp_zero: bool = False) -> tuple[
 
 def dequantize(codes: Tensor, scale: Tensor, zero: Tensor, dtype: torch.dtype) -> Tensor:
     """`scale * (codes - zero)` in float32, cast to `dtype` (broadcasting scale/zero)."""
-    return ((codes.float() - zero.float()) * scale.float()).to(dtype)
+    f32 = torch.float32
+    return _as((_as(codes, f32) - _as(zero, f32)) * _as(scale, f32), dtype)
 
 
 def pack(codes: Tensor, bits: int) -> Tensor:
@@ -68,12 +74,12 @@ def pack(codes: Tensor, bits: int) -> Tensor:
     `[..., D]` -> `[..., D * bits / 8]` uint8; D * bits must be a multiple of 8.
     """
     if bits == 8:
-        return codes.to(torch.uint8)
+        return _as(codes, torch.uint8)
     per = 8 // bits
     d = codes.shape[-1]
     if d % per:
         raise ValueError(f"cannot pack {d} codes of {bits} bits into whole bytes")
-    c = codes.to(torch.uint8).reshape(*codes.shape[:-1], d // per, per)
+    c = _as(codes, torch.uint8).reshape(*codes.shape[:-1], d // per, per)
     out = c[..., 0].clone()
     for i in range(1, per):
         out |= c[..., i] << (bits * i)

@@ -153,14 +153,14 @@ class DenseStorage(Storage):
             self.k = _resized(self.k, cap, 2, shape, self.device, self.dtype)
             self.v = _resized(self.v, cap, 2, shape, self.device, self.dtype)
         assert self.k is not None and self.v is not None
-        self.k[:, :, t:rows].copy_(k)
-        self.v[:, :, t:rows].copy_(v)
+        self.k.narrow(2, t, n).copy_(k)
+        self.v.narrow(2, t, n).copy_(v)
         self._rows = rows
-        return self.k[:, :, :rows], self.v[:, :, :rows]
+        return self.k.narrow(2, 0, rows), self.v.narrow(2, 0, rows)
 
     def policy_keys(self):
         assert self.k is not None
-        return self.k[:, :, :self._rows]
+        return self.k.narrow(2, 0, self._rows)
 
     def commit(self, keep):
         if keep is None:
@@ -168,8 +168,8 @@ class DenseStorage(Storage):
             return
         assert self.k is not None and self.v is not None
         m = keep.numel()
-        self.k[:, :, :m] = self.k.index_select(2, keep)
-        self.v[:, :, :m] = self.v.index_select(2, keep)
+        self.k.narrow(2, 0, m).copy_(self.k.index_select(2, keep))
+        self.v.narrow(2, 0, m).copy_(self.v.index_select(2, keep))
         self.num_tokens = m
 
     def nbytes(self):
@@ -273,7 +273,15 @@ class PackedStorage(Storage):
         self.tokens_stored = 0
         self._h = self._d = self._n = 0
         self._win: tuple[Tensor, Tensor] | None = None
+        self._c: list[Tensor] = []  # the counters during commit
+        self._ranges: dict[int, Tensor] = {}  # n -> arange(n) on the device (constants, not cache state)
         self.ws.release(self)
+
+    def _range(self, n: int) -> Tensor:
+        r = self._ranges.get(n)
+        if r is None:
+            r = self._ranges[n] = torch.arange(n, device=self.device)
+        return r
 
     def _tensors(self) -> tuple[Tensor | None, ...]:
         return (self.kcodes, self.kscale, self.kzero, self.kres, self.gid, self.gtab, self.ctr,
@@ -359,7 +367,7 @@ class PackedStorage(Storage):
             gid = self.gid[:t]
             keys = quant.dequantize(quant.unpack(self.kcodes[:, :t], self.bits), self.kscale.index_select(1, gid),
                                     self.kzero.index_select(1, gid), torch.float32)
-            slots = torch.arange(t, device=self.device)
+            slots = self._range(t)
             residual = self.kres.index_select(1, (slots - nq).clamp(0, self.kres.shape[1] - 1))
             K[0, :, :t] = torch.where((slots < nq)[None, :, None], keys, residual)
             V[0, :, :t] = self._dequant_values(t)
@@ -377,11 +385,15 @@ class PackedStorage(Storage):
         assert self._win is not None
         K, V = self._win
         t, n = self.num_tokens, self._n
+        assert self.ctr is not None
+        # the counters as 0-d tensors while this update changes them, stored back as one tensor
+        self._c = list(self.ctr.unbind())
         if keep is not None:
             old = keep.numel() - n  # the policy keeps the whole current update
             if old < t:
                 self._evict(keep[:old])
         self._append(K[0, :, t:], V[0, :, t:])  # reads the window: release it only afterwards
+        self.ctr = torch.stack(self._c)
         self._win = None
         self.ws.release(self)
 
@@ -396,14 +408,14 @@ class PackedStorage(Storage):
         dev = self.device
         if m == 0:
             self.gtab.zero_()
-            self.ctr = torch.stack([self.ctr[0] * 0, self.ctr[1] * 0, self.ctr[2], self.ctr[3]])
+            self._c[0], self._c[1] = self._c[0] * 0, self._c[1] * 0
             self.num_tokens = 0
             return
-        nq = self.ctr[0]
+        nq = self._c[0]
         is_q = old < nq  # sorted: the quantized survivors come first, then the residual ones
         nq2 = is_q.sum()
         # the residual survivors, old[nq2:], keep their order at the front of the residual
-        src = old.index_select(0, (nq2 + torch.arange(R, device=dev)).clamp(max=m - 1))
+        src = old.index_select(0, (nq2 + self._range(R)).clamp(max=m - 1))
         self.kres.copy_(self.kres.index_select(1, (src - nq).clamp(0, R - 1)))
         self.kcodes[:, :m] = self.kcodes.index_select(1, old)
         g_old = self.gid.index_select(0, old)
@@ -414,14 +426,14 @@ class PackedStorage(Storage):
         order = torch.sort(alive.logical_not().to(torch.int32), stable=True).indices
         self.kscale.copy_(self.kscale.index_select(1, order))
         self.kzero.copy_(self.kzero.index_select(1, order))
-        live = torch.arange(M, device=dev) < ng2
+        live = self._range(M) < ng2
         self.gtab = torch.where(live, torch.stack([count, self.gtab[1]]).index_select(1, order), 0)
         new_id = torch.cumsum(alive, 0) - 1
         self.gid[:m] = torch.where(is_q, new_id.index_select(0, g_old), 0)
         self.vcodes[:, :m] = self.vcodes.index_select(1, old)
         self.vscale[:, :m] = self.vscale.index_select(1, old)
         self.vzero[:, :m] = self.vzero.index_select(1, old)
-        self.ctr = torch.stack([nq2, ng2, self.ctr[2], self.ctr[3]])
+        self._c[0], self._c[1] = nq2, ng2
         self.num_tokens = m
 
     # ---- append: values now, keys in whole groups of G (the rest waits in the residual)
@@ -440,10 +452,10 @@ class PackedStorage(Storage):
 
         # pending keys: the residual's nres valid rows, then the new ones, moved to the front
         R = self.kres.shape[1]
-        nq, ng = self.ctr[0], self.ctr[1]
+        nq, ng = self._c[0], self._c[1]
         nres = t - nq
         P = R + n
-        j = torch.arange(P, device=dev)
+        j = self._range(P)
         pending = torch.cat([self.kres, k.to(self.dtype)], dim=1)
         pending = pending.index_select(1, torch.where(j < nres, j, j - nres + R).clamp(max=P - 1))
         f = (nres + n) // G  # whole groups to quantize now (device); at most P // G
@@ -452,27 +464,26 @@ class PackedStorage(Storage):
         if fmax:
             M = self.gtab.shape[1]
             for _ in range(fmax):
-                self._merge_one(self.ctr[1] + f > M)
-            ng = self.ctr[1]
+                self._merge_one(self._c[1] + f > M)
+            ng = self._c[1]
             blocks = pending[:, :fmax * G].reshape(h, fmax, G, d)
             codes, scale, zero = quant.quantize(blocks, bits, dim=2)
             packed = quant.pack(codes.reshape(h, fmax * G, d), bits)
-            rel = torch.arange(self.cap, device=dev) - nq
+            rel = self._range(self.cap) - nq
             put = (rel >= 0) & (rel < f * G)
             rel = rel.clamp(0, fmax * G - 1)
             self.kcodes.copy_(torch.where(put[None, :, None], packed.index_select(1, rel), self.kcodes))
             self.gid.copy_(torch.where(put, ng + rel // G, self.gid))
-            pos = torch.arange(M, device=dev) - ng
+            pos = self._range(M) - ng
             new = (pos >= 0) & (pos < f)
             pos = pos.clamp(0, fmax - 1)
             self.kscale.copy_(torch.where(new[None, :, None], scale[:, :, 0].index_select(1, pos), self.kscale))
             self.kzero.copy_(torch.where(new[None, :, None], zero[:, :, 0].index_select(1, pos), self.kzero))
-            fresh = torch.tensor([G, 0], device=dev, dtype=torch.long)[:, None]
-            self.gtab = torch.where(new, fresh, self.gtab)
+            self.gtab = torch.stack([torch.where(new, G, self.gtab[0]), torch.where(new, 0, self.gtab[1])])
             first = f * G
             nq, ng = nq + first, ng + f
-        self.kres.copy_(pending.index_select(1, (first + torch.arange(R, device=dev)).clamp(max=P - 1)))
-        self.ctr = torch.stack([nq, ng, self.ctr[2], self.ctr[3]])
+        self.kres.copy_(pending.index_select(1, (first + self._range(R)).clamp(max=P - 1)))
+        self._c[0], self._c[1] = nq, ng
         self.num_tokens = t + n
         self.tokens_stored += n
 
@@ -486,8 +497,8 @@ class PackedStorage(Storage):
         if M < 2:
             return  # one group: nothing to merge (and never needed)
         sizes, gens = self.gtab[0], self.gtab[1]
-        ng = self.ctr[1]
-        i = torch.arange(M - 1, device=dev)
+        ng = self._c[1]
+        i = self._range(M - 1)
         pair = sizes[:-1] + sizes[1:]
         gen = torch.maximum(gens[:-1], gens[1:])
         ok = (i + 1 < ng) & (pair <= G)
@@ -496,11 +507,11 @@ class PackedStorage(Storage):
         do = needed & ok.any()
         size, g_new = pair.index_select(0, best)[0], gen.index_select(0, best)[0] + 1
         best = best[0]
-        a = torch.arange(M, device=dev)
+        a = self._range(M)
         start = torch.where(a < best, sizes, 0).sum()
         w = min(G, S)
-        rows = (start + torch.arange(w, device=dev)) % S  # distinct slots (w <= S)
-        member = torch.arange(w, device=dev) < size
+        rows = (start + self._range(w)) % S  # distinct slots (w <= S)
+        member = self._range(w) < size
         gid = self.gid.index_select(0, rows)
         old_codes = self.kcodes.index_select(1, rows)
         x = quant.dequantize(quant.unpack(old_codes, self.bits), self.kscale.index_select(1, gid),
@@ -518,8 +529,9 @@ class PackedStorage(Storage):
         tab = torch.where(a >= ng - 1, 0, tab)
         self.gtab = torch.where(do, tab, self.gtab)
         self.gid.sub_((do & (self.gid > best)).long())
-        self.ctr = torch.stack([self.ctr[0], ng - do.long(), self.ctr[2] + torch.where(do, size, 0),
-                                torch.where(do, torch.maximum(self.ctr[3], g_new), self.ctr[3])])
+        self._c[1] = ng - do.long()
+        self._c[2] = self._c[2] + torch.where(do, size, 0)
+        self._c[3] = torch.where(do, torch.maximum(self._c[3], g_new), self._c[3])
 
 
 # The storage registry: kind (specs.storage_kind) -> class.

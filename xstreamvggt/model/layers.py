@@ -82,12 +82,17 @@ class Attention(nn.Module):
             q, k = self.rope(q, pos), self.rope(k, pos)
         # Under autocast the LayerNorm/RoPE outputs are float32 while v is in the compute
         # dtype; align them so the cache stores one dtype (sdpa would cast anyway).
-        q, k = q.to(v.dtype), k.to(v.dtype)
+        if q.dtype != v.dtype:
+            q, k = q.to(v.dtype), k.to(v.dtype)
         if caches is None:
             out = F.scaled_dot_product_attention(q, k, v)
         else:
             out = _cached_attention(q, k, v, caches)
         return self.proj(out.transpose(1, 2).reshape(B, N, C))
+
+
+def _as(x: Tensor, dtype: torch.dtype) -> Tensor:
+    return x if x.dtype == dtype else x.to(dtype)
 
 
 def _cached_attention(q: Tensor, k: Tensor, v: Tensor, caches: Sequence[LayerCache]) -> Tensor:
@@ -103,7 +108,7 @@ def _cached_attention(q: Tensor, k: Tensor, v: Tensor, caches: Sequence[LayerCac
     windows = [cache.update(k[b:b + 1], v[b:b + 1]) for b, cache in enumerate(caches)]
     if B == 1:
         K, V = windows[0]
-        out = F.scaled_dot_product_attention(q, K.to(q.dtype), V.to(q.dtype))
+        out = F.scaled_dot_product_attention(q, _as(K, q.dtype), _as(V, q.dtype))
     else:
         lengths = [K.shape[2] for K, _ in windows]
         longest = max(lengths)
@@ -113,8 +118,8 @@ def _cached_attention(q: Tensor, k: Tensor, v: Tensor, caches: Sequence[LayerCac
                        for (K, V), n in zip(windows, lengths)]
             keys = torch.arange(longest, device=q.device)
             mask = torch.stack([keys < n for n in lengths])[:, None, None, :]  # [B, 1, 1, T]
-        K = torch.cat([K for K, _ in windows]).to(q.dtype)
-        V = torch.cat([V for _, V in windows]).to(q.dtype)
+        K = _as(torch.cat([K for K, _ in windows]), q.dtype)
+        V = _as(torch.cat([V for _, V in windows]), q.dtype)
         out = F.scaled_dot_product_attention(q, K, V, attn_mask=mask)
     for b, cache in enumerate(caches):
         cache.after_attention(q[b:b + 1])

@@ -58,8 +58,8 @@ class RotaryPositionEmbedding2D(nn.Module):
     def __init__(self, base: float = 100.0) -> None:
         super().__init__()
         self.base = float(base)
-        # (rows, cols, num_special, half, device, dtype) -> (cos, sin) per axis, [1, 1, N, half] each
-        self._tables: dict[tuple, tuple[tuple[Tensor, Tensor], tuple[Tensor, Tensor]]] = {}
+        # (rows, cols, num_special, D, device, dtype) -> (cos, signed sin, swap), see `_grid_tables`
+        self._tables: dict[tuple, tuple[Tensor, Tensor, Tensor]] = {}
 
     def _cos_sin(self, coord: Tensor, dim: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         """cos/sin `[B, 1, N, dim]` for integer coordinates `coord` `[B, N]`."""
@@ -69,13 +69,25 @@ class RotaryPositionEmbedding2D(nn.Module):
         angles = torch.cat([angles, angles], dim=-1).to(dtype)
         return angles.cos()[:, None], angles.sin()[:, None]
 
-    def _grid_tables(self, grid: GridPositions, half: int, device: torch.device,
-                     dtype: torch.dtype) -> tuple[tuple[Tensor, Tensor], tuple[Tensor, Tensor]]:
-        key = (grid.rows, grid.cols, grid.num_special, half, str(device), dtype)
+    def _grid_tables(self, grid: GridPositions, head_dim: int, device: torch.device,
+                     dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+        """Both axes folded into one rotation over the whole head: `x * cos + x[..., swap] * sin`
+        with cos, sin `[1, 1, N, D]` and `swap` `[D]` exchanging the two quarters of each half; the
+        rotate-half sign lives in `sin` (negation is exact, so this is bit-identical to rotating
+        each half on its own)."""
+        key = (grid.rows, grid.cols, grid.num_special, head_dim, str(device), dtype)
         tables = self._tables.get(key)
         if tables is None:
+            half, quarter = head_dim // 2, head_dim // 4
             pos = patch_positions(grid.rows, grid.cols, grid.num_special, 1, device=device)
-            tables = (self._cos_sin(pos[..., 0], half, dtype), self._cos_sin(pos[..., 1], half, dtype))
+            (cos_r, sin_r), (cos_c, sin_c) = (self._cos_sin(pos[..., a], half, dtype) for a in (0, 1))
+            sign = torch.ones(half, device=device, dtype=dtype)
+            sign[:quarter] = -1
+            cos = torch.cat([cos_r, cos_c], dim=-1)
+            sin = torch.cat([sin_r * sign, sin_c * sign], dim=-1)
+            q = torch.arange(quarter, device=device)
+            swap = torch.cat([q + quarter, q, q + 3 * quarter, q + half])
+            tables = (cos, sin, swap)
             self._tables[key] = tables
         return tables
 
@@ -90,12 +102,14 @@ class RotaryPositionEmbedding2D(nn.Module):
             raise ValueError(f"2D RoPE needs head_dim divisible by 4, got {x.shape[-1]}")
         work = torch.float64 if x.dtype == torch.float64 else torch.float32
         half = x.shape[-1] // 2
-        xw = x.to(work)
+        xw = x if x.dtype == work else x.to(work)
         if isinstance(pos, GridPositions):
-            tables = self._grid_tables(pos, half, x.device, work)
+            cos, sin, swap = self._grid_tables(pos, x.shape[-1], x.device, work)
+            out = xw * cos + xw.index_select(-1, swap) * sin
         else:
             tables = (self._cos_sin(pos[..., 0], half, work), self._cos_sin(pos[..., 1], half, work))
-        parts = []
-        for (cos, sin), xa in zip(tables, xw.split(half, dim=-1)):
-            parts.append(xa * cos + _rotate_half(xa) * sin)
-        return torch.cat(parts, dim=-1).to(x.dtype)
+            parts = []
+            for (cos, sin), xa in zip(tables, xw.split(half, dim=-1)):
+                parts.append(xa * cos + _rotate_half(xa) * sin)
+            out = torch.cat(parts, dim=-1)
+        return out if out.dtype == x.dtype else out.to(x.dtype)
