@@ -60,7 +60,9 @@ with torch.no_grad():
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
         model.step(x, caches)
 names = [e.name for e in prof.events() if e.name.startswith("aten::")]
-top = [e.name for e in prof.events() if e.name.startswith("aten::") and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::"))]
+def is_top(e):
+    return e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")
+top = [e.name for e in prof.events() if e.name.startswith("aten::") and is_top(e)]
 print(json.dumps({"ops": len(names), "top_ops": len(top), "syncs": sum(names.count(s) for s in sync),
                   "sync_kinds": sorted({s for s in sync if s in names}), "ms": wall * 1e3,
                   "lengths": caches[0].global_lengths()}))

@@ -41,9 +41,10 @@ def test_efficiency_cli_measures_bounded_vs_full_and_marks_oom(tmp_path, tiny_di
     tpf = report["tokens_per_frame"]
     assert tpf == 17  # 3x4 patches + camera + 4 registers at 42x56
     assert [p["frames"] for p in full["points"]] == [2, 4, 8]
-    # the full cache grows linearly with frames; the bounded one (40 tokens per layer) grows far less
+    # the full cache grows linearly with frames (its capacity x1.5 geometrically, so within 1.5x of
+    # linear); the bounded one (40 tokens per layer) grows far less
     f = {p["frames"]: p["cache_bytes"] for p in full["points"]}
-    assert f[8] == 4 * f[2] > 0
+    assert 4 * f[2] <= f[8] <= 1.5 * 4 * f[2] and f[2] > 0
     b = {p["frames"]: p["cache_bytes"] for p in bounded["points"]}
     assert b[8] < f[8] and b[8] - b[4] < (f[8] - f[4]) / 2
     for r in report["runs"]:

@@ -21,7 +21,8 @@ update makes no host round trip. `nbytes()` is what the tensors occupy.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
@@ -442,7 +443,7 @@ class PackedStorage(Storage):
         assert self.kres is not None and self.gid is not None and self.gtab is not None and self.ctr is not None
         assert self.vcodes is not None and self.vscale is not None and self.vzero is not None
         h, n, d = k.shape
-        G, bits, dev = self.G, self.bits, self.device
+        G, bits = self.G, self.bits
         t = self.num_tokens
         gv = value_group(d, G)
         codes, scale, zero = quant.quantize(v.reshape(h, n, d // gv, gv), bits, dim=-1)
@@ -492,7 +493,7 @@ class PackedStorage(Storage):
         its tokens; otherwise leave everything as it is. Fixed shapes, no host round trip."""
         assert self.kcodes is not None and self.kscale is not None and self.kzero is not None
         assert self.gid is not None and self.gtab is not None and self.ctr is not None
-        G, S, dev = self.G, self.cap, self.device
+        G, S = self.G, self.cap
         M = self.gtab.shape[1]
         if M < 2:
             return  # one group: nothing to merge (and never needed)

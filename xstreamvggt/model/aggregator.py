@@ -76,10 +76,14 @@ class Aggregator(nn.Module):
 
     def _special_tokens(self, caches: Sequence[StreamCache], dtype: torch.dtype) -> Tensor:
         """Camera + register tokens `[B, 1 + R, C]`, variant 0 for streams at their first frame."""
-        variant = torch.tensor([0 if c.frames_seen == 0 else 1 for c in caches],
-                               device=self.camera_token.device)
-        cam = self.camera_token[0, variant]  # [B, 1, C]
-        reg = self.register_token[0, variant]  # [B, R, C]
+        variants = [0 if c.frames_seen == 0 else 1 for c in caches]
+        if len(set(variants)) == 1:  # the usual case: one slice for the batch, no index tensor to upload
+            v = variants[0]
+            cam = self.camera_token[:, v].expand(len(caches), -1, -1)  # [B, 1, C]
+            reg = self.register_token[:, v].expand(len(caches), -1, -1)  # [B, R, C]
+        else:
+            cam = torch.cat([self.camera_token[:, v] for v in variants])
+            reg = torch.cat([self.register_token[:, v] for v in variants])
         return torch.cat([cam, reg], dim=1).to(dtype)
 
     def forward_step(self, images: Tensor, caches: Sequence[StreamCache],

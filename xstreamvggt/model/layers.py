@@ -7,7 +7,7 @@ Token layout everywhere: `[B, N, C]` (batch, tokens, channels).
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -115,7 +115,7 @@ def _cached_attention(q: Tensor, k: Tensor, v: Tensor, caches: Sequence[LayerCac
         mask = None
         if min(lengths) != longest:
             windows = [(F.pad(K, (0, 0, 0, longest - n)), F.pad(V, (0, 0, 0, longest - n)))
-                       for (K, V), n in zip(windows, lengths)]
+                       for (K, V), n in zip(windows, lengths, strict=True)]
             keys = torch.arange(longest, device=q.device)
             mask = torch.stack([keys < n for n in lengths])[:, None, None, :]  # [B, 1, 1, T]
         K = _as(torch.cat([K for K, _ in windows]), q.dtype)

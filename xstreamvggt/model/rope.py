@@ -109,7 +109,7 @@ class RotaryPositionEmbedding2D(nn.Module):
         else:
             tables = (self._cos_sin(pos[..., 0], half, work), self._cos_sin(pos[..., 1], half, work))
             parts = []
-            for (cos, sin), xa in zip(tables, xw.split(half, dim=-1)):
+            for (cos, sin), xa in zip(tables, xw.split(half, dim=-1), strict=True):
                 parts.append(xa * cos + _rotate_half(xa) * sin)
             out = torch.cat(parts, dim=-1)
         return out if out.dtype == x.dtype else out.to(x.dtype)
