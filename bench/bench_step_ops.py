@@ -111,6 +111,14 @@ def main() -> None:
         "",
         table(header, rows),
         "",
+        "Reading: the host syncs of the packed cache are gone (0 per frame, and `torch._dynamo.explain` "
+        "finds 0 graph breaks: tests/test_cache_graph.py), and the 16-bit step dispatches 1.4-1.5x fewer "
+        "ops (RoPE tables cached and folded into one rotation, no-op casts skipped). The packed INT4 step "
+        "dispatches slightly MORE eager ops than before (~0.93x): the fixed-shape bookkeeping (masks, "
+        "gathers, a merge pass per update that is a no-op unless needed) replaces fewer, host-synchronising, "
+        "data-dependent ops. The issue's >= 3x target is not met in eager mode; the graph-break-free step "
+        "is what lets `torch.compile` (CUDA graphs on a GPU) fuse these small ops.",
+        "",
     ])
     write("step_ops", text)
 

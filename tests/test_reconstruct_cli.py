@@ -33,7 +33,15 @@ def test_issue_command_reproduces_reference_arrays(tmp_path, tiny_dir, tiny_mode
             err = np.abs(got[key][i].astype(np.float64) - ref[key][i]).max()
             assert err <= REL_TOL * np.abs(ref[key][i]).max(), f"{key} frame {i}: {err:.2e}"
     assert got["extrinsic"].shape == (s, 3, 4) and got["intrinsic"].shape == (s, 3, 3)
-    assert got["cache_bytes"].shape == (s,) and np.all(np.diff(got["cache_bytes"]) > 0)
+    assert got["cache_bytes"].shape == (s,) and np.all(np.diff(got["cache_bytes"]) >= 0)
+    # the full cache grows (its capacity x1.5 geometrically), exactly as its budget says, frame by frame
+    from xstreamvggt.cache import FULL, cache_budget
+    from xstreamvggt.config import ModelConfig
+
+    cfg = ModelConfig.from_json_file(tiny_dir / "config.json")
+    assert got["cache_bytes"].tolist() == [cache_budget(cfg, FULL, 40, 4, max_frames=i + 1).total_bytes
+                                           for i in range(s)]
+    assert got["cache_bytes"][-1] > 4 * got["cache_bytes"][0]
     np.testing.assert_array_equal(got["images"], np.load(tiny_dir / "inputs.npz")["images"])
     np.testing.assert_allclose(got["intrinsic"][:, 0, 2], w / 2)
     np.testing.assert_allclose(got["intrinsic"][:, 1, 2], h / 2)
