@@ -54,9 +54,12 @@ def test_full_needs_max_frames_and_grows_linearly():
     with pytest.raises(ValueError, match="max_frames"):
         cache_budget(BIG, cfg, TPF)
     b1 = cache_budget(BIG, cfg, TPF, max_frames=1).total_bytes
-    b10 = cache_budget(BIG, cfg, TPF, max_frames=10).total_bytes
-    assert b10 == 10 * b1
-    assert 95e9 < cache_budget(BIG, cfg, TPF, max_frames=1000).total_bytes < 110e9  # ~100 MB a frame
+    b10 = cache_budget(BIG, cfg, TPF, max_frames=10)
+    # x1.5 geometric capacity: rows 1041, 2082, 3123, 4685, 7028, 10542 for the 10 x 1041 needed;
+    # the camera trunk 1, 2, 3, 5, 8, 12, 18, 27, 41 for 40 steps
+    assert b10.parts == {"global.kv": 24 * 2 * 16 * 10542 * 64 * 2, "camera.kv": 4 * 2 * 16 * 41 * 128 * 2}
+    assert 10 * b1 <= b10.total_bytes <= 1.5 * 10 * b1  # linear within the growth factor
+    assert 95e9 < cache_budget(BIG, cfg, TPF, max_frames=1000).total_bytes < 1.5 * 110e9  # ~100 MB a frame, x1.5
 
 
 def test_bounded_budget_is_the_limit_of_the_per_frame_formula():
@@ -89,7 +92,8 @@ def test_real_caches_of_the_big_model_match_the_budget():
     bound = cache_budget(BIG, cfg, TPF, 2)
     glob = sum(c.nbytes() for c in sc.global_layers) + sc.workspace.nbytes()
     assert glob == sum(v for k, v in bound.parts.items() if not k.startswith("camera"))  # globals full
-    assert sc.nbytes() < bound.total_bytes  # the camera trunk fills up only after 512 frames
+    # static shapes: every buffer, the camera trunk's too, has its final size from the first frame
+    assert sc.nbytes() == bound.total_bytes
 
 
 def test_cli_text_and_json(capsys):
@@ -151,3 +155,33 @@ def test_budget_and_cache_refuse_settings_they_cannot_size():
     # otherwise fail in the middle of the first frame's attention
     with pytest.raises(ValueError, match="fake_quant needs head_dim 64"):
         build_stream_cache(BIG, CacheConfig("xstream", 100, kv_bits=4, group_size=100, fake_quant=True))
+
+
+def test_budget_and_its_command_load_no_torch():
+    code = ("import sys\n"
+            "import xstreamvggt.cache.budget\n"
+            "from xstreamvggt.cli import main\n"
+            "assert main(['budget', '--json']) == 0\n"
+            "assert main(['budget', '--cache', 'full', '--max-frames', '3', '--kv-bits', '16']) == 0\n"
+            "print('torch' in sys.modules)\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_one_registry_per_kind_covers_every_setting():
+    from xstreamvggt.cache.config import POLICIES
+    from xstreamvggt.cache.policy import POLICIES as POLICY_CLASSES
+    from xstreamvggt.cache.specs import POLICY_SPECS, STORAGE_SPECS, storage_kind
+    from xstreamvggt.cache.storage import STORAGES
+
+    assert set(POLICY_CLASSES) == set(POLICY_SPECS) == set(POLICIES)
+    assert all(cls.name == name for name, cls in POLICY_CLASSES.items())
+    assert set(STORAGES) == set(STORAGE_SPECS)
+    kinds = {storage_kind(CacheConfig(kv_bits=b, fake_quant=f), q) for b in (4, 16) for f in (False, True)
+             for q in (False, True) if not (f and b == 16)}
+    assert kinds == set(STORAGES)
+    # the factory builds the kind the budget sizes
+    sc = build_stream_cache(BIG, CacheConfig("xstream", 2048, kv_bits=4))
+    assert type(sc.global_layers[0].storage) is STORAGES["packed"]
+    assert type(sc.camera_layers[0].storage) is STORAGES["dense"]
