@@ -44,7 +44,7 @@ CPU_DEFAULT_CAPACITY = 2 * GiB
 
 def load_model_from(cfg: ServerConfig, device) -> Any:
     """Load the configured model onto `device` in eval mode (weights loaded once, shared)."""
-    model = cfg.model.load(device)
+    model = cfg.model.load(device, dtype=cfg.dtype)
     if cfg.model.untrained:
         event("model_untrained", level=logging.WARNING, model=cfg.model.name, warning=UNTRAINED_WARNING)
     return model
@@ -83,8 +83,6 @@ class XsvServer:
             torch.set_num_threads(cfg.torch_threads)
 
         self.device = resolve_device(cfg.device) if model is None else next(model.parameters()).device
-        if self.device.type != "cuda" and cfg.dtype != "float32":
-            raise ValueError(f"--dtype {cfg.dtype} needs a CUDA device; on {self.device.type} use float32")
         self.model = model if model is not None else load_model_from(cfg, self.device)
         self.capacity = measure_capacity(cfg, self.device)
         self.metrics = Metrics()

@@ -313,7 +313,7 @@ def test_serve_command_reports_bad_setup_in_one_line(tmp_path, tiny_dir):
     bad.write_bytes(b"not a safetensors file")
     cases = [
         (["--model-config", str(tiny_dir / "config.json"), "--weights", str(bad)], "safetensors"),
-        (["--random-model", "tiny", "--device", "cpu", "--dtype", "bfloat16"], "CUDA"),
+        (["--random-model", "tiny", "--device", "cuda:99", "--dtype", "bfloat16"], "CUDA"),
         (["--random-model", "nope"], "preset"),
     ]
     for args, text in cases:

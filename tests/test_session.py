@@ -130,11 +130,37 @@ def test_frame_size_rules(model, images):
                       [images[0], np.zeros((3, 56, 98), np.float32)])
 
 
-def test_half_precision_needs_cuda(model):
-    with pytest.raises(ValueError, match="CUDA"):
+def test_session_dtype_is_the_models_weight_dtype(model, tiny_dir):
+    assert StreamingSession(model).dtype == torch.float32
+    with pytest.raises(ValueError, match=r"dtype bfloat16 differs from the model's weights \(float32\).*load_model"):
         StreamingSession(model, dtype="bfloat16")
     with pytest.raises(ValueError, match="dtype"):
         StreamingSession(model, dtype="int8")
+    half = load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors",
+                      dtype="bfloat16")
+    assert StreamingSession(half).dtype == torch.bfloat16  # on CPU too
+    assert StreamingSession(half, dtype="bf16").dtype == torch.bfloat16
+    with pytest.raises(ValueError, match="differs"):
+        StreamingSession(half, dtype="float32")
+
+
+@pytest.mark.parametrize("dtype,tol", [("bfloat16", 0.1), ("float16", 0.01)])
+def test_native_half_weights_give_the_autocast_numbers(model, images, ref, tiny_dir, dtype, tol):
+    """Weights stored in the half dtype at load time == autocast over float32 weights, bit for bit
+    (autocast rounds each weight the same way), and stay close to the float32 reference."""
+    from xstreamvggt.cache import build_stream_cache
+
+    half = load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors", dtype=dtype)
+    session = StreamingSession(half, FULL)
+    cache = build_stream_cache(model.cfg, FULL, "cpu", session.dtype)
+    for i in range(3):
+        r = session.step(images[i])
+        auto = model.step(torch.from_numpy(images[i:i + 1]), [cache], dtype=session.dtype)
+        np.testing.assert_array_equal(r.depth, auto.depth[0, ..., 0].numpy())
+        np.testing.assert_array_equal(r.world_points, auto.world_points[0].numpy())
+        np.testing.assert_array_equal(r.pose_enc, auto.pose_enc[0].numpy())
+        for key, ours in (("depth", r.depth[..., None]), ("world_points", r.world_points), ("pose_enc", r.pose_enc)):
+            assert 0 < _rel_err(ours, ref[key][i]) < tol, key
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.bfloat16, 0.1), (torch.float16, 0.01)])
@@ -180,7 +206,8 @@ def test_session_device_and_cache_config_are_checked(model):
         StreamingSession(model, cache_config={"policy": "xstream"})
     # a model on the second GPU: a bare 'cuda' means its GPU, another index is refused (no CUDA
     # needed: caches allocate lazily, and the stand-in has what the session reads)
-    on_gpu1 = SimpleNamespace(device=torch.device("cuda:1"), cfg=model.cfg, camera_head=model.camera_head,
+    on_gpu1 = SimpleNamespace(device=torch.device("cuda:1"), cfg=model.cfg, aggregator=model.aggregator,
+                              camera_head=model.camera_head,
                               depth_head=model.depth_head, point_head=model.point_head)
     assert StreamingSession(on_gpu1, device="cuda").device == torch.device("cuda:1")
     assert StreamingSession(on_gpu1).device == torch.device("cuda:1")

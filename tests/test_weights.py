@@ -100,7 +100,7 @@ def test_track_head_weights_are_reported_unused_not_dropped(tmp_path, tiny_sd, t
     sd = dict(tiny_sd)
     sd["track_head.feature_extractor.norm.weight"] = torch.ones(256)
     sd["track_head.tracker.proj.weight"] = torch.ones(10, 10)
-    with caplog.at_level(logging.WARNING, logger="xstreamvggt.weights"):
+    with caplog.at_level(logging.INFO, logger="xstreamvggt.weights"):
         model = load_model(model_config=tiny_cfg, weights=_write_variant(tmp_path, sd, "track"))
     assert sorted(model.unused_checkpoint_keys) == ["track_head.feature_extractor.norm.weight",
                                                     "track_head.tracker.proj.weight"]
@@ -206,7 +206,7 @@ def test_serving_loads_leave_the_track_head_out_and_report_its_weights(tmp_path,
     config = tmp_path / "with_track.json"
     config.write_text(json.dumps(cfg.to_dict()))
 
-    with_track = load_model(model_config=config, weights=weights)
+    with_track = load_model(model_config=config, weights=weights, track_head=True)
     assert with_track.track_head is not None and with_track.unused_checkpoint_keys == []
     served = ModelSource(model_config=config, weights=weights).load("cpu")
     assert served.track_head is None
@@ -214,3 +214,68 @@ def test_serving_loads_leave_the_track_head_out_and_report_its_weights(tmp_path,
     assert track_keys and sorted(served.unused_checkpoint_keys) == track_keys
     for k, v in served.state_dict().items():
         assert torch.equal(v, sd[k]), k
+
+
+def test_load_model_leaves_the_track_head_out_by_default(tmp_path, tiny_cfg):
+    """Opt-in track head: the official key names load with it, and are skipped (listed) without it."""
+    from safetensors.torch import save_file
+
+    from xstreamvggt.config import TrackHeadConfig
+    from xstreamvggt.model.streamvggt import build_model
+
+    cfg = tiny_cfg.with_(track_head=TrackHeadConfig(dim_in=256, features=16, hidden_size=64))
+    sd = {k: v.contiguous() for k, v in build_model(cfg).state_dict().items()}
+    weights = tmp_path / "with_track.safetensors"
+    save_file(sd, str(weights))
+    default = load_model(model_config=cfg, weights=weights)
+    assert default.track_head is None
+    assert not any(k.startswith("track_head.") for k in default.state_dict())
+    assert sorted(default.unused_checkpoint_keys) == sorted(k for k in sd if k.startswith("track_head."))
+    opted = load_model(model_config=cfg, weights=weights, track_head=True)
+    assert opted.track_head is not None and opted.unused_checkpoint_keys == []
+    assert torch.equal(opted.state_dict()["track_head.feature_extractor.norm.weight"],
+                       sd["track_head.feature_extractor.norm.weight"])
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_half_precision_load_stores_aggregator_matmul_weights_in_half(tiny_dir, dtype):
+    from torch import nn
+
+    from xstreamvggt.precision import model_dtype, weight_bytes
+
+    cfg, path = tiny_dir / "config.json", tiny_dir / "weights.safetensors"
+    fp32 = load_model(model_config=cfg, weights=path)
+    half = load_model(model_config=cfg, weights=path, dtype=str(dtype).removeprefix("torch."))
+    assert model_dtype(fp32) == torch.float32 and model_dtype(half) == dtype
+    matmul = {f"aggregator.{m}.{p}" for m, mod in half.aggregator.named_modules()
+              if isinstance(mod, (nn.Linear, nn.Conv2d)) for p, _ in mod.named_parameters(recurse=False)}
+    assert "aggregator.global_blocks.0.attn.qkv.weight" in matmul
+    assert "aggregator.patch_embed.patch_embed.proj.weight" in matmul
+    ref = fp32.state_dict()
+    for name, p in half.named_parameters():
+        if name in matmul:
+            assert p.dtype == dtype, name
+            assert torch.equal(p, ref[name].to(dtype)), name  # rounded once, at load
+        else:  # norms, LayerScales, learned tokens, positional table, all heads
+            assert p.dtype == torch.float32, name
+            assert torch.equal(p, ref[name]), name
+    for name in ("aggregator.global_blocks.0.norm1.weight", "aggregator.frame_blocks.0.ls1.gamma",
+                 "aggregator.camera_token", "aggregator.patch_embed.pos_embed", "camera_head.trunk.0.attn.qkv.weight",
+                 "depth_head.projects.0.weight"):
+        assert dict(half.named_parameters())[name].dtype == torch.float32, name
+    n_half = sum(ref[k].numel() for k in matmul)
+    assert weight_bytes(half) == {torch.float32: sum(p.numel() for p in fp32.parameters()) * 4 - n_half * 4,
+                                  dtype: n_half * 2}
+
+
+def test_model_source_loads_in_the_requested_dtype_without_track_head(tiny_dir):
+    from xstreamvggt.precision import model_dtype
+    from xstreamvggt.weights import ModelSource
+
+    assert ModelSource(random_preset="tiny").load("cpu", dtype="bfloat16").aggregator.frame_blocks[0].attn.qkv \
+        .weight.dtype == torch.bfloat16
+    served = ModelSource(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors")
+    assert model_dtype(served.load("cpu", dtype="float16")) == torch.float16
+    assert model_dtype(served.load("cpu")) == torch.float32
+    with pytest.raises(ValueError, match="unsupported dtype"):
+        served.load("cpu", dtype="int8")

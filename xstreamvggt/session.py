@@ -14,20 +14,11 @@ import numpy as np
 import torch
 
 from .cache import FULL, CacheConfig, StreamCache, build_stream_cache
+from .compile import CompiledStep, compile_step, compiled_step_of
 from .geometry import pose_encoding_to_camera
+from .precision import dtype_name, model_dtype, parse_dtype
 
-_DTYPES = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
-           "float16": torch.float16, "fp16": torch.float16, "half": torch.float16}
-
-
-def parse_dtype(dtype: str | torch.dtype) -> torch.dtype:
-    """'float32' | 'bfloat16' | 'float16' (or the torch dtype) -> torch dtype."""
-    if isinstance(dtype, torch.dtype):
-        if dtype in _DTYPES.values():
-            return dtype
-    elif str(dtype).lower() in _DTYPES:
-        return _DTYPES[str(dtype).lower()]
-    raise ValueError(f"unsupported dtype {dtype!r}; choose float32, bfloat16 or float16")
+__all__ = ["FrameResult", "StreamingSession", "step_sessions", "parse_dtype", "compile_step", "CompiledStep"]
 
 
 @dataclass
@@ -63,12 +54,15 @@ class StreamingSession:
     """One stream: its KV caches, its frame size, its frame counter.
 
     model: a `StreamVGGT` (eval mode). cache_config: how the caches are bounded and stored.
-    device: where the caches live (default: the model's device). dtype: 'float32', or on CUDA
-    'bfloat16'/'float16' (autocast for the aggregator; the heads stay float32).
+    device: where the caches live (default: the model's device). dtype: the compute dtype,
+    which is the dtype the model's weights were loaded in (`load_model(..., dtype=...)` or
+    `precision.cast_model`): None takes it from the model, another value is refused.
+    compile: run this model's steps through `compile_step(model)` (torch.compile, one graph
+    per batch size and frame size; shared by every session of the model).
     """
 
     def __init__(self, model: Any, cache_config: CacheConfig = FULL, device: str | torch.device | None = None,
-                 dtype: str | torch.dtype = "float32") -> None:
+                 dtype: str | torch.dtype | None = None, compile: bool = False) -> None:
         if not isinstance(cache_config, CacheConfig):
             raise TypeError(f"cache_config must be a CacheConfig, got {type(cache_config).__name__}")
         self.model = model
@@ -76,9 +70,14 @@ class StreamingSession:
         self.device = _session_device(device, model.device)
         if model.camera_head is None or model.depth_head is None or model.point_head is None:
             raise ValueError("a streaming session needs a model with camera, depth and point heads")
-        self.dtype = parse_dtype(dtype)
-        if self.dtype != torch.float32 and self.device.type != "cuda":
-            raise ValueError(f"dtype {dtype} needs a CUDA device; on {self.device.type} use float32")
+        weights = model_dtype(model)
+        self.dtype = weights if dtype is None else parse_dtype(dtype)
+        if self.dtype != weights:
+            raise ValueError(f"dtype {dtype_name(self.dtype)} differs from the model's weights "
+                             f"({dtype_name(weights)}): load the model in that dtype "
+                             f"(load_model(..., dtype='{dtype_name(self.dtype)}') or --dtype)")
+        if compile:
+            compile_step(model)
         self.cache: StreamCache | None = build_stream_cache(model.cfg, cache_config, self.device, self.dtype)
         self.frame_size: tuple[int, int] | None = None
         # set when a forward pass failed half-way: some layers hold the frame, others do not
@@ -210,8 +209,10 @@ def step_sessions(model: Any, sessions: Sequence[StreamingSession], frames: Sequ
 
     caches = [s.cache for s in sessions]
     indices = [c.frames_seen for c in caches]
+    compiled = compiled_step_of(model)
+    run = model.step if compiled is None or return_tokens else compiled
     try:
-        out = model.step(torch.stack(tensors), caches, return_tokens=return_tokens, dtype=sessions[0].dtype)
+        out = run(torch.stack(tensors), caches, return_tokens=return_tokens, dtype=sessions[0].dtype)
     except BaseException as e:  # incl. KeyboardInterrupt: the caches may hold part of this frame
         for s in sessions:
             s.failed = f"{type(e).__name__}: {e}".splitlines()[0][:200]

@@ -2,8 +2,8 @@
 
 Loading is strict: the checkpoint must hold exactly the model's keys with the model's shapes.
 The one tolerated difference is a checkpoint with `track_head.*` weights for a model built
-without the track head: those tensors are reported as unused (a logged warning with their
-parameter count), never dropped silently.
+without the track head (the default: streaming never runs it): those tensors are skipped and
+reported (`model.unused_checkpoint_keys`, and a logged line with their parameter count).
 """
 
 from __future__ import annotations
@@ -175,8 +175,8 @@ def apply_state_dict(model: torch.nn.Module, sd: Mapping[str, Tensor], source: s
     unused = check_state_dict(expected, sd, source, optional)
     if unused:
         n = sum(sd[k].numel() for k in unused)
-        log.warning("%s: %d tensors (%s parameters) are not used by this model: %s* (it was built without them)",
-                    source, len(unused), f"{n:,}", ", ".join(sorted({k.split('.')[0] for k in unused})))
+        log.info("%s: %d tensors (%s parameters) are not used by this model: %s* (it was built without them)",
+                 source, len(unused), f"{n:,}", ", ".join(sorted({k.split('.')[0] for k in unused})))
     used = {}
     for k, ref in expected.items():
         t = sd[k]
@@ -190,16 +190,22 @@ def apply_state_dict(model: torch.nn.Module, sd: Mapping[str, Tensor], source: s
 
 def load_model(checkpoint: str | os.PathLike | None = None, model_config: ModelConfig | str | os.PathLike | None = None,
                weights: str | os.PathLike | None = None, device: str | torch.device = "cpu",
-               track_head: bool = True):
+               track_head: bool = False, dtype: str | torch.dtype = "float32"):
     """Build a StreamVGGT and load its weights.
 
     Either ``checkpoint`` (a ``.pth/.pt/.safetensors`` path or a hub id like ``lch01/StreamVGGT``;
     the model is the official ``streamvggt-1b`` unless ``model_config`` says otherwise), or
     ``model_config`` (a `ModelConfig`, preset name or json file) with ``weights`` (a file).
     Parameters are allocated once, from the checkpoint (no random init of a second copy).
-    ``track_head=False`` builds the model without the track head (streaming never runs it): its
-    checkpoint weights are then reported as unused, and ~66M parameters stay off the device.
+    The track head is built only with ``track_head=True`` (streaming never runs it): by default
+    its checkpoint weights are skipped (listed in ``model.unused_checkpoint_keys``) and ~66M
+    parameters stay off the device.
+    ``dtype`` ('float32', 'bfloat16', 'float16') is the compute dtype the weights are stored for:
+    in half precision the aggregator's linear/conv weights are half, the rest float32
+    (see `xstreamvggt.precision`).
     """
+    from .precision import cast_model, parse_dtype
+
     from .model.streamvggt import build_model
 
     if checkpoint is not None and weights is not None:
@@ -215,10 +221,12 @@ def load_model(checkpoint: str | os.PathLike | None = None, model_config: ModelC
         if model_config is None:
             raise WeightsError("weights need a model_config (json file or preset name) to build the model")
         path = Path(weights).expanduser()
+    target = parse_dtype(dtype)
     sd = load_state_dict(path)
     model = build_model(cfg, device="cpu", meta="params")
     apply_state_dict(model, sd, source=str(path))
     del sd
+    cast_model(model, target)  # on the CPU, before the move: the device only ever holds the final dtype
     return model.to(device).eval()
 
 
@@ -313,18 +321,22 @@ class ModelSource:
                    f"(random weights, seed {self.seed})"
         return Path(self.weights).name if self.weights else "?"
 
-    def load(self, device: str | torch.device = "cpu"):
-        """The StreamVGGT in eval mode on `device` (ValueError/WeightsError say what is wrong)."""
+    def load(self, device: str | torch.device = "cpu", dtype: str | torch.dtype = "float32"):
+        """The StreamVGGT in eval mode on `device`, weights stored for `dtype` (ValueError/WeightsError
+        say what is wrong). Serving and the CLIs never track points: the track head is left out."""
+        from .precision import cast_model, parse_dtype
+
         self.validate()
+        target = parse_dtype(dtype)
         if self.random_preset is None:
-            # Serving and the CLIs stream frames and never track points: leave the track head out.
             return load_model(checkpoint=self.checkpoint, model_config=self.model_config, weights=self.weights,
-                              device=device, track_head=False)
+                              device=device, track_head=False, dtype=target)
         from .model.streamvggt import build_model
 
         cfg = _config(self.random_preset) if _is_json(self.random_preset) else ModelConfig.preset(self.random_preset)
+        cfg = cfg.with_(track_head=None)
         torch.manual_seed(self.seed)
-        return build_model(cfg, device=device).eval()
+        return cast_model(build_model(cfg, device=device), target).eval()
 
 
 def _is_json(spec: str | os.PathLike) -> bool:

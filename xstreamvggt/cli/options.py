@@ -74,7 +74,8 @@ def add_model_options(group, add: ArgparseAdder = ADD) -> None:
     add(group, "--seed", type=int, default=0, help="seed of the --random-model weights")
     add(group, "--device", default="auto", help="auto (CUDA when available), cpu, cuda or cuda:N")
     add(group, "--dtype", default="float32", choices=DTYPES,
-        help="aggregator compute dtype; bfloat16/float16 need CUDA (the heads stay float32)")
+        help="weights and compute dtype of the aggregator (the heads stay float32); half precision is "
+             "meant for CUDA but also runs on CPU")
 
 
 def model_source_from_args(args: argparse.Namespace) -> "ModelSource":
@@ -108,12 +109,10 @@ def load_model_from_args(args: argparse.Namespace):
 
     source = model_source_from_args(args)
     device = resolve_device(args.device)
-    if args.dtype != "float32" and device.type != "cuda":
-        raise CLIError(f"--dtype {args.dtype} needs a CUDA device; on {device.type} use float32")
     import torch
 
     try:
-        model = source.load(device)
+        model = source.load(device, dtype=args.dtype)
     except (ValueError, OSError) as e:  # WeightsError, unknown preset, unreadable file
         raise CLIError(str(e)) from None
     except torch.OutOfMemoryError:

@@ -81,10 +81,13 @@ class DinoVisionTransformer(nn.Module):
         B, _, H, W = images.shape
         rows, cols = H // self.patch_size, W // self.patch_size
         x = self.patch_embed(images)
-        x = torch.cat([self.cls_token.expand(B, -1, -1).to(x.dtype), x], dim=1)
-        x = x + self.interpolate_pos_encoding(rows, cols).to(x.dtype)
+        # A half-precision projection output meets the float32 tokens and positional table (see
+        # xstreamvggt.precision): the residual stream continues in the wider dtype, as under autocast.
+        dtype = torch.promote_types(x.dtype, self.cls_token.dtype)
+        x = torch.cat([self.cls_token.expand(B, -1, -1).to(dtype), x.to(dtype)], dim=1)
+        x = x + self.interpolate_pos_encoding(rows, cols).to(dtype)
         # Registers go in after the positional embedding, so they get no position.
-        regs = self.register_tokens.expand(B, -1, -1).to(x.dtype)
+        regs = self.register_tokens.expand(B, -1, -1).to(dtype)
         x = torch.cat([x[:, :1], regs, x[:, 1:]], dim=1)
         for block in self.blocks:
             x = block(x)
