@@ -51,6 +51,7 @@ class ServerConfig:
     max_sessions: int = 16
     target_fps: float = 0.0  # frames/s each session should get; 0 disables the compute limit
     calibrate_frames: int = 8  # frames run at startup to measure throughput (compute limit)
+    compile: bool = False  # torch.compile the step (CUDA graphs on CUDA), warmed up at start
 
     # admission queue
     admission_queue_size: int = 16

@@ -134,6 +134,20 @@ class XsvServer:
         return {"device_description": self._description, "measured_fps": self.measured_fps,
                 "device_memory_allocated": self.device_memory_allocated()}
 
+    def warm_up_compiled(self) -> None:
+        """--compile: compile the step for batch sizes 1 and max_batch_size at the default frame size
+        (other buckets compile on first use) and log the time as a `compile_warmup` event."""
+        from xstreamvggt.compile import warm_up_server
+
+        event("compile_warmup", **warm_up_server(self.model, self.cfg.default_cache, self._default_hw(),
+                                                 self.cfg.max_batch_size if self.cfg.batching else 1))
+
+    def _default_hw(self) -> tuple[int, int]:
+        h = w = self.cfg.default_target_size
+        if self.cfg.default_resize_mode == "crop":
+            h = (h * 3 // 4) // 14 * 14  # a typical 4:3 landscape camera
+        return h, w
+
     def calibrate(self) -> float:
         """Measure aggregate frames/s at the default session config (for the compute limit)."""
         from xstreamvggt.session import StreamingSession, step_sessions
@@ -159,6 +173,8 @@ class XsvServer:
     # ---- lifecycle ----
     def start(self) -> "XsvServer":
         cfg = self.cfg
+        if cfg.compile:
+            self.warm_up_compiled()
         if cfg.target_fps > 0:
             self.calibrate()
         interceptors = [BearerTokenInterceptor(cfg.auth_token)] if cfg.auth_token else []

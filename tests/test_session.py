@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -233,3 +235,86 @@ def test_a_failed_step_blocks_the_session_until_reset(model, images, ref):
     s.reset()
     r = s.step(images[0])  # a clean new stream: the official frame 0 again
     assert r.frame_index == 0 and _rel_err(r.depth[..., None], ref["depth"][0]) <= REL_TOL
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("kv_bits", [4, 16])
+def test_steady_state_step_does_not_sync_with_the_host(kv_bits):
+    """Once a bounded cache is full, a frame of B sessions runs without one host synchronisation."""
+    from xstreamvggt.cache import CacheConfig
+    from xstreamvggt.compile import steady_state_frames
+    from xstreamvggt.weights import ModelSource
+
+    model = ModelSource(random_preset="tiny").load("cuda", dtype="bfloat16")
+    cache = CacheConfig(policy="xstream", max_tokens=64, kv_bits=kv_bits, group_size=16, pool_size=4)
+    caches = [StreamingSession(model, cache).cache for _ in range(2)]
+    images = torch.rand(2, 3, 28, 42, device="cuda")
+    for _ in range(steady_state_frames(model.cfg, cache, 28, 42)):
+        model.step(images, caches, dtype=torch.bfloat16)
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        out = model.step(images, caches, dtype=torch.bfloat16)
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert out.depth.shape == (2, 28, 42, 1) and bool(torch.isfinite(out.depth).all())
+
+
+def test_compile_step_is_one_per_model_and_picks_the_device_mode(model):
+    """Bookkeeping only (torch.compile is lazy: nothing compiles until a frame runs)."""
+    from xstreamvggt.compile import compile_step, compiled_step_of, default_mode, steady_state_frames
+    from xstreamvggt.config import ModelConfig
+    from xstreamvggt.model.streamvggt import build_model
+    from xstreamvggt.cache import CacheConfig
+
+    assert default_mode(torch.device("cuda", 0)) == "reduce-overhead" and default_mode(torch.device("cpu")) == "default"
+    fresh = build_model(ModelConfig.preset("tiny"))
+    assert compiled_step_of(fresh) is None
+    s = StreamingSession(fresh, compile=True)
+    compiled = compiled_step_of(fresh)
+    assert compiled is not None and compiled.mode == "default" and compile_step(fresh) is compiled
+    assert "_xsv_compiled_step" not in dict(fresh.named_modules()) and s.dtype == torch.float32
+    with pytest.raises(ValueError, match="already compiled with mode 'default'"):
+        compile_step(fresh, mode="max-autotune")
+    assert compiled_step_of(model) is None  # other models are not affected
+    # frames until a bounded cache is full, plus two steady-state frames (tiny at 28x42: 11 tokens)
+    assert steady_state_frames(fresh.cfg, CacheConfig(max_tokens=64), 28, 42) == 6 + 2
+    assert steady_state_frames(fresh.cfg, FULL, 28, 42) == 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", [
+    "aot_eager",
+    pytest.param("inductor", marks=pytest.mark.xfail(
+        reason="CPU inductor: depth/points match to 1e-7 but pose_enc drifts up to 1.6e-2 from eager over 5 "
+               "frames (aot_eager: exact), suspected mis-ordered cache mutation; open", strict=False)),
+])
+def test_compiled_step_matches_eager_on_cpu(backend):
+    """torch.compile of the step of a bounded INT4 cache on CPU: one bucket (1 session, 28x42), frames
+    until the cache is full and past it, outputs equal to eager within float tolerance. aot_eager checks
+    the capture (dynamo + AOT autograd), inductor adds the generated kernels. Minutes on a small CPU."""
+    from xstreamvggt.cache import CacheConfig
+    from xstreamvggt.compile import compile_step, steady_state_frames
+    from xstreamvggt.config import ModelConfig
+    from xstreamvggt.model.streamvggt import build_model
+
+    tiny = ModelConfig.preset("tiny")  # fewer DINO and camera-trunk blocks: fewer graphs to compile
+    cfg = tiny.with_(dino=replace(tiny.dino, depth=1), camera_head=replace(tiny.camera_head, trunk_depth=1))
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    frames = steady_state_frames(cfg, cache, 28, 42)
+    images = torch.rand(frames, 3, 28, 42, generator=torch.Generator().manual_seed(1))
+    eager = StreamingSession(model, cache)
+    expected = [eager.step(f) for f in images]
+    compile_step(model, backend=backend)
+    compiled = StreamingSession(model, cache, compile=True)
+    for i, frame in enumerate(images):
+        got = compiled.step(frame)
+        for key in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc"):
+            a, b = getattr(got, key), getattr(expected[i], key)
+            assert np.abs(a - b).max() <= 1e-4 * max(1.0, float(np.abs(b).max())), (i, key)
+        assert got.cache_len_global == expected[i].cache_len_global
+    assert compile_step(model).buckets[(1, 28, 42)].frames == frames
+    assert expected[-1].cache_len_global == expected[-2].cache_len_global  # the last frames: steady state

@@ -1,7 +1,10 @@
 """Graph capture of the streaming step: `torch.compile(StreamVGGT.step)`, one graph per bucket.
 
-A bucket is (batch size, frame height, frame width): the shapes a compiled graph is specialised to
-(`dynamic=False`). On CUDA the mode is "reduce-overhead" (inductor kernels replayed as CUDA graphs,
+A bucket is (batch size, frame height, frame width): the input's dimensions are marked static, so every
+bucket gets graphs of its own. Other sizes that change from frame to frame (a KV cache that is still
+filling, the camera-head cache that grows 4 tokens per frame) become symbolic after their first change
+(dynamo's automatic dynamic shapes) instead of recompiling every frame; a cache with static buffers
+compiles once per bucket. On CUDA the mode is "reduce-overhead" (inductor kernels replayed as CUDA graphs,
 which removes the per-kernel launch cost); on CPU it is inductor's "default" (fused C++ kernels, no
 graphs). Code that dynamo cannot trace (host syncs and Python bookkeeping in the KV cache) is a graph
 break: it runs eagerly between compiled pieces, so the step is correct with breaks and gets faster as
@@ -22,9 +25,10 @@ from .cache import CacheConfig
 
 # Attribute of the model under which its CompiledStep lives (one per model, shared by its sessions).
 _ATTR = "_xsv_compiled_step"
-# Graphs kept per compiled code object (default 8): every bucket and every cache fill level before the
-# steady state is one entry; beyond the limit dynamo falls back to eager for new shapes.
-RECOMPILE_LIMIT = 64
+# Graphs kept per compiled code object (torch's default is 8): every bucket and every cache fill level
+# before the steady state is one entry. Beyond the limit dynamo runs that code eagerly, which is what
+# happens today to cache code whose Python-side state (lists of groups) changes every frame.
+RECOMPILE_LIMIT = 32
 
 
 def default_mode(device: torch.device) -> str:
@@ -49,11 +53,13 @@ class CompiledStep:
     Call it like `StreamVGGT.step(images [B, 3, H, W], caches, dtype=...)`; `return_tokens` runs eagerly
     (debug outputs are not worth a graph of their own)."""
 
-    def __init__(self, model: Any, mode: str | None = None) -> None:
+    def __init__(self, model: Any, mode: str | None = None, backend: str = "inductor") -> None:
         self.model = model
-        self.mode = mode or default_mode(model.device)
+        self.backend = backend
+        self.mode = (mode or default_mode(model.device)) if backend == "inductor" else "-"
         _raise_recompile_limit(RECOMPILE_LIMIT)
-        self._fn = torch.compile(model.step, mode=self.mode, dynamic=False)
+        self._fn = torch.compile(model.step, backend=backend, dynamic=None,
+                                 mode=self.mode if backend == "inductor" else None)
         self.buckets: dict[tuple[int, int, int], Bucket] = {}
 
     def __call__(self, images: torch.Tensor, caches: Sequence[Any], return_tokens: bool = False,
@@ -63,6 +69,7 @@ class CompiledStep:
         b, _, h, w = images.shape
         bucket = self.buckets.setdefault((b, h, w), Bucket(b, h, w))
         bucket.frames += 1
+        torch._dynamo.mark_static(images)  # the bucket's shape stays a constant of its graphs
         return self._fn(images, caches, dtype=dtype)
 
     def warm_up(self, cache_config: CacheConfig, shapes: Iterable[tuple[int, int, int]],
@@ -99,11 +106,14 @@ def steady_state_frames(model_cfg: Any, cache_config: CacheConfig, height: int, 
     return math.ceil(cache_config.max_tokens / model_cfg.tokens_per_frame(height, width)) + 2
 
 
-def compile_step(model: Any, mode: str | None = None) -> CompiledStep:
-    """The model's `CompiledStep` (created on first call; `step_sessions` uses it from then on)."""
+def compile_step(model: Any, mode: str | None = None, backend: str = "inductor") -> CompiledStep:
+    """The model's `CompiledStep` (created on first call; `step_sessions` uses it from then on).
+
+    mode: torch.compile mode (default: `default_mode(model.device)`); backend: 'inductor', or a
+    tracing-only backend such as 'eager'/'aot_eager' (checks the capture without generating kernels)."""
     compiled = getattr(model, _ATTR, None)
     if compiled is None:
-        compiled = CompiledStep(model, mode)
+        compiled = CompiledStep(model, mode, backend)
         object.__setattr__(model, _ATTR, compiled)  # a plain attribute, not a submodule
     elif mode is not None and mode != compiled.mode:
         raise ValueError(f"the model is already compiled with mode {compiled.mode!r}, not {mode!r}")
@@ -125,3 +135,17 @@ def _raise_recompile_limit(limit: int) -> None:
 def _synchronize(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+
+
+def warm_up_server(model: Any, cache_config: CacheConfig, frame_hw: tuple[int, int],
+                   max_batch_size: int) -> dict[str, Any]:
+    """Compile `model`'s step for batch sizes 1 and `max_batch_size` at `frame_hw` (H, W); returns the
+    fields of the server's `compile_warmup` log event (mode, per-bucket and total seconds)."""
+    compiled = compile_step(model)
+    h, w = frame_hw
+    shapes = sorted({(1, h, w), (max(1, max_batch_size), h, w)})
+    t0 = time.perf_counter()
+    buckets = compiled.warm_up(cache_config, shapes)
+    return {"mode": compiled.mode, "seconds": round(time.perf_counter() - t0, 3),
+            "buckets": [{"batch_size": b.batch_size, "height": b.height, "width": b.width,
+                         "seconds": round(b.warmup_s or 0.0, 3)} for b in buckets]}

@@ -33,6 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     i.add_argument("--max-frames", type=int, default=None, help="use at most this many frames")
     add_resize_options(i)
     add_cache_options(p.add_argument_group("KV cache"), CACHE_DEFAULTS)
+    p.add_argument("--compile", action="store_true", help="torch.compile the streaming step (the first frames compile)")
     p.set_defaults(func=run)
 
 
@@ -62,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     device = model.device
 
     try:
-        session = StreamingSession(model, cache_cfg, device=device, dtype=args.dtype)
+        session = StreamingSession(model, cache_cfg, device=device, dtype=args.dtype, compile=args.compile)
     except (ValueError, NotImplementedError) as e:
         raise CLIError(f"cannot open a session: {e}") from None
 

@@ -113,6 +113,8 @@ def register(subparsers) -> None:
     add(g, "--target-fps", type=float, default=0.0,
         help="frames/s each session should get; limits sessions to measured_fps / target (0 = off)")
     add(g, "--calibrate-frames", type=int, default=8, help="frames timed at startup for --target-fps")
+    add(g, "--compile", action="store_true", default=False,
+        help="torch.compile the streaming step (CUDA graphs on CUDA), warmed up at start (logged)")
     add(g, "--admission-queue-size", type=int, default=16, help="sessions that may wait for admission")
     add(g, "--admission-timeout", type=float, default=30.0, help="default admission wait, seconds")
     add(g, "--max-admission-timeout", type=float, default=300.0, help="longest admission wait, seconds")
@@ -163,6 +165,7 @@ def config_from_args(args):
             metrics_host=args.metrics_host, metrics_port=args.metrics_port,
             capacity_bytes=args.capacity_bytes, memory_reserve_bytes=args.memory_reserve_bytes,
             max_sessions=args.max_sessions, target_fps=args.target_fps, calibrate_frames=args.calibrate_frames,
+            compile=args.compile,
             admission_queue_size=args.admission_queue_size, admission_timeout_s=args.admission_timeout,
             max_admission_timeout_s=args.max_admission_timeout, retry_after_s=args.retry_after,
             default_cache=cache, max_cache_tokens=args.max_cache_tokens, allow_full_policy=args.allow_full,

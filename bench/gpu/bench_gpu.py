@@ -1,0 +1,311 @@
+"""One-shot GPU benchmark: the 1B model, bf16 weights, xstream INT4 L_max 2048, 1/8/32 sessions, eager vs compiled.
+
+Run through `bench/gpu/run.sh` (which documents the flags). Everything happens in this one process: the
+model is built once (random weights: speed and memory only), then for each mode (eager, then
+`compile_step`) and each session count the sessions stream in lockstep through `step_sessions`, and 8
+sessions stream through the real gRPC server (`XsvServer` on 127.0.0.1, batching worker) sharing the
+model. Per run: frames/s per session and aggregate, p50/p99 frame latency (one `step_sessions` call, or
+one frame's send-to-result time over gRPC), and memory: the peak allocated during the measured frames
+against the prediction weights + sum of the sessions' cache budgets (closed form) + the activation
+workspace measured for that batch size (peak minus allocated, around one steady-state step).
+
+A time budget (default 450 s, for the 8-minute limit on one H100) skips what is left, saying so in the
+table. `--smoke` runs the same code on the tiny preset at a small size (CPU when there is no GPU) and
+writes bench/results/gpu_smoke.md instead of bench/results/gpu.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+BENCH = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(BENCH))
+from _machine import machine  # noqa: E402
+from _report import RESULTS, mib, table, write  # noqa: E402
+
+from xstreamvggt.cache import CacheConfig, cache_budget  # noqa: E402
+from xstreamvggt.compile import compile_step, steady_state_frames  # noqa: E402
+from xstreamvggt.config import ModelConfig  # noqa: E402
+from xstreamvggt.precision import weight_bytes  # noqa: E402
+from xstreamvggt.session import StreamingSession, step_sessions  # noqa: E402
+from xstreamvggt.weights import ModelSource  # noqa: E402
+
+
+@dataclass(frozen=True)
+class Plan:
+    preset: str
+    dtype: str
+    height: int
+    width: int
+    cache: CacheConfig
+    sessions: tuple[int, ...]
+    grpc_sessions: int
+    frames: int  # measured frames per session after the cache reached its steady state
+    budget_s: float
+    out: str
+
+
+FULL_PLAN = Plan("streamvggt-1b", "bfloat16", 392, 518, CacheConfig(policy="xstream", max_tokens=2048, kv_bits=4),
+                 sessions=(1, 8, 32), grpc_sessions=8, frames=16, budget_s=450.0, out="gpu")
+SMOKE_PLAN = Plan("tiny", "bfloat16", 28, 42, CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16,
+                                                          pool_size=4),
+                  sessions=(1, 2), grpc_sessions=2, frames=2, budget_s=1500.0, out="gpu_smoke")
+
+
+@dataclass
+class Row:
+    mode: str
+    path: str
+    sessions: int
+    latencies: list[float] = field(default_factory=list)
+    wall_s: float = 0.0
+    frames_per_session: int = 0
+    peak: int | None = None
+    predicted: int | None = None
+    workspace: int | None = None
+    warmup_s: float | None = None
+    note: str = ""
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def allocated(device: torch.device) -> int | None:
+    return int(torch.cuda.memory_allocated(device)) if device.type == "cuda" else None
+
+
+def reset_peak(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+
+
+def peak(device: torch.device) -> int | None:
+    return int(torch.cuda.max_memory_allocated(device)) if device.type == "cuda" else None
+
+
+def budget_bytes(model_cfg: ModelConfig, plan: Plan, frames: int) -> int:
+    tpf = model_cfg.tokens_per_frame(plan.height, plan.width)
+    dtype_bytes = 4 if plan.dtype == "float32" else 2
+    return cache_budget(model_cfg, plan.cache, tpf, dtype_bytes=dtype_bytes, max_frames=frames).total_bytes
+
+
+def run_in_process(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
+    """n sessions in lockstep through step_sessions: warm-up to the steady state, then plan.frames steps."""
+    device = model.device
+    warm = steady_state_frames(model.cfg, plan.cache, plan.height, plan.width)
+    total = warm + plan.frames
+    sessions = [StreamingSession(model, plan.cache) for _ in range(n)]
+    gen = torch.Generator().manual_seed(n)
+    frames = torch.rand(total, n, 3, plan.height, plan.width, generator=gen)
+    row = Row(mode, "in-process", n, frames_per_session=plan.frames)
+    try:
+        t0 = time.perf_counter()
+        for i in range(warm):  # in compile mode this compiles the bucket
+            step_sessions(model, sessions, list(frames[i]))
+        sync(device)
+        row.warmup_s = time.perf_counter() - t0
+        # the activation workspace of one steady-state step (weights and caches are already allocated)
+        before = allocated(device)
+        reset_peak(device)
+        step_sessions(model, sessions, list(frames[warm]))
+        sync(device)
+        if before is not None:
+            row.workspace = peak(device) - before
+        reset_peak(device)
+        t_start = time.perf_counter()
+        for i in range(warm, total):
+            t0 = time.perf_counter()
+            step_sessions(model, sessions, list(frames[i]))  # returns numpy results: synchronised
+            row.latencies.append(time.perf_counter() - t0)
+        row.wall_s = time.perf_counter() - t_start
+        row.peak = peak(device)
+        if row.workspace is not None:
+            row.predicted = weights + n * budget_bytes(model.cfg, plan, total + 1) + row.workspace
+    finally:
+        for s in sessions:
+            s.close()
+    return row
+
+
+def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
+    """n clients, one thread each, lockstep (next frame after the previous result) through XsvServer."""
+    from xstreamvggt.v1 import reconstruction_pb2 as pb
+    from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+    from xstreamvggt_server.codec import raw_frame
+    from xstreamvggt_server.config import ServerConfig
+    from xstreamvggt_server.main import XsvServer
+
+    import grpc
+
+    device = model.device
+    warm = steady_state_frames(model.cfg, plan.cache, plan.height, plan.width)
+    total = warm + plan.frames
+    cfg = ServerConfig(model=ModelSource(random_preset=plan.preset), device=str(device), dtype=plan.dtype,
+                       host="127.0.0.1", port=0, metrics_port=None, max_sessions=max(16, n),
+                       max_pending_frames=2, capacity_bytes=64 << 30, default_cache=plan.cache,
+                       default_target_size=max(plan.height, plan.width), batching=True, max_batch_size=n,
+                       compile=mode == "compile" and plan.preset == SMOKE_PLAN.preset, idle_timeout_s=120.0)
+    server = XsvServer(cfg, model=model).start()
+    rng = np.random.default_rng(0)
+    clip = rng.integers(0, 256, (total, plan.height, plan.width, 3), dtype=np.uint8)
+    row = Row(mode, "gRPC", n, frames_per_session=plan.frames)
+    lock = threading.Lock()
+    errors: list[str] = []
+    starts: list[float] = []
+    ends: list[float] = []
+
+    def client() -> None:
+        options = [("grpc.max_receive_message_length", 256 << 20), ("grpc.max_send_message_length", 256 << 20)]
+        with grpc.insecure_channel(f"127.0.0.1:{server.port}", options=options) as channel:
+            stub = pb_grpc.ReconstructionStub(channel)
+            got = threading.Semaphore(0)
+            sent: list[float] = []
+            lat: list[float] = []
+
+            def requests():
+                yield pb.ClientMessage(open=pb.SessionOpen(frame_width=plan.width, frame_height=plan.height,
+                                                           resize_mode=pb.RESIZE_MODE_NONE))
+                for i in range(total):
+                    sent.append(time.perf_counter())
+                    yield pb.ClientMessage(frame=raw_frame(clip[i], i))
+                    got.acquire()
+                yield pb.ClientMessage(close=pb.SessionClose())
+
+            try:
+                for msg in stub.Stream(requests()):
+                    kind = msg.WhichOneof("kind")
+                    if kind == "result":
+                        lat.append(time.perf_counter() - sent[len(lat)])
+                        got.release()
+                    elif kind == "status" and msg.status.code != 0:
+                        raise RuntimeError(f"server status {msg.status.code}: {msg.status.message}")
+            except Exception as e:  # noqa: BLE001 - reported in the table
+                with lock:
+                    errors.append(f"{type(e).__name__}: {str(e).splitlines()[0][:120]}")
+                got.release()
+                return
+            with lock:
+                row.latencies.extend(lat[warm:])
+                starts.append(sent[warm] if len(sent) > warm else time.perf_counter())
+                ends.append(time.perf_counter())
+
+    try:
+        threads = [threading.Thread(target=client, name=f"bench-client-{i}") for i in range(n)]
+        reset_peak(device)
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=plan.budget_s)
+    finally:
+        server.stop()
+    if errors:
+        row.note = f"{len(errors)} client(s) failed: {errors[0]}"
+    if starts:
+        row.wall_s = max(ends) - min(starts)
+    row.peak = peak(device)
+    return row
+
+
+def fmt_row(r: Row) -> list:
+    if not r.latencies:
+        return [r.mode, r.path, r.sessions, "-", "-", "-", "-", "-", "-", "-", "-", r.note or "not run"]
+    lat = sorted(r.latencies)
+    p50 = statistics.median(lat) * 1e3
+    p99 = lat[min(len(lat) - 1, int(round(0.99 * (len(lat) - 1))))] * 1e3
+    if r.path == "gRPC":
+        per_session = len(lat) / r.sessions / r.wall_s if r.wall_s else 0.0
+        aggregate = len(lat) / r.wall_s if r.wall_s else 0.0
+    else:
+        per_session = r.frames_per_session / r.wall_s
+        aggregate = per_session * r.sessions
+    mem = "-" if r.peak is None else mib(r.peak)
+    pred = "-" if r.predicted is None else mib(r.predicted)
+    dev = "-" if r.peak is None or r.predicted is None else f"{(r.peak - r.predicted) / r.predicted:+.1%}"
+    ws = "-" if r.workspace is None else mib(r.workspace)
+    warm = "-" if r.warmup_s is None else f"{r.warmup_s:.1f}"
+    return [r.mode, r.path, r.sessions, f"{per_session:.2f}", f"{aggregate:.2f}", f"{p50:.1f}", f"{p99:.1f}",
+            mem, pred, dev, ws, warm, r.note]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--smoke", action="store_true", help="tiny preset at 28x42, writes gpu_smoke.md")
+    p.add_argument("--device", default="auto", help="auto (CUDA when available), cuda, cpu")
+    p.add_argument("--budget-s", type=float, default=None, help="skip what is left after this many seconds")
+    p.add_argument("--no-compile", action="store_true", help="eager only")
+    p.add_argument("--backend", default=None,
+                   help="torch.compile backend (default inductor; --smoke: eager, i.e. dynamo capture without "
+                        "kernel generation, since inductor needs minutes per recompile on a small CPU)")
+    args = p.parse_args(argv)
+    plan = SMOKE_PLAN if args.smoke else FULL_PLAN
+    budget = args.budget_s if args.budget_s is not None else plan.budget_s
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))
+    if device.type != "cuda" and not args.smoke:
+        print("bench/gpu: no CUDA device; run with --smoke for the CPU check", file=sys.stderr)
+        return 2
+    t_begin = time.perf_counter()
+    model = ModelSource(random_preset=plan.preset).load(device, dtype=plan.dtype)
+    weights = sum(weight_bytes(model).values())
+    rows: list[Row] = []
+    modes = ["eager"] if args.no_compile else ["eager", "compile"]
+    backend = args.backend or ("eager" if args.smoke else "inductor")
+    for mode in modes:
+        if mode == "compile":
+            compile_step(model, backend=backend)
+        runs = [("in-process", n) for n in plan.sessions] + [("gRPC", plan.grpc_sessions)]
+        for path, n in runs:
+            if time.perf_counter() - t_begin > budget:
+                rows.append(Row(mode, path, n, note=f"skipped: {budget:.0f} s time budget spent"))
+                continue
+            t0 = time.perf_counter()
+            fn = run_in_process if path == "in-process" else run_grpc
+            try:
+                rows.append(fn(model, plan, mode, n, weights))
+            except torch.OutOfMemoryError:
+                torch.cuda.empty_cache()
+                rows.append(Row(mode, path, n, note="out of GPU memory"))
+            print(f"[{time.perf_counter() - t_begin:6.1f}s] {mode} {path} x{n}: {time.perf_counter() - t0:.1f}s",
+                  file=sys.stderr, flush=True)
+    header = ["mode", "path", "sessions", "frames/s per session", "frames/s aggregate", "p50 ms", "p99 ms",
+              "peak MiB", "predicted MiB", "peak vs predicted", "workspace MiB", "warm-up s", "note"]
+    tpf = model.cfg.tokens_per_frame(plan.height, plan.width)
+    text = f"""# GPU benchmark{' (smoke run: tiny preset, NOT the GPU numbers)' if args.smoke else ''}
+
+Machine: {machine() if device.type != 'cuda' else torch.cuda.get_device_name(device)}; device {device};
+torch {torch.__version__}. `bench/gpu/run.sh{' --smoke' if args.smoke else ''}`, {time.perf_counter() - t_begin:.0f} s;
+compile = `compile_step` with backend {backend}{' (mode ' + compile_step(model).mode + ')' if 'compile' in modes else ''}.
+
+Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)} MiB of parameters), frames
+{plan.height}x{plan.width} ({tpf} tokens), cache {plan.cache.policy} INT{plan.cache.kv_bits} L_max
+{plan.cache.max_tokens}; {plan.frames} measured frames per session after the caches reach their steady state
+(lockstep: every session sends its next frame when its previous result is back). In process: one
+`step_sessions` call per frame for all sessions; gRPC: `XsvServer` on 127.0.0.1 with the batching worker.
+Predicted memory = weights + sessions x cache budget (closed form) + the workspace measured around one
+steady-state step at that batch size (GPU only; peak is since the run's start, gRPC included). Warm-up =
+the frames until the caches' steady state, unmeasured; in compile mode it includes compiling the bucket
+(batch size, H, W). The gRPC compile run reuses the model's compiled step (buckets 1 and 8 at this size are
+compiled by the in-process runs; batch sizes the worker forms in between compile on first use, inside the
+measured frames); only the smoke run goes through the server's own `--compile` warm-up (at its default
+frame size).
+
+{table(header, [fmt_row(r) for r in rows])}
+"""
+    out = RESULTS / f"{plan.out}.md"
+    write(out, text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
