@@ -88,7 +88,8 @@ def main() -> None:
         graphs = counters["stats"].get("unique_graphs", 0)
         breaks = sum(counters["graph_break"].values())
         e, c = statistics.median(eager) * 1e3, statistics.median(comp) * 1e3
-        rows.append([name, f"{params / 1e6:.1f}M", f"{h}x{w}", f"{cache.policy} INT{cache.kv_bits} L_max {cache.max_tokens}",
+        cache_name = f"{cache.policy} INT{cache.kv_bits} L_max {cache.max_tokens}"
+        rows.append([name, f"{params / 1e6:.1f}M", f"{h}x{w}", cache_name,
                      f"{e:.1f}", f"{c:.1f}", f"{e / c:.2f}x", f"{warm_e:.1f}", f"{warm_c:.1f}", graphs, breaks])
         print(rows[-1], file=sys.stderr, flush=True)
         del compiled, model

@@ -393,3 +393,26 @@ def test_worker_is_fair_keeps_order_and_batches_by_size():
     for s in sessions:
         s.end(pb.END_REASON_CLIENT_END, grpc.StatusCode.OK, "done")
     assert len(finalized) == 4 and all(s.stream.closed for s in sessions)
+
+
+def test_serve_compile_flag_reaches_the_config_and_warm_up_logs_its_buckets(tiny_dir, monkeypatch):
+    from xstreamvggt.cache import CacheConfig
+    from xstreamvggt.compile import CompiledStep
+    from xstreamvggt.weights import ModelSource
+    from xstreamvggt_server.config import ServerConfig
+    from xstreamvggt_server.main import XsvServer
+
+    model = ["--model-config", str(tiny_dir / "config.json"), "--weights", str(tiny_dir / "weights.safetensors")]
+    assert _parse(model).compile is False and _parse([*model, "--compile"]).compile is True
+    # the warm-up (compiling stubbed out: it takes minutes on a CPU) runs batch sizes 1 and --max-batch-size
+    # at the default frame size and logs their seconds as one event
+    seen, events = [], []
+    monkeypatch.setattr(CompiledStep, "warm_up", lambda self, cache, shapes, frames=None: seen.extend(shapes) or [])
+    monkeypatch.setattr("xstreamvggt_server.main.event", lambda name, **f: events.append((name, f)))
+    cfg = ServerConfig(model=ModelSource(random_preset="tiny"), device="cpu", metrics_port=None, compile=True,
+                       max_batch_size=4, default_target_size=56, default_cache=CacheConfig(max_tokens=64))
+    server = XsvServer(cfg, model=ModelSource(random_preset="tiny").load("cpu"))
+    server.warm_up_compiled()
+    assert seen == [(1, 42, 56), (4, 42, 56)]
+    assert events and events[0][0] == "compile_warmup" and events[0][1]["mode"] == "default"
+    assert [b["batch_size"] for b in events[0][1]["buckets"]] == [] and events[0][1]["seconds"] >= 0

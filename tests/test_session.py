@@ -263,10 +263,10 @@ def test_steady_state_step_does_not_sync_with_the_host(kv_bits):
 
 def test_compile_step_is_one_per_model_and_picks_the_device_mode(model):
     """Bookkeeping only (torch.compile is lazy: nothing compiles until a frame runs)."""
+    from xstreamvggt.cache import CacheConfig
     from xstreamvggt.compile import compile_step, compiled_step_of, default_mode, steady_state_frames
     from xstreamvggt.config import ModelConfig
     from xstreamvggt.model.streamvggt import build_model
-    from xstreamvggt.cache import CacheConfig
 
     assert default_mode(torch.device("cuda", 0)) == "reduce-overhead" and default_mode(torch.device("cpu")) == "default"
     fresh = build_model(ModelConfig.preset("tiny"))

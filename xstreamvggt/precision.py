@@ -51,7 +51,7 @@ def half_precision_parameters(model: nn.Module) -> list[str]:
     aggregator = getattr(model, "aggregator", None)
     if aggregator is None:
         raise ValueError("expected a StreamVGGT (a module with an `aggregator`)")
-    names = []
+    names: list[str] = []
     for mod_name, module in aggregator.named_modules():
         if isinstance(module, _MATMUL_MODULES):
             prefix = f"aggregator.{mod_name}." if mod_name else "aggregator."

@@ -204,9 +204,8 @@ def load_model(checkpoint: str | os.PathLike | None = None, model_config: ModelC
     in half precision the aggregator's linear/conv weights are half, the rest float32
     (see `xstreamvggt.precision`).
     """
-    from .precision import cast_model, parse_dtype
-
     from .model.streamvggt import build_model
+    from .precision import cast_model, parse_dtype
 
     if checkpoint is not None and weights is not None:
         raise WeightsError("give either a checkpoint or model_config + weights, not both")

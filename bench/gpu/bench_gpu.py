@@ -140,13 +140,13 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
 
 def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
     """n clients, one thread each, lockstep (next frame after the previous result) through XsvServer."""
-    from xstreamvggt.v1 import reconstruction_pb2 as pb
-    from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+    import grpc
     from xstreamvggt_server.codec import raw_frame
     from xstreamvggt_server.config import ServerConfig
     from xstreamvggt_server.main import XsvServer
 
-    import grpc
+    from xstreamvggt.v1 import reconstruction_pb2 as pb
+    from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 
     device = model.device
     warm = steady_state_frames(model.cfg, plan.cache, plan.height, plan.width)
@@ -281,11 +281,12 @@ def main(argv: list[str] | None = None) -> int:
     header = ["mode", "path", "sessions", "frames/s per session", "frames/s aggregate", "p50 ms", "p99 ms",
               "peak MiB", "predicted MiB", "peak vs predicted", "workspace MiB", "warm-up s", "note"]
     tpf = model.cfg.tokens_per_frame(plan.height, plan.width)
+    mode_note = f" (mode {compile_step(model).mode})" if "compile" in modes else ""
     text = f"""# GPU benchmark{' (smoke run: tiny preset, NOT the GPU numbers)' if args.smoke else ''}
 
 Machine: {machine() if device.type != 'cuda' else torch.cuda.get_device_name(device)}; device {device};
 torch {torch.__version__}. `bench/gpu/run.sh{' --smoke' if args.smoke else ''}`, {time.perf_counter() - t_begin:.0f} s;
-compile = `compile_step` with backend {backend}{' (mode ' + compile_step(model).mode + ')' if 'compile' in modes else ''}.
+compile = `compile_step` with backend {backend}{mode_note}.
 
 Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)} MiB of parameters), frames
 {plan.height}x{plan.width} ({tpf} tokens), cache {plan.cache.policy} INT{plan.cache.kv_bits} L_max

@@ -113,8 +113,8 @@ def register(subparsers) -> None:
     add(g, "--target-fps", type=float, default=0.0,
         help="frames/s each session should get; limits sessions to measured_fps / target (0 = off)")
     add(g, "--calibrate-frames", type=int, default=8, help="frames timed at startup for --target-fps")
-    add(g, "--compile", action="store_true", default=False,
-        help="torch.compile the streaming step (CUDA graphs on CUDA), warmed up at start (logged)")
+    add.switch(g, "--compile", default=False,
+               help="torch.compile the streaming step (CUDA graphs on CUDA), warmed up at start (logged)")
     add(g, "--admission-queue-size", type=int, default=16, help="sessions that may wait for admission")
     add(g, "--admission-timeout", type=float, default=30.0, help="default admission wait, seconds")
     add(g, "--max-admission-timeout", type=float, default=300.0, help="longest admission wait, seconds")
