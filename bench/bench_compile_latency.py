@@ -104,6 +104,12 @@ counters over the compiled run (unique graphs compiled, graph breaks).
 
 {table(["config", "params", "input", "cache", "eager ms/frame", "compiled ms/frame", "speed-up",
         "eager warm-up s", "compiled warm-up s", "graphs", "graph breaks"], rows)}
+
+Reading it: on today's cache code the compiled step is slower than eager, because dynamo recompiles on
+every frame (cache bookkeeping kept in Python lists changes each frame, and every graph break is a
+separate graph) until the recompile limit (32 per code object) sends that code back to eager. The
+numbers are the cost of capture on this code, not of the generated kernels; they should turn around
+once the cache is graph-break-free with static buffers (engineer `cache`), with one compile per bucket.
 """)
 
 
