@@ -216,7 +216,7 @@ def test_out_of_memory_is_one_clear_error(tmp_path, tiny_dir, tiny_model_args, c
     err = capsys.readouterr().err
     assert "out of memory on cpu at frame 2" in err and "--cache xstream" in err and "Traceback" not in err
 
-    def load_oom(self, device="cpu"):
+    def load_oom(self, device="cpu", dtype="float32"):
         raise torch.OutOfMemoryError("CUDA out of memory")
 
     monkeypatch.setattr(ModelSource, "load", load_oom)
