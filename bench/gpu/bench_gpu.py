@@ -244,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="auto", help="auto (CUDA when available), cuda, cpu")
     p.add_argument("--budget-s", type=float, default=None, help="skip what is left after this many seconds")
     p.add_argument("--no-compile", action="store_true", help="eager only")
+    p.add_argument("--compile-mode", default=None,
+                   help="torch.compile mode (default: reduce-overhead on CUDA, default on CPU)")
     p.add_argument("--backend", default=None,
                    help="torch.compile backend (default inductor; --smoke: eager, i.e. dynamo capture without "
                         "kernel generation, since inductor needs minutes per recompile on a small CPU)")
@@ -263,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     backend = args.backend or ("eager" if args.smoke else "inductor")
     for mode in modes:
         if mode == "compile":
-            compile_step(model, backend=backend)
+            compile_step(model, mode=args.compile_mode, backend=backend)
         runs = [("in-process", n) for n in plan.sessions] + [("gRPC", plan.grpc_sessions)]
         for path, n in runs:
             if time.perf_counter() - t_begin > budget:
@@ -276,6 +278,8 @@ def main(argv: list[str] | None = None) -> int:
             except torch.OutOfMemoryError:
                 torch.cuda.empty_cache()
                 rows.append(Row(mode, path, n, note="out of GPU memory"))
+            except Exception as e:  # noqa: BLE001 - a one-shot run reports a failure in its table and goes on
+                rows.append(Row(mode, path, n, note=f"failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}"))
             print(f"[{time.perf_counter() - t_begin:6.1f}s] {mode} {path} x{n}: {time.perf_counter() - t0:.1f}s",
                   file=sys.stderr, flush=True)
     header = ["mode", "path", "sessions", "frames/s per session", "frames/s aggregate", "p50 ms", "p99 ms",

@@ -5,7 +5,8 @@
 #
 #   bench/gpu/run.sh            # on a CUDA machine
 #   bench/gpu/run.sh --smoke    # tiny preset on CPU (or GPU): checks the script end to end, writes gpu_smoke.md
-#   extra flags: --budget-s S, --no-compile, --device cuda:N
+#   extra flags: --budget-s S, --no-compile, --device cuda:N, --compile-mode default|reduce-overhead|max-autotune,
+#                --backend inductor|aot_eager|eager
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../.." && pwd)"
