@@ -48,7 +48,7 @@ HEALTH_THREADS = 4  # the probe-only health server's pool: health calls return i
 
 def load_model_from(cfg: ServerConfig, device) -> Any:
     """Load the configured model onto `device` in eval mode (weights loaded once, shared)."""
-    model = cfg.model.load(device)
+    model = cfg.model.load(device, dtype=cfg.dtype)
     if cfg.model.untrained:
         event("model_untrained", level=logging.WARNING, model=cfg.model.name, warning=UNTRAINED_WARNING)
     return model
@@ -155,8 +155,6 @@ class XsvServer:
             torch.set_num_threads(cfg.torch_threads)
 
         self.device = resolve_device(cfg.device) if model is None else next(model.parameters()).device
-        if self.device.type != "cuda" and cfg.dtype != "float32":
-            raise ValueError(f"--dtype {cfg.dtype} needs a CUDA device; on {self.device.type} use float32")
         self.model = model if model is not None else load_model_from(cfg, self.device)
         # Device memory: weights + one batch workspace (placed once) + the sessions' ledger.
         self.weights_bytes = weights_bytes(self.model)
@@ -226,6 +224,20 @@ class XsvServer:
                 "weights_bytes": self.weights_bytes, "batch_workspace_bytes": self.workspace.total_bytes,
                 "device_bytes": self.device_bytes}
 
+    def warm_up_compiled(self) -> None:
+        """--compile: compile the step for batch sizes 1 and max_batch_size at the default frame size
+        (other buckets compile on first use) and log the time as a `compile_warmup` event."""
+        from xstreamvggt.compile import warm_up_server
+
+        event("compile_warmup", **warm_up_server(self.model, self.cfg.default_cache, self._default_hw(),
+                                                 self.cfg.max_batch_size if self.cfg.batching else 1))
+
+    def _default_hw(self) -> tuple[int, int]:
+        h = w = self.cfg.default_target_size
+        if self.cfg.default_resize_mode == "crop":
+            h = (h * 3 // 4) // 14 * 14  # a typical 4:3 landscape camera
+        return h, w
+
     def calibrate(self) -> float:
         """Measure aggregate frames/s at the default session config (for the compute limit)."""
         from xstreamvggt.session import StreamingSession, step_sessions
@@ -251,6 +263,8 @@ class XsvServer:
     # ---- lifecycle ----
     def start(self) -> "XsvServer":
         cfg = self.cfg
+        if cfg.compile:
+            self.warm_up_compiled()
         if cfg.target_fps > 0:
             self.calibrate()
         self.stream_slots = StreamSlots(cfg.stream_slots, cfg.retry_after_s,
