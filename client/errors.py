@@ -77,8 +77,8 @@ def effective_status(error: grpc.RpcError, end: "SessionEnd | None" = None) -> t
     The call's own code, except when it is CANCELLED or UNKNOWN and the server said otherwise:
     then the code of the google.rpc.Status trailer, else of the in-band final SessionStatus
     `end` (which may be OK: a clean close that a proxy reported as CANCELLED)."""
-    code = error.code() if hasattr(error, "code") else None
-    details = error.details() if hasattr(error, "details") else str(error)
+    code: grpc.StatusCode | None = error.code() if hasattr(error, "code") else None
+    details: str = (error.details() or "") if hasattr(error, "details") else str(error)
     if code in _MASKING_CODES:
         status = decode_status(trailers_of(error))
         if status is not None and status.code in _BY_NUMBER:
@@ -106,7 +106,7 @@ def from_rpc_error(error: grpc.RpcError, during: str = "", end: "SessionEnd | No
     code, details = effective_status(error, end)
     where = f" ({during})" if during else ""
     message = f"{code.name if code else 'ERROR'}{where}: {details}"
-    cls = _BY_CODE.get(code, SessionEnded)
+    cls = _BY_CODE.get(code, SessionEnded) if code is not None else SessionEnded
     if cls is AdmissionRefused:
         return AdmissionRefused(message, code, retry_after_seconds(error))
     return cls(message, code)

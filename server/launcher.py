@@ -98,6 +98,7 @@ class ServerProcess:
             log_file = open(log_path, "w")
 
         def pump() -> None:
+            assert proc.stdout is not None  # started with stdout=PIPE
             for line in proc.stdout:
                 lines.append(line)
                 if log_file:

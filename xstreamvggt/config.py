@@ -9,7 +9,7 @@ tiny reference model and any custom size can be built.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -158,8 +158,8 @@ class ModelConfig:
         """Build from the official constructor arguments (`model` section of the reference config.json)."""
         agg = dict(model_section["aggregator"])
         dino = dict(model_section.get("aggregator_patch_embed_dino", {}))
-        img_size = int(agg.get("img_size", dino.get("img_size", 518)))
-        patch_size = int(agg.get("patch_size", dino.get("patch_size", 14)))
+        img_size = int(agg.get("img_size", dino.get("img_size", 518)) or 518)
+        patch_size = int(agg.get("patch_size", dino.get("patch_size", 14)) or 14)
         dino_cfg = _pick(
             DinoConfig,
             {"embed_dim": agg["embed_dim"], "num_heads": agg["num_heads"], **dino, "img_size": img_size, "patch_size": patch_size},
@@ -216,7 +216,7 @@ class ModelConfig:
                 return None
             if not isinstance(v, Mapping):
                 raise ValueError(f"model config section {key!r} must be an object, got {type(v).__name__}")
-            _check_keys(f"model config section {key!r}", v, kind.__dataclass_fields__)
+            _check_keys(f"model config section {key!r}", v, {f.name: f for f in fields(kind)})
             return _pick(kind, v)
 
         return cls(
@@ -242,7 +242,7 @@ def _check_keys(what: str, values: Mapping[str, Any], known: Mapping[str, Any]) 
 
 def _pick(kind: type, values: Mapping[str, Any]) -> Any:
     """Keep only the fields `kind` knows; lists become tuples (configs are frozen and hashable)."""
-    names = {f for f in kind.__dataclass_fields__}
+    names = {f.name for f in fields(kind)}
     kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items() if k in names}
     return kind(**kwargs)
 

@@ -207,7 +207,7 @@ def step_sessions(model: Any, sessions: Sequence[StreamingSession], frames: Sequ
         raise ValueError(f"frames of one batch must share one size, got {sorted(sizes)}")
     height, width = sizes.pop()
 
-    caches = [s.cache for s in sessions]
+    caches = [s._live_cache() for s in sessions]
     indices = [c.frames_seen for c in caches]
     compiled = compiled_step_of(model)
     run = model.step if compiled is None or return_tokens else compiled
@@ -223,16 +223,21 @@ def step_sessions(model: Any, sessions: Sequence[StreamingSession], frames: Sequ
     def np32(x: torch.Tensor | None, b: int) -> np.ndarray | None:
         return None if x is None else x[b].detach().float().cpu().numpy()
 
+    def head(x: torch.Tensor | None, b: int, name: str) -> np.ndarray:
+        if x is None:  # a FrameResult needs every head; ModelConfig builds them all for sessions
+            raise RuntimeError(f"the model has no {name} output")
+        return x[b].detach().float().cpu().numpy()
+
     results = []
     for b, s in enumerate(sessions):
         s.frame_size = (height, width)
-        c = s.cache
+        c = caches[b]
         results.append(FrameResult(
-            depth=np32(out.depth, b)[..., 0],
-            depth_conf=np32(out.depth_conf, b),
-            world_points=np32(out.world_points, b),
-            world_points_conf=np32(out.world_points_conf, b),
-            pose_enc=np32(out.pose_enc, b),
+            depth=head(out.depth, b, "depth")[..., 0],
+            depth_conf=head(out.depth_conf, b, "depth_conf"),
+            world_points=head(out.world_points, b, "world_points"),
+            world_points_conf=head(out.world_points_conf, b, "world_points_conf"),
+            pose_enc=head(out.pose_enc, b, "pose_enc"),
             extrinsic=extrinsic[b].float().numpy(),
             intrinsic=intrinsic[b].float().numpy(),
             frame_index=indices[b],

@@ -182,7 +182,8 @@ def apply_state_dict(model: torch.nn.Module, sd: Mapping[str, Tensor], source: s
         t = sd[k]
         used[k] = t.to(ref.dtype) if t.dtype != ref.dtype and ref.dtype != torch.bool else t
     model.load_state_dict(used, strict=True, assign=True)
-    model.unused_checkpoint_keys = unused
+    # a plain attribute, not a parameter or buffer (mypy types nn.Module attributes as tensors)
+    setattr(model, "unused_checkpoint_keys", unused)  # noqa: B010
     return unused
 
 
@@ -219,6 +220,7 @@ def load_model(checkpoint: str | os.PathLike | None = None, model_config: ModelC
     else:
         if model_config is None:
             raise WeightsError("weights need a model_config (json file or preset name) to build the model")
+        assert weights is not None  # one of checkpoint / weights, checked above
         path = Path(weights).expanduser()
     target = parse_dtype(dtype)
     sd = load_state_dict(path)

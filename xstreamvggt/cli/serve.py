@@ -11,7 +11,7 @@ import os
 import re
 
 from xstreamvggt.cli import CLIError
-from xstreamvggt.cli.options import (HelpFormatter, add_cache_options, add_model_options, add_resize_options,
+from xstreamvggt.cli.options import (ArgparseAdder, HelpFormatter, add_cache_options, add_model_options, add_resize_options,
                                      cache_config_from_args, cache_defaults, model_source_from_args,
                                      bearer_token, size_from_args)
 
@@ -55,7 +55,7 @@ def env_name(flag: str) -> str:
     return "XSV_" + flag.lstrip("-").replace("-", "_").upper()
 
 
-class _Adder:
+class _Adder(ArgparseAdder):
     """Adds flags whose default comes from XSV_* (parsed with the flag's type)."""
 
     def __init__(self, parser: argparse.ArgumentParser) -> None:
@@ -72,7 +72,7 @@ class _Adder:
         shown = "" if default is None else f" (default: {default})"
         group.add_argument(flag, type=type, default=default, help=f"{help}{shown} [env {env}]", **kw)
 
-    def switch(self, group, flag: str, *, default: bool, help: str) -> None:
+    def switch(self, group, flag: str, *, default: bool | None, help: str) -> None:
         env = env_name(flag)
         if env in os.environ:
             try:

@@ -32,6 +32,9 @@ class Aggregator(nn.Module):
     `frame_blocks.N`, `global_blocks.N`.
     """
 
+    _resnet_mean: torch.Tensor  # [1, 3, 1, 1] buffers (non-persistent)
+    _resnet_std: torch.Tensor
+
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         a = cfg.aggregator
