@@ -14,7 +14,7 @@ from typing import Any
 import grpc
 import grpc.aio
 
-from xstreamvggt.v1 import reconstruction_pb2 as pb
+from xstreamvggt_client.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.core import ClientBase, SessionCore, sized_config
 from xstreamvggt_client.errors import ProtocolError, XStreamError, from_rpc_error
 from xstreamvggt_client.wire import SessionConfig, SessionInfo, StreamResult

@@ -12,8 +12,8 @@ from typing import Any
 
 import grpc
 
-from xstreamvggt.v1 import reconstruction_pb2 as pb
-from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+from xstreamvggt_client.v1 import reconstruction_pb2 as pb
+from xstreamvggt_client.v1 import reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt_client.channel import ChannelSettings
 from xstreamvggt_client.errors import (
     ProtocolError,

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import grpc
 
 # DETAILS_KEY and retry_after_seconds are re-exported: the codec is shared with the server.
-from xstreamvggt.v1.status_details import DETAILS_KEY, decode_status, retry_after_seconds, trailers_of  # noqa: F401
+from xstreamvggt_client.v1.status_details import DETAILS_KEY, decode_status, retry_after_seconds, trailers_of  # noqa: F401
 
 if TYPE_CHECKING:
     from xstreamvggt_client.wire import SessionEnd

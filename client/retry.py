@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import grpc
 
-from xstreamvggt.v1.status_details import retry_after_seconds
+from xstreamvggt_client.v1.status_details import retry_after_seconds
 from xstreamvggt_client.errors import (
     AdmissionRefused,
     ServerUnavailable,

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from xstreamvggt.images import to_model_input
+from xstreamvggt_client.images import to_model_input
 from xstreamvggt_client.errors import XStreamError
 from xstreamvggt_client.export import ExportOptions, auto_voxel_size, frame_points, write_outputs
 from xstreamvggt_client.recording import Recording

@@ -2,7 +2,7 @@
 
 Unlike `xstreamvggt.io` (which yields preprocessed model input for in-process runs), these yield
 frames as a camera would send them: original pixels, the file's own JPEG/PNG bytes, timestamps.
-Files are read with `xstreamvggt.images`, the readers `xstreamvggt.io` uses and the server decodes
+Files are read with `xstreamvggt_client.images`, the readers `xstreamvggt.io` uses and the server decodes
 with (numpy + Pillow, no torch), so a streamed folder gives the model exactly what `reconstruct` gives.
 
 Every source yields `SourceFrame`s of one size (a session's frames all have the frame size it
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from xstreamvggt.images import (IMAGE_SUFFIXES, VIDEO_SUFFIXES, ImageReadError, list_image_files, open_image,
+from xstreamvggt_client.images import (IMAGE_SUFFIXES, VIDEO_SUFFIXES, ImageReadError, list_image_files, open_image,
                                 read_npz_images, rgb_array)
 
 DEFAULT_FPS = 30.0

@@ -15,7 +15,7 @@ from typing import Any
 
 import grpc
 
-from xstreamvggt.v1 import reconstruction_pb2 as pb
+from xstreamvggt_client.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.core import ClientBase, SessionCore, SessionStats, sized_config  # noqa: F401  (public name)
 from xstreamvggt_client.errors import ProtocolError, XStreamError, from_rpc_error
 from xstreamvggt_client.wire import SessionConfig, StreamResult

@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from xstreamvggt.v1 import reconstruction_pb2 as pb
-from xstreamvggt.wire import (
+from xstreamvggt_client.v1 import reconstruction_pb2 as pb
+from xstreamvggt_client.v1.wire import (
     BACKPRESSURE,
     DROP_REASONS,
     END_REASONS,

@@ -1,20 +1,26 @@
 """Regenerate the committed Python gRPC stubs from `proto/`.
 
-    python scripts/gen_proto.py            # writes xstreamvggt/v1/*_pb2*.py(i) in the repo
-    python scripts/gen_proto.py --out DIR  # writes them under DIR (the test compares the two)
+    python scripts/gen_proto.py            # writes client/v1/*_pb2*.py(i) in the repo
+    python scripts/gen_proto.py --out DIR  # writes them under DIR/client/v1 (the test compares the two)
 
 Uses grpcio-tools' bundled protoc (`-I proto --python_out --grpc_python_out --pyi_out`),
-so the output depends only on the grpcio-tools version pinned in the `dev` extra.
+so the output depends only on the grpcio-tools version pinned in the `dev` extra. The stubs live in
+the client package (`xstreamvggt_client.v1`, shipped by the torch-free client distribution), so the
+one import protoc writes by the proto's path (`from xstreamvggt.v1 import ...` in `*_pb2_grpc.py`)
+is pointed there.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 PROTO_ROOT = REPO / "proto"
+# proto path prefix -> the package folder (relative to the repo) and import name its stubs get
+STUB_PACKAGES = {"xstreamvggt/v1/": ("client/v1", "xstreamvggt_client.v1")}
 
 
 def proto_files() -> list[str]:
@@ -23,22 +29,31 @@ def proto_files() -> list[str]:
 
 
 def generate(out: Path) -> list[Path]:
-    """Run protoc into `out`; return the generated files."""
+    """Run protoc, then write the stubs under `out` at their package folder; return the files."""
     import grpc_tools
     from grpc_tools import protoc
 
-    out.mkdir(parents=True, exist_ok=True)
     include = Path(grpc_tools.__file__).parent / "_proto"  # google/protobuf/*.proto
     files = proto_files()
-    args = ["protoc", f"-I{PROTO_ROOT}", f"-I{include}", f"--python_out={out}",
-            f"--grpc_python_out={out}", f"--pyi_out={out}", *[str(PROTO_ROOT / f) for f in files]]
-    rc = protoc.main(args)
-    if rc != 0:
-        raise RuntimeError(f"protoc failed with status {rc}")
     generated = []
-    for f in files:
-        stem = out / f[: -len(".proto")]
-        generated += [Path(f"{stem}_pb2.py"), Path(f"{stem}_pb2.pyi"), Path(f"{stem}_pb2_grpc.py")]
+    with tempfile.TemporaryDirectory() as tmp:
+        args = ["protoc", f"-I{PROTO_ROOT}", f"-I{include}", f"--python_out={tmp}",
+                f"--grpc_python_out={tmp}", f"--pyi_out={tmp}", *[str(PROTO_ROOT / f) for f in files]]
+        rc = protoc.main(args)
+        if rc != 0:
+            raise RuntimeError(f"protoc failed with status {rc}")
+        for f in files:
+            prefix = next(p for p in STUB_PACKAGES if f.startswith(p))
+            folder, module = STUB_PACKAGES[prefix]
+            old_module = prefix.rstrip("/").replace("/", ".")
+            stem = f[: -len(".proto")]
+            for suffix in ("_pb2.py", "_pb2.pyi", "_pb2_grpc.py"):
+                text = (Path(tmp) / f"{stem}{suffix}").read_text()
+                text = text.replace(f"from {old_module} import ", f"from {module} import ")
+                target = out / folder / f"{Path(stem).name}{suffix}"
+                target.parent.mkdir(parents=True, exist_ok=True)
+                target.write_text(text)
+                generated.append(target)
     return generated
 
 

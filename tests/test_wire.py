@@ -87,3 +87,22 @@ def test_tensor_codec_round_trips_and_refuses_bad_tensors():
         wire.decode_tensor(pb.Tensor(data=b"\0" * 5, shape=[2], dtype=pb.DTYPE_FLOAT32))
     with pytest.raises(ValueError, match="unknown tensor dtype"):
         wire.decode_tensor(pb.Tensor(data=b"", shape=[0], dtype=99))
+
+
+def test_the_patch_size_of_the_torch_free_size_rule_is_the_model_one():
+    from xstreamvggt.config import ModelConfig
+    from xstreamvggt.images import PATCH_SIZE
+
+    assert PATCH_SIZE == ModelConfig().patch_size
+
+
+def test_the_library_paths_are_the_client_modules():
+    """The protocol modules live in the client package; the library's paths are the same objects."""
+    import xstreamvggt.images
+    import xstreamvggt.v1.reconstruction_pb2
+    import xstreamvggt_client.images
+    import xstreamvggt_client.v1.reconstruction_pb2
+    import xstreamvggt_client.v1.wire
+
+    assert xstreamvggt.v1.reconstruction_pb2 is xstreamvggt_client.v1.reconstruction_pb2 is pb
+    assert wire is xstreamvggt_client.v1.wire and xstreamvggt.images is xstreamvggt_client.images

@@ -3,7 +3,7 @@
 import grpc
 import warnings
 
-from xstreamvggt.v1 import reconstruction_pb2 as xstreamvggt_dot_v1_dot_reconstruction__pb2
+from xstreamvggt_client.v1 import reconstruction_pb2 as xstreamvggt_dot_v1_dot_reconstruction__pb2
 
 GRPC_GENERATED_VERSION = '1.85.4'
 GRPC_VERSION = grpc.__version__

@@ -1,0 +1,59 @@
+"""Typed cache configuration, validated once at the edge (CLI flags, gRPC open request)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+POLICIES = ("full", "xstream", "sliding", "random")
+KV_BITS = (2, 4, 8, 16)
+
+
+@dataclass(frozen=True)
+class CacheConfig:
+    """How a stream's KV caches are bounded and stored.
+
+    policy: which tokens stay (`full` keeps all; `xstream` is the paper's query-guided
+        pruning; `sliding` and `random` are ablation baselines).
+    max_tokens: L_max, the per-layer token budget of the bounded policies.
+    pool_size: g, patch queries averaged per pooled query (xstream scoring).
+    kv_bits: bits per stored K/V value; 16 stores the model dtype unquantized.
+    group_size: G, quantization group (keys: G consecutive tokens per channel;
+        values: G consecutive channels per token).
+    quantize_camera: also quantize the camera-head trunk caches (off by default).
+    seed: RNG seed of the `random` policy.
+    fake_quant: test-only; instead of storing codes, quantize-and-dequantize the whole
+        cache every frame exactly like the official code (no memory saved).
+    """
+
+    policy: str = "xstream"
+    max_tokens: int = 2048
+    pool_size: int = 16
+    kv_bits: int = 4
+    group_size: int = 64
+    quantize_camera: bool = False
+    seed: int = 0
+    fake_quant: bool = False
+
+    def __post_init__(self) -> None:
+        if self.policy not in POLICIES:
+            raise ValueError(f"unknown cache policy {self.policy!r}; choose one of {', '.join(POLICIES)}")
+        if self.kv_bits not in KV_BITS:
+            raise ValueError(f"kv_bits must be one of {KV_BITS}, got {self.kv_bits}")
+        if self.max_tokens < 1:
+            raise ValueError(f"max_tokens must be >= 1, got {self.max_tokens}")
+        if self.pool_size < 1:
+            raise ValueError(f"pool_size must be >= 1, got {self.pool_size}")
+        if self.group_size < 1:
+            raise ValueError(f"group_size must be >= 1, got {self.group_size}")
+        if self.kv_bits < 16 and self.group_size < 2:
+            raise ValueError(f"group_size must be >= 2 for {self.kv_bits}-bit storage, got {self.group_size}")
+        if self.fake_quant and self.kv_bits == 16:
+            raise ValueError("fake_quant needs kv_bits < 16")
+
+    @property
+    def bounded(self) -> bool:
+        return self.policy != "full"
+
+
+# StreamVGGT as published: every token kept, stored unquantized.
+FULL = CacheConfig(policy="full", kv_bits=16)
