@@ -10,6 +10,8 @@ Heavy parts (sinks, sources, the asyncio client) import on first use.
 
 from __future__ import annotations
 
+__version__ = "0.1.0"  # the distribution's version (client/pyproject.toml reads it)
+
 from xstreamvggt_client.errors import (
     AdmissionRefused,
     AuthenticationFailed,
@@ -25,6 +27,7 @@ from xstreamvggt_client.retry import RetryPolicy
 from xstreamvggt_client.wire import CacheRequest, DroppedFrame, SessionConfig, SessionEnd, SessionInfo, StreamResult
 
 __all__ = [
+    "__version__",
     "AdmissionRefused",
     "AsyncXStreamClient",
     "AuthenticationFailed",

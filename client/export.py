@@ -59,7 +59,7 @@ def safe_names(names: list[str]) -> list[str]:
 def frame_points(arrays: dict, options: ExportOptions) -> tuple[np.ndarray, np.ndarray]:
     """(points [S, H, W, 3] float32, confidence [S, H, W]) by `options.points_from`."""
     if options.points_from == "depth":
-        from xstreamvggt.geometry import unproject_depth
+        from xstreamvggt_client.geometry import unproject_depth
 
         if "depth" not in arrays or "extrinsic" not in arrays:
             raise ValueError("points from depth need the depth and camera outputs")

@@ -1,23 +1,18 @@
-"""Camera pose helpers for the sinks: numpy in, numpy out, on top of `xstreamvggt.geometry`."""
+"""Camera pose helpers for the sinks: numpy in, numpy out (`xstreamvggt_client.geometry`, no torch)."""
 
 from __future__ import annotations
 
 import numpy as np
-import torch
 
-from xstreamvggt import geometry
+from xstreamvggt_client import geometry
+from xstreamvggt_client.geometry import nearest_rotation
 
-
-def nearest_rotation(R: np.ndarray) -> np.ndarray:
-    """Project a [3, 3] matrix onto SO(3) (SVD), so float16 poses still give exact unit quaternions."""
-    u, _, vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
+__all__ = ["camera_to_world", "nearest_rotation", "rotation_to_quaternion"]
 
 
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
     """[3, 3] rotation -> unit quaternion [4] float64 as (x, y, z, w), w >= 0."""
-    return geometry.rotation_to_quaternion(torch.from_numpy(nearest_rotation(R))).numpy()
+    return geometry.rotation_to_quaternion(nearest_rotation(R))
 
 
 def camera_to_world(extrinsic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

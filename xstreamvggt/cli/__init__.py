@@ -11,12 +11,12 @@ import argparse
 import importlib
 import sys
 
+from xstreamvggt_client.cli_options import CLIError  # one class: client code raises it too
+
+__all__ = ["CLIError", "SUBCOMMANDS", "build_parser", "main"]
+
 # module name in xstreamvggt.cli -> subcommand(s) it provides
 SUBCOMMANDS = ("reconstruct", "budget", "serve", "stream", "bench_client", "eval")
-
-
-class CLIError(Exception):
-    """A user-facing error: printed as one line, exit status 2, no traceback."""
 
 
 def build_parser() -> argparse.ArgumentParser:
