@@ -91,7 +91,10 @@ def add_stream_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="cloud from the point head, or from depth unprojected with the predicted cameras")
     o.add_argument("--rerun", nargs="?", const="spawn", default=None, metavar="FILE.rrd|URL",
                    help="log to Rerun: a .rrd file, a viewer URL, or (no value) a spawned viewer")
-    o.add_argument("--rosbag", metavar="DIR", help="write a rosbag2 (MCAP) folder")
+    o.add_argument("--rosbag", metavar="DIR", help="write a rosbag2 (MCAP) folder (ROS 2 conventions)")
+    o.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None, metavar="HOST:PORT",
+                   help="live view in Foxglove: a WebSocket server on HOST:PORT (no value: 127.0.0.1:8765), "
+                        "recorded to DIR/foxglove.mcap")
     o.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_stream)
 
@@ -162,6 +165,13 @@ def run_stream(args: argparse.Namespace) -> int:
         raise CLIError(f"--rosbag {args.rosbag} exists; rosbag2 writes a new folder")
     if args.fps is not None and args.fps <= 0:
         raise CLIError("--fps must be > 0")
+    if args.foxglove is not None:
+        from xstreamvggt_client.sinks.foxglove_sink import parse_address
+
+        try:
+            parse_address(args.foxglove)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
     if args.voxel_size is not None and args.voxel_size < 0:
         raise CLIError("--voxel-size must be >= 0")
     if not 0 <= args.conf_percentile < 100:
@@ -185,6 +195,7 @@ def run_stream(args: argparse.Namespace) -> int:
         progress=not args.no_progress and sys.stderr.isatty(),
         timeout=args.timeout,
         server=args.server,
+        foxglove=args.foxglove,
     )
     try:
         summary = run_job(job)

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from xstreamvggt_client.images import to_model_input
 from xstreamvggt_client.errors import XStreamError
 from xstreamvggt_client.export import ExportOptions, auto_voxel_size, frame_points, write_outputs
+from xstreamvggt_client.images import to_model_input
 from xstreamvggt_client.recording import Recording
 from xstreamvggt_client.sinks.pointcloud import confidence_mask, select_points, to_uint8_rgb, voxel_downsample
 from xstreamvggt_client.sources import Source, SourceFrame, paced
@@ -44,7 +44,8 @@ def model_input_image(frame: SourceFrame, resize: str, target: int) -> np.ndarra
 
 @dataclass
 class StreamJob:
-    """Everything a run needs. `rerun`: None, "spawn", an .rrd path or a viewer URL; `rosbag`: a bag folder."""
+    """Everything a run needs. `rerun`: None, "spawn", an .rrd path or a viewer URL; `rosbag`: a bag folder;
+    `foxglove`: HOST:PORT of a live Foxglove server (also recorded to out_dir/foxglove.mcap)."""
 
     source: Source
     client: Any  # XStreamClient
@@ -57,14 +58,16 @@ class StreamJob:
     progress: bool = False
     timeout: float | None = None
     server: str = ""
+    foxglove: str | None = None
 
 
 class _LiveSinks:
-    """Per-frame logging to Rerun and/or a rosbag while the stream runs."""
+    """Per-frame logging to Rerun, a rosbag and/or Foxglove while the stream runs."""
 
     def __init__(self, job: StreamJob) -> None:
-        self.rr = self.bag = None
+        self.rr = self.bag = self.fox = None
         self.options = job.export
+        self.unix_time = job.source.unix_time  # robotics stamps: the source's time, never 1970
         if job.rerun:
             from xstreamvggt_client.sinks.rerun_sink import RerunSink
 
@@ -79,9 +82,13 @@ class _LiveSinks:
             from xstreamvggt_client.sinks.rosbag_sink import RosbagSink
 
             self.bag = RosbagSink(job.rosbag)
+        if job.foxglove:
+            from xstreamvggt_client.sinks.foxglove_sink import FoxgloveSink
+
+            self.fox = FoxgloveSink(job.foxglove, job.out_dir / "foxglove.mcap", job.export.voxel_size, overwrite=True)
 
     def log(self, index: int, result, image: np.ndarray) -> None:
-        if self.rr is None and self.bag is None:
+        if self.rr is None and self.bag is None and self.fox is None:
             return
         one = {k: getattr(result, k)[None] for k in ("world_points", "world_points_conf", "extrinsic", "intrinsic",
                                                      "depth_conf") if getattr(result, k) is not None}
@@ -101,15 +108,17 @@ class _LiveSinks:
         depth = None if result.depth is None else result.depth.astype(np.float32)
         if self.rr is not None:
             self.rr.log_frame(index, result.timestamp, result.extrinsic, result.intrinsic, rgb, depth, pts, cols)
-        if self.bag is not None and depth is not None:
-            valid = None
-            if result.depth_conf is not None:
-                valid = confidence_mask(result.depth_conf, self.options.conf_threshold, self.options.conf_percentile)
-            self.bag.log_frame(result.timestamp, result.extrinsic, result.intrinsic, depth, pts, cols, image=rgb,
-                               depth_valid=valid)
+        for robotics in (self.bag, self.fox):
+            if robotics is not None and depth is not None:
+                valid = None
+                if result.depth_conf is not None:
+                    valid = confidence_mask(result.depth_conf, self.options.conf_threshold,
+                                            self.options.conf_percentile)
+                robotics.log_frame(self.unix_time(result.timestamp), result.extrinsic, result.intrinsic, depth, pts,
+                                   cols, image=rgb, depth_valid=valid)
 
     def close(self) -> None:
-        for sink in (self.rr, self.bag):
+        for sink in (self.rr, self.bag, self.fox):
             if sink is not None:
                 sink.close()
 
@@ -175,6 +184,8 @@ def run_stream(job: StreamJob) -> dict:
         written["rerun"] = str(job.rerun)
     if job.rosbag:
         written["rosbag"] = str(job.rosbag)
+    if job.foxglove:
+        written["foxglove_mcap"] = str(job.out_dir / "foxglove.mcap")
     summary = build_summary(job, session, recording, arrays, wall, written, cfg)
     if interrupted is not None:
         summary["error"] = str(interrupted)

@@ -20,8 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from xstreamvggt_client.images import (IMAGE_SUFFIXES, VIDEO_SUFFIXES, ImageReadError, list_image_files, open_image,
-                                read_npz_images, rgb_array)
+from xstreamvggt_client.images import (
+    IMAGE_SUFFIXES,
+    VIDEO_SUFFIXES,
+    ImageReadError,
+    list_image_files,
+    open_image,
+    read_npz_images,
+    rgb_array,
+)
 
 DEFAULT_FPS = 30.0
 
@@ -67,6 +74,11 @@ class Source:
         self.max_frames = max_frames
         self._first: SourceFrame | None = None
         self._iter: Iterator[SourceFrame] | None = None
+        # Unix time of timestamp 0. Timestamps count seconds from the first frame (index / fps for
+        # files, presentation time for videos, time since the first capture for cameras); the wall
+        # clock when that frame is read anchors them, so robotics stamps are "now" for a camera and
+        # now + the frame period for files, never 1970.
+        self.epoch_s: float | None = None
 
     def _frames(self) -> Iterator[SourceFrame]:
         raise NotImplementedError
@@ -78,7 +90,15 @@ class Source:
             self._first = next(self._iter, None)
             if self._first is None:
                 raise SourceError(f"{self.describe()}: no frames")
+            self.epoch_s = time.time() - self._first.timestamp
         return self._first
+
+    def unix_time(self, timestamp: float) -> float:
+        """A frame timestamp (seconds) -> Unix seconds (`epoch_s` + timestamp; the first frame is read if needed)."""
+        if self.epoch_s is None:
+            self.peek()
+        assert self.epoch_s is not None
+        return self.epoch_s + timestamp
 
     @property
     def frame_size(self) -> tuple[int, int]:
@@ -118,7 +138,7 @@ class Source:
     def close(self) -> None:
         pass
 
-    def __enter__(self) -> "Source":
+    def __enter__(self) -> Source:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -198,7 +218,7 @@ class NpzSource(Source):
 
 def _cv2():
     try:
-        import cv2  # noqa: PLC0415
+        import cv2
     except ImportError:
         return None
     return cv2

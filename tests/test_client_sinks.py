@@ -264,13 +264,15 @@ def test_rosbag_reads_back_with_types_counts_and_values(tmp_path):
         pc = seen[rb.TOPIC_POINTS][i]
         assert pc.width == len(points[i]) and [f.name for f in pc.fields] == ["x", "y", "z", "rgb"]
         xyz = np.frombuffer(pc.data.tobytes(), "<f4").reshape(-1, 4)[:, :3]
-        np.testing.assert_array_equal(xyz, points[i])
+        np.testing.assert_array_equal(xyz, np.stack([points[i][:, 2], -points[i][:, 0], -points[i][:, 1]], 1))
         info = seen[rb.TOPIC_CAMERA_INFO][i]
         np.testing.assert_allclose(info.k.reshape(3, 3), K[i])
         tf = seen[rb.TOPIC_TF][i].transforms[0]
-        assert (tf.header.frame_id, tf.child_frame_id) == ("world", "camera")
+        assert (tf.header.frame_id, tf.child_frame_id) == ("world", "camera_optical_frame")
         centre = -ext[i, :, :3].T @ ext[i, :, 3]
-        np.testing.assert_allclose([tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z], centre)
+        # REP 103 world: (x, y, z) = (z, -x, -y) of the model's OpenCV-axes world
+        np.testing.assert_allclose([tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z],
+                                   [centre[2], -centre[0], -centre[1]])
     with pytest.raises(FileExistsError):
         rb.RosbagSink(bag)
 

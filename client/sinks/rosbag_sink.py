@@ -1,12 +1,12 @@
 """ROS 2 bags (rosbag2, MCAP storage) written in pure Python with `rosbags` (optional extra `ros`).
 
-Topics per frame (stamp = the frame's timestamp):
+Topics per frame (stamp = the frame's Unix time, see `robotics`):
   /xstreamvggt/points       sensor_msgs/msg/PointCloud2  frame "world": x, y, z float32 + rgb (packed float32)
-  /xstreamvggt/depth        sensor_msgs/msg/Image        frame "camera": 32FC1, metres, 0 = invalid
-  /xstreamvggt/image        sensor_msgs/msg/Image        frame "camera": rgb8 model input (when given)
-  /xstreamvggt/camera_info  sensor_msgs/msg/CameraInfo   frame "camera": K / P in model-input pixels
-  /tf                       tf2_msgs/msg/TFMessage       world -> camera (camera-to-world pose)
-"world" is the first camera's frame with OpenCV axes, which is also ROS's optical-frame convention.
+  /xstreamvggt/depth        sensor_msgs/msg/Image        frame "camera_optical_frame": 32FC1, metres, 0 = invalid
+  /xstreamvggt/image        sensor_msgs/msg/Image        frame "camera_optical_frame": rgb8 model input (when given)
+  /xstreamvggt/camera_info  sensor_msgs/msg/CameraInfo   frame "camera_optical_frame": K / P in model-input pixels
+  /tf                       tf2_msgs/msg/TFMessage       world -> camera_optical_frame (the camera pose)
+"world" has REP 103 axes (x forward, y left, z up); the optical frame has OpenCV axes (`robotics`).
 """
 
 from __future__ import annotations
@@ -16,14 +16,20 @@ from typing import Any
 
 import numpy as np
 
-from xstreamvggt_client.sinks.camera import camera_to_world, rotation_to_quaternion
+from xstreamvggt_client.sinks.robotics import (
+    CAMERA_FRAME,
+    WORLD_FRAME,
+    StampClock,
+    camera_pose_rep103,
+    world_points_rep103,
+)
 
 TOPIC_POINTS = "/xstreamvggt/points"
 TOPIC_DEPTH = "/xstreamvggt/depth"
 TOPIC_IMAGE = "/xstreamvggt/image"
 TOPIC_CAMERA_INFO = "/xstreamvggt/camera_info"
 TOPIC_TF = "/tf"
-WORLD_FRAME, CAMERA_FRAME = "world", "camera"
+__all__ = ["CAMERA_FRAME", "WORLD_FRAME", "RosbagSink"]
 
 
 class RosbagSink:
@@ -34,7 +40,7 @@ class RosbagSink:
             from rosbags.rosbag2 import StoragePlugin, Writer
             from rosbags.typesys import Stores, get_typestore
         except ImportError as e:
-            raise RuntimeError("--rosbag needs the rosbags package: pip install 'xstreamvggt[ros]'") from e
+            raise RuntimeError("--rosbag needs the rosbags package: pip install 'xstreamvggt-client[ros]'") from e
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f"{self.path} exists: rosbag2 writes a new directory")
@@ -52,7 +58,7 @@ class RosbagSink:
                 (TOPIC_TF, "tf2_msgs/msg/TFMessage"),
             )
         }
-        self._last_ns = -1
+        self._clock = StampClock()
 
     def _header(self, stamp_ns: int, frame_id: str):
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
@@ -116,8 +122,7 @@ class RosbagSink:
         )
 
     def _tf(self, extrinsic: np.ndarray, stamp_ns: int):
-        R, t = camera_to_world(extrinsic)
-        qx, qy, qz, qw = rotation_to_quaternion(R)
+        t, (qx, qy, qz, qw) = camera_pose_rep103(extrinsic)
         T = self.T
         tf = T["geometry_msgs/msg/TransformStamped"](
             header=self._header(stamp_ns, WORLD_FRAME),
@@ -140,12 +145,10 @@ class RosbagSink:
         image: np.ndarray | None = None,
         depth_valid: np.ndarray | None = None,
     ) -> None:
-        """One frame: timestamp seconds, extrinsic [3, 4] camera-from-world, intrinsic [3, 3], depth [H, W]
-        metres (`depth_valid` [H, W] bool: others written as 0), points [N, 3] world, colors [N, 3] uint8,
-        image [H, W, 3] uint8."""
-        # Bag time must not go backwards; equal timestamps (e.g. a folder without times) get +1 ns.
-        stamp_ns = max(int(round(float(timestamp) * 1e9)), self._last_ns + 1)
-        self._last_ns = stamp_ns
+        """One frame: timestamp Unix seconds, extrinsic [3, 4] camera-from-world and points [N, 3] in the
+        model's world (OpenCV axes; written in REP 103 axes), intrinsic [3, 3], depth [H, W] metres
+        (`depth_valid` [H, W] bool: others written as 0), colors [N, 3] uint8, image [H, W, 3] uint8."""
+        stamp_ns = self._clock(timestamp)  # bag time never goes backwards: equal times get +1 ns
         d = np.asarray(depth, np.float32)
         if depth_valid is not None:
             d = np.where(depth_valid, d, np.float32(0))
@@ -155,7 +158,7 @@ class RosbagSink:
         self._write(TOPIC_DEPTH, self._image(d.astype("<f4"), "32FC1", stamp_ns), stamp_ns)
         if image is not None:
             self._write(TOPIC_IMAGE, self._image(np.asarray(image, np.uint8), "rgb8", stamp_ns), stamp_ns)
-        pts = np.asarray(points, np.float32).reshape(-1, 3)
+        pts = world_points_rep103(points)
         self._write(TOPIC_POINTS, self._pointcloud(pts, np.asarray(colors).reshape(-1, 3), stamp_ns), stamp_ns)
 
     def close(self) -> None:
