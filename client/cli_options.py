@@ -35,7 +35,7 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefau
         off_flag = isinstance(action, argparse._StoreTrueAction) and action.default is False
         if "default" in help or action.default is None or action.default is argparse.SUPPRESS or off_flag:
             return help
-        return super()._get_help_string(action)
+        return super()._get_help_string(action) or ""
 
 
 class ArgparseAdder:

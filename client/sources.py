@@ -248,7 +248,7 @@ class VideoSource(Source):
             import imageio.v2 as iio
         except ImportError:
             raise SourceError(
-                "reading videos needs OpenCV or imageio: pip install 'xstreamvggt[video]' (or opencv-python-headless)"
+                "reading videos needs OpenCV or imageio: pip install 'xstreamvggt-client[video]' (or opencv-python-headless)"
             ) from None
         try:
             reader = iio.get_reader(str(self.path))

@@ -88,7 +88,7 @@ class FoxgloveSink:
                 self.close()
                 raise RuntimeError(f"--foxglove {address}: cannot start the WebSocket server: {e}") from None
         ctx = self.context
-        self.channels = {
+        self.channels: dict[str, Any] = {
             TOPIC_POINTS: channels.PointCloudChannel(TOPIC_POINTS, context=ctx),
             TOPIC_TF: channels.FrameTransformsChannel(TOPIC_TF, context=ctx),
             TOPIC_IMAGE: channels.RawImageChannel(TOPIC_IMAGE, context=ctx),

@@ -1,4 +1,4 @@
-"""Live 3D view / recording with Rerun (optional extra `rerun`: `pip install xstreamvggt[rerun]`).
+"""Live 3D view / recording with Rerun (optional extra `rerun`: `pip install 'xstreamvggt-client[rerun]'`).
 
 Entity layout (timeline `frame` = frame index, `capture_time` = the frame's timestamp):
   world                      first camera's frame, OpenCV axes (RDF: x right, y down, z forward)
@@ -31,7 +31,7 @@ class RerunSink:
         try:
             import rerun as rr
         except ImportError as e:
-            raise RuntimeError("--rerun needs the rerun SDK: pip install 'xstreamvggt[rerun]'") from e
+            raise RuntimeError("--rerun needs the rerun SDK: pip install 'xstreamvggt-client[rerun]'") from e
         self._rr = rr
         self.rec = rr.RecordingStream(application_id)
         if path is not None:

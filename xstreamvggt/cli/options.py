@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from xstreamvggt_client.cli_options import (  # noqa: F401  (re-exported: one parser for each flag)
+from xstreamvggt_client.cli_options import (  # re-exported (`__all__`): one parser for each flag
     ADD,
     CACHE_FLAGS,
     KV_BITS,
@@ -42,6 +42,32 @@ if TYPE_CHECKING:
 
     from ..cache.config import CacheConfig
     from ..weights import ModelSource
+
+__all__ = [
+    "ADD",
+    "CACHE_FLAGS",
+    "DTYPES",
+    "KV_BITS",
+    "POLICIES",
+    "RESIZE_MODES",
+    "SIZE_HELP",
+    "ArgparseAdder",
+    "CLIError",
+    "HelpFormatter",
+    "add_cache_options",
+    "add_model_options",
+    "add_resize_options",
+    "add_size_option",
+    "bearer_token",
+    "cache_config_from_args",
+    "cache_defaults",
+    "cache_settings_from_args",
+    "default_kv_bits",
+    "load_model_from_args",
+    "model_source_from_args",
+    "resolve_device",
+    "size_from_args",
+]
 
 # The same values as server.config.DTYPES, written out so that building the parser does not
 # import the server (tests/test_cli_options.py keeps them equal).
