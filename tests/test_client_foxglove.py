@@ -138,6 +138,8 @@ def test_the_live_server_advertises_and_publishes_the_topics():
             np.testing.assert_allclose(_cloud(cloud)[0][0], [5, 0, 0])
         finally:
             ws.close()
+        with pytest.raises(RuntimeError, match=f"--foxglove 127.0.0.1:{sink.port}: cannot start"):
+            FoxgloveSink(f"127.0.0.1:{sink.port}", None)  # the port is taken: one clear message
 
 
 def test_a_bad_address_is_one_clear_line(tmp_path, capsys):
