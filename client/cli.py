@@ -1,8 +1,9 @@
-"""`xstreamvggt-client`: stream a camera, video, image folder or .npz through a server (`stream`),
-load-generate sessions (`bench`), or ask a server what it serves (`info`). Torch-free.
+"""The torch-free XStreamVGGT client: stream frames through a server, load-generate, or ask what it serves.
 
-`xstreamvggt stream` and `xstreamvggt bench-client` are these same parsers and functions (the
-library's CLI registers them), so both commands take the same flags and write the same outputs.
+`xstreamvggt-client stream` streams a camera, video, image folder or .npz and writes the outputs;
+`bench` load-generates sessions; `info` prints a server's GetServerInfo. `xstreamvggt stream` and
+`xstreamvggt bench-client` are these same parsers and functions (the library's CLI registers them),
+so both commands take the same flags and write the same outputs.
 """
 
 from __future__ import annotations

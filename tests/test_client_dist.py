@@ -137,3 +137,17 @@ def test_the_client_alone_streams_the_photos_without_torch(tmp_path):
     for name in ("scene.ply", "scene.glb", "trajectory.txt", "colmap/cameras.txt"):
         assert (tmp_path / "alone" / name).read_bytes() == (tmp_path / "lib" / name).read_bytes(), name
     assert len((tmp_path / "alone" / "trajectory.txt").read_text().splitlines()) == 9
+
+
+def test_the_library_commands_are_the_client_ones(capsys):
+    from xstreamvggt.cli import bench_client, main as lib_main, stream
+    from xstreamvggt_client import cli
+
+    assert stream.run is cli.run_stream and bench_client.run is cli.run_bench
+    helps = []
+    for main, argv in ((lib_main, ["stream", "--help"]), (cli.main, ["stream", "--help"]),
+                       (lib_main, ["bench-client", "--help"]), (cli.main, ["bench", "--help"])):
+        with pytest.raises(SystemExit):
+            main(argv)
+        helps.append(capsys.readouterr().out.split("\n\n", 1)[1])  # after the usage lines (they name the program)
+    assert helps[0] == helps[1] and "--foxglove" in helps[0] and helps[2] == helps[3]

@@ -1,8 +1,9 @@
 """Writers for stream results in the formats 3D tools read.
 
-Every sink here is pure numpy (plus Pillow for PNG); the Rerun and rosbag sinks
+Every sink here is pure numpy (plus Pillow for PNG); the Rerun, rosbag and Foxglove sinks
 import their optional packages only when they are constructed.
-Conventions shared by all sinks:
+Conventions shared by all sinks (the rosbag and Foxglove sinks re-express the world in ROS's
+REP 103 axes, see `robotics`):
 
 - world frame = the first camera's frame, OpenCV axes (x right, y down, z forward);
 - ``extrinsic`` [3, 4] is camera-from-world, ``intrinsic`` [3, 3] is in pixels of the
