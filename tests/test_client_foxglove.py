@@ -35,6 +35,7 @@ def _cloud(msg) -> np.ndarray:
 
 
 def test_the_mcap_file_reads_back_with_frames_stamps_and_axes(tmp_path):
+    pytest.importorskip("mcap")
     from xstreamvggt_client.sinks.foxglove_sink import FoxgloveSink
 
     ext, K = _cameras()

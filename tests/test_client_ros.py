@@ -96,6 +96,7 @@ def test_world_is_rep103_with_the_optical_frame_as_child(tmp_path):
 @pytest.mark.slow
 def test_streamed_photos_give_the_same_frames_stamps_and_poses_in_the_bag_and_the_foxglove_mcap(tmp_path):
     pytest.importorskip("foxglove")
+    pytest.importorskip("mcap")
     from xstreamvggt.cli import main as cli
     from xstreamvggt_client.geometry import OPENCV_TO_REP103
     from xstreamvggt_server.launcher import ServerProcess
