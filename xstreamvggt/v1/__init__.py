@@ -1,4 +1,3 @@
-"""Generated gRPC/protobuf stubs of the `xstreamvggt.v1` protocol (do not edit by hand).
-
-Regenerate with `python scripts/gen_proto.py` after changing `proto/xstreamvggt/v1/*.proto`.
-"""
+"""The `xstreamvggt.v1` protocol modules under their library path: each module here is the same
+object as `xstreamvggt_client.v1.<name>`, where the one copy lives so that the torch-free client
+distribution ships it (see docs/client.md, "Packaging")."""
