@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import io
 import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import grpc
 import numpy as np
@@ -30,20 +32,46 @@ class FrameError(Exception):
 
 
 # ---- frames ----
+@dataclass(frozen=True)
+class CheckedFrame:
+    """A frame whose size and layout were checked without decoding its pixels (for an encoded
+    image: from its header only). `decode()` does the costly part: run it inside the decode pool."""
+
+    sequence_number: int
+    kind: str  # raw | encoded | pixels
+    width: int
+    height: int
+    _decode: Callable[[], np.ndarray]
+
+    def decode(self) -> np.ndarray:
+        """`[height, width, 3]` uint8 RGB (8-bit input) or float32 in [0, 1] (`pixels`, 16-bit
+        PNG). Raises FrameError (INVALID_ARGUMENT) for corrupt data."""
+        return self._decode()
+
+
+def check_frame(frame: pb.Frame, width: int, height: int, max_pixels: int) -> CheckedFrame:
+    """Check a `Frame` against the session's `width` x `height` and the server's `max_pixels`
+    before anything is decoded: raw and float frames by their declared size and byte count,
+    JPEG/PNG by the size in their header (Pillow reads it without decoding; images above
+    Pillow's decompression-bomb limit are refused there too). Raises FrameError
+    (INVALID_ARGUMENT) for empty, unrecognised, oversized or wrongly sized frames."""
+    kind = frame.WhichOneof("image")
+    seq = frame.sequence_number
+    if kind == "raw":
+        return _check_raw(seq, frame.raw, width, height, max_pixels)
+    if kind == "encoded":
+        return _check_encoded(seq, frame.encoded, width, height, max_pixels)
+    if kind == "pixels":
+        return _check_pixels(seq, frame.pixels, width, height, max_pixels)
+    raise FrameError(grpc.StatusCode.INVALID_ARGUMENT, f"frame {seq} has no image (set `encoded` or `raw`)")
+
+
 def decode_frame(frame: pb.Frame, width: int, height: int, max_pixels: int) -> np.ndarray:
     """A `Frame` -> `[height, width, 3]` uint8 RGB for 8-bit images (raw, 8-bit JPEG/PNG), float32 in
     [0, 1] for `pixels` frames and 16-bit PNGs: read as `xstreamvggt.images.rgb_array` reads them (the
-    client's and `reconstruct`'s readers). Raises FrameError (INVALID_ARGUMENT) for empty, corrupt,
-    oversized or wrongly sized images."""
-    kind = frame.WhichOneof("image")
-    if kind == "raw":
-        return _decode_raw(frame.sequence_number, frame.raw, width, height, max_pixels)
-    if kind == "encoded":
-        return _decode_encoded(frame.sequence_number, frame.encoded, width, height, max_pixels)
-    if kind == "pixels":
-        return _decode_pixels(frame.sequence_number, frame.pixels, width, height, max_pixels)
-    raise FrameError(grpc.StatusCode.INVALID_ARGUMENT,
-                     f"frame {frame.sequence_number} has no image (set `encoded` or `raw`)")
+    client's and `reconstruct`'s readers). `check_frame` then `decode`; raises FrameError
+    (INVALID_ARGUMENT) for empty, corrupt, oversized or wrongly sized images."""
+    return check_frame(frame, width, height, max_pixels).decode()
 
 
 def _check_size(seq: int, w: int, h: int, width: int, height: int, max_pixels: int) -> None:
@@ -55,17 +83,18 @@ def _check_size(seq: int, w: int, h: int, width: int, height: int, max_pixels: i
                          f"frame {seq} is {w}x{h}, but the session was opened for {width}x{height} frames")
 
 
-def _decode_raw(seq: int, raw: pb.RawImage, width: int, height: int, max_pixels: int) -> np.ndarray:
+def _check_raw(seq: int, raw: pb.RawImage, width: int, height: int, max_pixels: int) -> CheckedFrame:
     _check_size(seq, raw.width, raw.height, width, height, max_pixels)
     expected = raw.width * raw.height * 3
     if len(raw.data) != expected:
         raise FrameError(grpc.StatusCode.INVALID_ARGUMENT,
                          f"raw frame {seq} has {len(raw.data)} bytes; {raw.width}x{raw.height} RGB8 needs {expected}")
-    return np.frombuffer(raw.data, dtype=np.uint8).reshape(raw.height, raw.width, 3)
+    data, w, h = raw.data, raw.width, raw.height
+    return CheckedFrame(seq, "raw", w, h, lambda: np.frombuffer(data, dtype=np.uint8).reshape(h, w, 3))
 
 
-def _decode_pixels(seq: int, tensor: pb.Tensor, width: int, height: int, max_pixels: int) -> np.ndarray:
-    """Float pixels `[H, W, 3]` in [0, 1] (no 8-bit rounding) -> float32 array."""
+def _check_pixels(seq: int, tensor: pb.Tensor, width: int, height: int, max_pixels: int) -> CheckedFrame:
+    """Float pixels `[H, W, 3]` in [0, 1] (no 8-bit rounding)."""
     shape = list(tensor.shape)
     if tensor.dtype != pb.DTYPE_FLOAT32 or len(shape) != 3 or shape[2] != 3:
         raise FrameError(grpc.StatusCode.INVALID_ARGUMENT,
@@ -73,17 +102,24 @@ def _decode_pixels(seq: int, tensor: pb.Tensor, width: int, height: int, max_pix
                          f"{pb.DType.Name(tensor.dtype) if tensor.dtype in pb.DType.values() else tensor.dtype} "
                          f"shape {shape}")
     _check_size(seq, shape[1], shape[0], width, height, max_pixels)
-    try:
-        arr = decode_tensor(tensor)
-    except ValueError as e:
-        raise FrameError(grpc.StatusCode.INVALID_ARGUMENT, f"frame {seq}: {e}") from None
-    if not np.isfinite(arr).all() or arr.min() < 0.0 or arr.max() > 1.0:
-        raise FrameError(grpc.StatusCode.INVALID_ARGUMENT,
-                         f"frame {seq}: pixels must be finite values in [0, 1]")
-    return arr
+
+    def decode() -> np.ndarray:
+        try:
+            arr = decode_tensor(tensor)
+        except ValueError as e:
+            raise FrameError(grpc.StatusCode.INVALID_ARGUMENT, f"frame {seq}: {e}") from None
+        if not np.isfinite(arr).all() or arr.min() < 0.0 or arr.max() > 1.0:
+            raise FrameError(grpc.StatusCode.INVALID_ARGUMENT,
+                             f"frame {seq}: pixels must be finite values in [0, 1]")
+        return arr
+
+    return CheckedFrame(seq, "pixels", shape[1], shape[0], decode)
 
 
-def _decode_encoded(seq: int, data: bytes, width: int, height: int, max_pixels: int) -> np.ndarray:
+_IMAGE_ERRORS: tuple[type[BaseException], ...] = (OSError, ValueError, SyntaxError)
+
+
+def _check_encoded(seq: int, data: bytes, width: int, height: int, max_pixels: int) -> CheckedFrame:
     from PIL import Image, UnidentifiedImageError
 
     if not data:
@@ -92,19 +128,26 @@ def _decode_encoded(seq: int, data: bytes, width: int, height: int, max_pixels: 
     if fmt is None:
         raise FrameError(grpc.StatusCode.INVALID_ARGUMENT,
                          f"frame {seq}: image is neither JPEG nor PNG (unrecognised leading bytes)")
+    errors = (UnidentifiedImageError, Image.DecompressionBombError, Image.DecompressionBombWarning, *_IMAGE_ERRORS)
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
-            img = Image.open(io.BytesIO(data), formats=[fmt])
-            w, h = img.size  # header only: sizes are checked before decoding pixels
-            _check_size(seq, w, h, width, height, max_pixels)
+            warnings.simplefilter("error", Image.DecompressionBombWarning)  # a bomb is refused, not decoded
+            img = Image.open(io.BytesIO(data), formats=[fmt])  # reads the header only
+    except errors as e:
+        raise FrameError(grpc.StatusCode.INVALID_ARGUMENT, f"frame {seq}: corrupt {fmt} image: {e}") from None
+    w, h = img.size
+    _check_size(seq, w, h, width, height, max_pixels)
+
+    def decode() -> np.ndarray:
+        try:
             img.load()
             return images.rgb_array(img)  # only RGBA composited onto white, as the official loader does
-    except FrameError:
-        raise
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, Image.DecompressionBombError,
-            Image.DecompressionBombWarning) as e:
-        raise FrameError(grpc.StatusCode.INVALID_ARGUMENT, f"frame {seq}: corrupt {fmt} image: {e}") from None
+        except errors as e:
+            raise FrameError(grpc.StatusCode.INVALID_ARGUMENT, f"frame {seq}: corrupt {fmt} image: {e}") from None
+        finally:
+            img.close()
+
+    return CheckedFrame(seq, "encoded", w, h, decode)
 
 
 model_input_size = images.model_input_size  # (H, W) of the model input for frames of H x W; the one size rule

@@ -78,6 +78,7 @@ class ServerConfig:
     default_resize_mode: str = "crop"
     max_frame_pixels: int = 4096 * 4096
     max_pending_frames: int = 4  # per-session frame queue
+    decode_threads: int = 0  # frames decoded at once, all sessions (decode.py); 0 = 1 on CPU, 4 on CUDA
     idle_timeout_s: float = 60.0
     open_timeout_s: float = 5.0  # a stream must send its SessionOpen within this (0 = no limit)
     max_unopened_streams: int = 0  # streams not yet opened; more are refused (0 = a quarter of the handler threads)
@@ -130,7 +131,7 @@ class ServerConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         non_negative = ("target_fps", "idle_timeout_s", "drain_grace_s", "admission_timeout_s",
                         "retry_after_s", "memory_reserve_bytes", "admission_queue_size", "calibrate_frames",
-                        "open_timeout_s", "max_unopened_streams")
+                        "open_timeout_s", "max_unopened_streams", "decode_threads")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -31,6 +31,7 @@ from xstreamvggt.weights import UNTRAINED_WARNING, resolve_device
 from .admission import AdmissionController, Ledger
 from .auth import BearerTokenInterceptor
 from .concurrency import StreamSlots
+from .decode import DecodePool, decode_reservation
 from .config import MAX_SESSION_FRACTION, GiB, ServerConfig
 from .logs import event, setup_logging
 from .metrics import GRPC_CONCURRENCY, Metrics, start_metrics_http
@@ -70,7 +71,8 @@ def weights_bytes(model) -> int:
 
 
 def measure_capacity(cfg: ServerConfig, device, weights: int, workspace: int) -> int:
-    """The server's device memory (weights + batch workspace + sessions), in bytes.
+    """The server's device memory (weights + `workspace`, the fixed parts: batch workspace and, on
+    CPU, decode pool + sessions), in bytes.
 
     CUDA: what this process holds now (the weights) + the free memory - the reserve, capped by
     --capacity-bytes. Elsewhere: --capacity-bytes, default weights + workspace + 2 GiB."""
@@ -161,13 +163,21 @@ class XsvServer:
         # Device memory: weights + one batch workspace (placed once) + the sessions' ledger.
         self.weights_bytes = weights_bytes(self.model)
         self.workspace = measure_batch_workspace(self.model, cfg, self.device)
-        self.device_bytes = measure_capacity(cfg, self.device, self.weights_bytes, self.workspace.total_bytes)
-        self.capacity = self.device_bytes - self.weights_bytes - self.workspace.total_bytes
+        # The decode pool works in host memory: counted in the device memory when the device is the host.
+        self.decode_pool = DecodePool(decode_reservation(cfg, cuda=self.device.type == "cuda"))
+        self.decode_bytes = self.decode_pool.reservation.total_bytes if self.device.type != "cuda" else 0
+        fixed = self.workspace.total_bytes + self.decode_bytes
+        self.device_bytes = measure_capacity(cfg, self.device, self.weights_bytes, fixed)
+        self.capacity = self.device_bytes - self.weights_bytes - fixed
         if self.capacity <= 0:
+            pool = self.decode_pool.reservation
             raise ValueError(f"--capacity-bytes {self.device_bytes} leaves nothing for sessions: the weights take "
-                             f"{self.weights_bytes} and the batch workspace ({self.workspace.batch_size} x "
+                             f"{self.weights_bytes}, the batch workspace ({self.workspace.batch_size} x "
                              f"{self.workspace.slot_bytes} at {self.workspace.slot_hw[1]}x{self.workspace.slot_hw[0]}) "
-                             f"{self.workspace.total_bytes} bytes; give more, or lower --max-batch-size / --size")
+                             f"{self.workspace.total_bytes} bytes and the decode pool "
+                             f"({pool.slots} x {pool.slot_bytes}) "
+                             f"{self.decode_bytes}; give more, or lower "
+                             f"--max-batch-size / --size / --decode-threads / --max-frame-pixels")
         self.sizer = Sizer(self.model.cfg, cfg.dtype_bytes, cfg.max_pending_frames, self.workspace,
                            host_buffers=self.device.type != "cuda")
         self.metrics = Metrics()
@@ -268,7 +278,7 @@ class XsvServer:
                              maximum_concurrent_rpcs=2 * cfg.handler_threads)
         self.service = ReconstructionService(cfg, self.model, str(self.device), self.admission, self.registry,
                                              self.metrics, self.registry.wake, info_extra=self.info_extra,
-                                             sizer=self.sizer)
+                                             sizer=self.sizer, decode_pool=self.decode_pool)
         pb_grpc.add_ReconstructionServicer_to_server(self.service, server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         reflection.enable_server_reflection(
@@ -302,7 +312,8 @@ class XsvServer:
               device=str(self.device), device_description=self._description, model=cfg.model.name,
               dtype=cfg.dtype, capacity_bytes=self.capacity, device_bytes=self.device_bytes,
               weights_bytes=self.weights_bytes, batch_workspace_bytes=self.workspace.total_bytes,
-              batch_workspace_measured=self.workspace.measured, max_session_bytes=self.admission.max_session_bytes,
+              batch_workspace_measured=self.workspace.measured, decode_pool_bytes=self.decode_bytes,
+              decode_threads=self.decode_pool.reservation.slots, max_session_bytes=self.admission.max_session_bytes,
               max_sessions=cfg.max_sessions,
               session_limit=self.admission.session_limit, measured_fps=round(self.measured_fps, 2),
               tls=bool(cfg.tls), mtls=bool(cfg.tls and cfg.tls.client_ca), auth=bool(cfg.auth_token),

@@ -4,7 +4,9 @@ Each `Stream` call runs on a handler thread of the sync gRPC server (see docs/se
 sync) in two steps: `_open` reads and validates the `SessionOpen`, asks admission for the
 reservation, builds the library session and registers it (or ends the call with a status from
 the builders below); then a reader thread decodes and queues frames while `_pump` sends the
-session's outbox (encodes results) until its final status. The model runs only on the batching worker.
+session's outbox (encodes results) until its final status. A frame is checked from its header,
+then decoded in the server's bounded decode pool (`decode.py`). The model runs only on the
+batching worker.
 """
 
 from __future__ import annotations
@@ -28,12 +30,15 @@ from . import codec
 from .admission import AdmissionController, Cancelled, Refused
 from .auth import client_identity
 from .config import ServerConfig
+from .decode import DecodePool, decode_reservation
 from .logs import event
 from .sessions import Outcome, PendingFrame, ServerSession, SessionRegistry, SessionSpec
 from .sizing import Reservation, Sizer, session_reservation
 from .status import rich_status
 
 if TYPE_CHECKING:
+    import torch
+
     from xstreamvggt.model.streamvggt import StreamVGGT
     from xstreamvggt.session import StreamingSession
 
@@ -193,7 +198,8 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
 
     def __init__(self, cfg: ServerConfig, model: StreamVGGT, device_name: str, admission: AdmissionController,
                  registry: SessionRegistry, metrics: Metrics, wake_worker: Callable[[], None],
-                 info_extra: Callable[[], dict[str, Any]] | None = None, sizer: Sizer | None = None) -> None:
+                 info_extra: Callable[[], dict[str, Any]] | None = None, sizer: Sizer | None = None,
+                 decode_pool: DecodePool | None = None) -> None:
         self.cfg = cfg
         self.model = model
         self.model_cfg = model.cfg
@@ -204,6 +210,7 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         self._wake_worker = wake_worker
         self._info_extra = info_extra or (lambda: {})
         self._sizer = sizer
+        self.decode_pool = decode_pool or DecodePool(decode_reservation(cfg))
         self._unopened = 0  # streams waiting for their SessionOpen (each holds a handler thread)
         self._unopened_lock = threading.Lock()
         self.model_info = pb.ModelInfo(
@@ -461,19 +468,33 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                         f"frame {seq} exceeds the session's max_frames of {spec.max_frames}")
             return False
         try:
-            rgb = codec.decode_frame(frame, w, h, self.cfg.max_frame_pixels)
-            image = codec.to_model_input(rgb, spec.resize_mode, spec.target_size)
+            checked = codec.check_frame(frame, w, h, self.cfg.max_frame_pixels)  # header only, before any decode
+        except codec.FrameError as e:
+            session.end(pb.END_REASON_ERROR, e.code, e.message)
+            return False
+        session.begin_decode()  # decoding (and waiting for a slot) is not client idleness
+        try:
+            image = self.decode_pool.run(lambda: self._to_model_input(checked, spec), given_up=lambda: session.ended)
         except codec.FrameError as e:
             session.end(pb.END_REASON_ERROR, e.code, e.message)
             return False
         except ValueError as e:
             session.end(pb.END_REASON_ERROR, grpc.StatusCode.INVALID_ARGUMENT, f"frame {seq}: {e}")
             return False
+        finally:
+            session.end_decode()
+        if image is None:  # the session ended while the frame waited for a decode slot
+            return False
         if tuple(image.shape[1:]) != spec.input_hw:  # cannot happen unless preprocess changed its rule
             session.end(pb.END_REASON_ERROR, grpc.StatusCode.INTERNAL,
                         f"frame {seq} became {tuple(image.shape[1:])}, expected {spec.input_hw}")
             return False
         return session.offer(PendingFrame(seq, frame.client_timestamp_us, image, arrived))
+
+    @staticmethod
+    def _to_model_input(checked: codec.CheckedFrame, spec: SessionSpec) -> torch.Tensor:
+        """The costly part of a frame (runs in a decode slot): pixels -> `[3, H, W]` float32 model input."""
+        return codec.to_model_input(checked.decode(), spec.resize_mode, spec.target_size)
 
     def _finalize(self, session: ServerSession) -> None:
         """Called once per session when its resources are free: return the reservation."""

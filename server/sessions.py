@@ -210,6 +210,7 @@ class ServerSession:
         self._frames: deque[PendingFrame] = deque()
         self._cond = threading.Condition()
         self._in_flight: PendingFrame | None = None  # the frame the worker holds
+        self._decoding = False  # the reader holds a frame it is decoding (or waiting to decode)
         self._held_drops: list[pb.ServerMessage] = []  # drop notices waiting for the frame in flight (order)
         self._undelivered = 0  # results in `outbox` not yet handed to gRPC (bounded by max_pending)
         self._dropped_at_end = 0
@@ -267,6 +268,18 @@ class ServerSession:
             self._frames.append(frame)
         self._wake_worker()
         return True
+
+    def begin_decode(self) -> None:
+        """The reader took a frame and decodes it (or waits for a decode slot): the session is
+        not idle until `end_decode`, however long that takes (the server's time, not the client's)."""
+        with self._cond:
+            self._decoding = True
+            self.last_activity = time.monotonic()
+
+    def end_decode(self) -> None:
+        with self._cond:
+            self._decoding = False
+            self.last_activity = time.monotonic()
 
     def _drop(self, frame: PendingFrame, reason: pb.DropReason, message: str) -> None:
         # lock held
@@ -356,10 +369,11 @@ class ServerSession:
     def end_if_idle(self, idle_timeout_s: float) -> bool:
         """End with IDLE_TIMEOUT if the client made no progress (sent no frame, read no result)
         for `idle_timeout_s` while the session waits on it: nothing queued, or its queue held
-        back by unread results. Frames waiting for a busy worker are not the client's fault."""
+        back by unread results. Frames waiting for a busy worker, or being decoded, are not the
+        client's fault."""
         with self._cond:
             waits_on_client = not self._frames or self._undelivered >= self.max_pending
-            if (self._in_flight is not None or not waits_on_client
+            if (self._in_flight is not None or self._decoding or not waits_on_client
                     or time.monotonic() - self.last_activity <= idle_timeout_s):
                 return False
             return self._end_locked(pb.END_REASON_IDLE_TIMEOUT, grpc.StatusCode.DEADLINE_EXCEEDED,

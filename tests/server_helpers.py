@@ -121,8 +121,11 @@ def array(tensor: pb.Tensor) -> np.ndarray:
 
 def server_fixed_bytes(model, **overrides) -> int:
     """What a CPU server on `model` with these config overrides places before any session: the
-    weights + the (estimated) batch workspace. `capacity_bytes = this + room for sessions`."""
+    weights + the (estimated) batch workspace + the decode pool. `capacity_bytes = this + room for sessions`."""
+    from xstreamvggt_server.decode import decode_reservation
     from xstreamvggt_server.main import weights_bytes
     from xstreamvggt_server.sizing import estimate_batch_workspace
 
-    return weights_bytes(model) + estimate_batch_workspace(model.cfg, server_config(**overrides)).total_bytes
+    cfg = server_config(**overrides)
+    return (weights_bytes(model) + estimate_batch_workspace(model.cfg, cfg).total_bytes
+            + decode_reservation(cfg).total_bytes)

@@ -65,8 +65,8 @@ def test_k_sessions_fit_and_the_next_is_refused(model):
     capacity = fixed + k * one + one // 2
     with running_server(model, capacity_bytes=capacity, max_session_bytes=one, max_sessions=16) as srv:
         assert srv.device_bytes == capacity and srv.capacity == capacity - fixed
-        assert srv.weights_bytes + srv.workspace.total_bytes == fixed and not srv.workspace.measured
-        assert sessions_fit(capacity, srv.weights_bytes, srv.workspace, one) == k
+        assert srv.weights_bytes + srv.workspace.total_bytes + srv.decode_bytes == fixed and not srv.workspace.measured
+        assert sessions_fit(capacity, srv.weights_bytes, srv.workspace.total_bytes + srv.decode_bytes, one) == k
         stub, channel = stub_for(srv)
         info = stub.GetServerInfo(pb.GetServerInfoRequest(session=open_msg().open))
         assert info.sessions_fit == k and info.budget.total_bytes == one
@@ -203,7 +203,7 @@ def test_every_refusal_reason_is_a_metric_label():
     from xstreamvggt_server.admission import ADMISSION_REASONS
     from xstreamvggt_server.metrics import REJECTION_REASONS, Metrics
 
-    assert set(ADMISSION_REASONS) | {"invalid", "grpc_concurrency"} == set(REJECTION_REASONS)
+    assert set(ADMISSION_REASONS) | {"invalid", "unopened", "grpc_concurrency"} == set(REJECTION_REASONS)
     text = Metrics().exposition().decode()
     for reason in REJECTION_REASONS:
         assert f'xstreamvggt_admission_rejections_total{{reason="{reason}"}} 0.0' in text

@@ -139,6 +139,9 @@ def register(subparsers) -> None:
     add_resize_options(g, allow_none=True, add=add)
     add(g, "--max-frame-pixels", type=int, default=4096 * 4096, help="largest frame, width*height")
     add(g, "--max-pending-frames", type=int, default=4, help="frame queue per session")
+    add(g, "--decode-threads", type=int, default=0,
+        help="frames decoded at once, all sessions (0 = 1 on CPU, 4 on CUDA); on CPU each reserves "
+             "48 B x --max-frame-pixels of the capacity")
     add(g, "--idle-timeout", type=float, default=60.0, help="end a session after this many idle seconds")
     add(g, "--open-timeout", type=float, default=5.0, help="seconds a stream has to send its SessionOpen")
     add(g, "--max-unopened-streams", type=int, default=0,
@@ -184,7 +187,8 @@ def config_from_args(args):
             default_cache=cache, max_cache_tokens=args.max_cache_tokens, allow_full_policy=args.allow_full,
             max_full_frames=args.max_full_frames, default_target_size=size,
             default_resize_mode=args.resize, max_frame_pixels=args.max_frame_pixels,
-            max_pending_frames=args.max_pending_frames, idle_timeout_s=args.idle_timeout,
+            max_pending_frames=args.max_pending_frames, decode_threads=args.decode_threads,
+            idle_timeout_s=args.idle_timeout,
             open_timeout_s=args.open_timeout, max_unopened_streams=args.max_unopened_streams,
             drain_grace_s=args.drain_grace, batching=args.batching, max_batch_size=args.max_batch_size,
             torch_threads=args.torch_threads,
