@@ -13,13 +13,15 @@ Loopback servers in this process (tiny reference model, CPU, float32, xstream ca
    and on the main port, while all stream slots are held; then a real session is admitted.
 3. Frame latency with `--sessions` sessions x --max-batch-size 8: every session streams
    `--frames` frames in lock step (the next frame after the previous result); latency = result
-   received - frame sent, client side.
+   received - frame sent, client side. Then the fair-rounds figure at steady load: every session
+   sends `--steady-frames` frames at a fixed rate, together `--steady-load` of the lock-step
+   throughput (a load the server sustains); p50/p99 and the check p99 <= 2 x p50 are printed.
 4. Memory of a full batch against its reservation: 8 default sessions at the slot size (112x112
    here) stepped together until their caches hold their bound, every allocation tracked by
    torch.profiler(profile_memory=True) (the CPU allocator's alloc/free events; peak = the largest
    running sum), against the batch workspace + 8 session reservations.
 
-    .venv/bin/python bench/bench_overload.py [--silent 200] [--sessions 64] [--frames 10]
+    .venv/bin/python bench/bench_overload.py [--silent 200] [--sessions 64] [--frames 10] [--steady-frames 8]
 """
 
 from __future__ import annotations
@@ -147,12 +149,16 @@ def main(argv=None) -> int:
     ap.add_argument("--silent", type=int, default=200, help="silent streams (never send anything)")
     ap.add_argument("--sessions", type=int, default=64, help="concurrent sessions for the frame latency")
     ap.add_argument("--frames", type=int, default=10, help="frames per session for the frame latency")
+    ap.add_argument("--steady-frames", type=int, default=8, help="frames per session at steady load")
+    ap.add_argument("--steady-load", type=float, default=0.6,
+                    help="steady load: this fraction of the lock-step throughput, spread over the sessions")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
     from grpc_health.v1 import health_pb2, health_pb2_grpc
     from xstreamvggt_server.codec import raw_frame
+    from xstreamvggt_server.decode import decode_reservation
     from xstreamvggt_server.main import weights_bytes
     from xstreamvggt_server.sizing import Sizer, estimate_batch_workspace
 
@@ -173,7 +179,7 @@ def main(argv=None) -> int:
                         device="cpu", default_cache=cache_cfg, max_pending_frames=4)
     ws = estimate_batch_workspace(model.cfg, base)
     one = Sizer(model.cfg, 4, base.max_pending_frames, ws, host_buffers=True).reservation(cache_cfg, (H, W)).total_bytes
-    fixed = weights_bytes(model) + ws.total_bytes
+    fixed = weights_bytes(model) + ws.total_bytes + decode_reservation(base).total_bytes
     k = 6
     plain = open_message(pb, cache_pb)
     big = open_message(pb, pb.CacheSettings(policy=pb.CACHE_POLICY_XSTREAM, max_tokens=512, kv_bits=16))
@@ -289,8 +295,55 @@ def main(argv=None) -> int:
         t.join(RUN_TIMEOUT_S)
     wall = time.perf_counter() - t0
     batches = server.worker.batches
+    sustained_fps = len(frame_lat) / wall if wall > 0 else 0.0
+
+    # ---- 3b. fair rounds at steady load: every session sends at a fixed rate the server sustains
+    rate = args.steady_load * sustained_fps / args.sessions  # frames/s per session
+    period = 1.0 / rate if rate > 0 else 1.0
+    steady_lat: list[float] = []
+    steady_lost: list[int] = []
+    steady_barrier = threading.Barrier(args.sessions)
+
+    def steady_session(k: int) -> None:
+        sent: dict[int, float] = {}
+
+        def requests():
+            yield open_message(pb, cache_pb)
+            steady_barrier.wait(RUN_TIMEOUT_S)
+            start = time.perf_counter() + period * k / args.sessions  # phases spread over one period
+            for i in range(args.steady_frames):
+                delay = start + i * period - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                sent[i] = time.perf_counter()
+                yield pb.ClientMessage(frame=raw_frame(frames[i % len(frames)], i))
+            yield pb.ClientMessage(close=pb.SessionClose())
+
+        n = 0
+        for msg in stub.Stream(requests(), timeout=RUN_TIMEOUT_S):
+            if msg.WhichOneof("kind") == "result":
+                dt = time.perf_counter() - sent[msg.result.sequence_number]
+                with lock:
+                    steady_lat.append(dt)
+                n += 1
+        if n != args.steady_frames:
+            steady_lost.append(k)
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=steady_session, args=(k,), daemon=True) for k in range(args.sessions)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(RUN_TIMEOUT_S)
+    steady_wall = time.perf_counter() - t0
     channel.close()
     server.stop(0.2)
+    steady_p50 = statistics.median(steady_lat) if steady_lat else float("nan")
+    steady_p99 = percentile(steady_lat, 99) if steady_lat else float("nan")
+    fair = bool(steady_lat) and steady_p99 <= 2 * steady_p50
+    print(f"steady load, {args.sessions} sessions x {args.steady_frames} frames at {rate:.2f} frames/s each "
+          f"({args.steady_load:.0%} of {sustained_fps:.1f} frames/s): p50 {ms(steady_p50)} ms, p99 {ms(steady_p99)} "
+          f"ms; p99 <= 2 x p50: {'yes' if fair else 'NO'}")
 
     # ---- 4. a full batch against its reservation
     mem = full_batch_memory(model, cache_cfg)
@@ -328,7 +381,20 @@ def main(argv=None) -> int:
                 f"{wall:.1f}", batches, len(lost)]]),
         "",
         "A frame's latency includes waiting for its turn: with more ready sessions than the batch size, "
-        "the worker's round-robin decides how long (issue 12 item 3 is about bounding it).",
+        "the worker's round-robin decides how long. Lock step is the worst case: every session always "
+        "has a frame ready, so each waits ceil(64 / 8) = 8 rounds.",
+        "",
+        f"## Fair rounds at steady load (ms): {args.sessions} sessions x {args.steady_frames} frames, "
+        f"--max-batch-size 8, each session at {rate:.2f} frames/s",
+        "",
+        f"Every session sends at a fixed rate, phases spread over one period: together "
+        f"{args.steady_load:.0%} of the {sustained_fps:.1f} frames/s the lock-step run sustained. "
+        "Latency = result received - frame sent, client side.",
+        "",
+        table(["frames", "p50", "p99", "max", "p99 / p50", "p99 <= 2 x p50", "wall s", "sessions short of frames"],
+              [[len(steady_lat), ms(steady_p50), ms(steady_p99), ms(max(steady_lat)) if steady_lat else "-",
+                f"{steady_p99 / steady_p50:.2f}" if steady_lat else "-", "yes" if fair else "NO",
+                f"{steady_wall:.1f}", len(steady_lost)]]),
         "",
         "## A full batch against its reservation (MiB, torch.profiler-tracked allocations)",
         "",
