@@ -22,7 +22,7 @@ from xstreamvggt_client.errors import XStreamError
 from xstreamvggt_client.export import ExportOptions, auto_voxel_size, frame_points, write_outputs
 from xstreamvggt_client.recording import Recording
 from xstreamvggt_client.sinks.pointcloud import confidence_mask, select_points, to_uint8_rgb, voxel_downsample
-from xstreamvggt_client.sources import Source, SourceFrame, paced
+from xstreamvggt_client.sources import Source, SourceError, SourceFrame, paced
 from xstreamvggt_client.wire import SessionConfig
 
 
@@ -140,7 +140,9 @@ def run_stream(job: StreamJob) -> dict:
 
         bar = tqdm(total=source.num_frames, unit="frame", desc="stream", file=sys.stderr, dynamic_ncols=True)
     t0 = time.monotonic()
-    interrupted: XStreamError | None = None  # the session failed (e.g. the server drained): keep what arrived
+    # The run broke off (the session failed, the server drained or died, the source failed, Ctrl-C):
+    # the results that arrived are still written, then the error is raised again.
+    interrupted: BaseException | None = None
     try:
         for r in job.client.stream(frames(), cfg, timeout=job.timeout, session_out=sessions):
             image, name = pending.pop(r.sequence_number)
@@ -157,7 +159,7 @@ def run_stream(job: StreamJob) -> dict:
                 elapsed = time.monotonic() - t0
                 bar.set_postfix(fps=f"{len(recording) / elapsed:.2f}", latency_ms=f"{1000 * r.latency_s:.0f}")
                 bar.update(1)
-    except XStreamError as e:
+    except (XStreamError, SourceError, KeyboardInterrupt) as e:
         interrupted = e
     finally:
         if bar is not None:
@@ -177,7 +179,7 @@ def run_stream(job: StreamJob) -> dict:
         written["rosbag"] = str(job.rosbag)
     summary = build_summary(job, session, recording, arrays, wall, written, cfg)
     if interrupted is not None:
-        summary["error"] = str(interrupted)
+        summary["error"] = str(interrupted) or type(interrupted).__name__
     (job.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if interrupted is not None:
         raise interrupted  # after writing the partial outputs: the caller still fails

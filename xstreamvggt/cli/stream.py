@@ -170,10 +170,10 @@ def run(args: argparse.Namespace) -> int:
     )
     try:
         summary = run_stream(job)
-    except XStreamError as e:  # run_stream wrote what arrived before the failure (if anything)
+    except (XStreamError, SourceError) as e:  # run_stream wrote what arrived before the failure (if anything)
         partial = f" (partial outputs in {out})" if (out / "summary.json").is_file() else ""
         raise CLIError(f"{e}{partial}") from None
-    except (SourceError, RuntimeError, ValueError) as e:
+    except (RuntimeError, ValueError) as e:
         raise CLIError(str(e)) from None
     finally:
         client.close()

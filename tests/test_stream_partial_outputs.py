@@ -1,6 +1,7 @@
-"""`xstreamvggt stream` against a server process that is killed mid-stream (issue 12, item 8): the
-results already received are written (results.npz, summary.json with an `error`) and the CLI
-exits non-zero with one line, no traceback."""
+"""`xstreamvggt stream` writes what it received on any error (issue 12, item 8): a server process
+killed mid-stream, a source that fails mid-stream. The results already received are written
+(results.npz, summary.json with an `error`) and the CLI exits non-zero with one line, no traceback.
+(A session error and a drain: tests/test_server_drain.py.)"""
 
 from __future__ import annotations
 
@@ -17,11 +18,12 @@ from conftest import REPO, TINY
 from xstreamvggt.cli import main as cli
 from xstreamvggt_server.launcher import ServerProcess
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]  # a real `xstreamvggt serve` process
+pytestmark = pytest.mark.timeout(180)
 
 FRAMES = 400  # at --fps 40: 10 s of stream, far more than what runs before the kill
 
 
+@pytest.mark.slow  # a real `xstreamvggt serve` process
 def test_stream_writes_what_it_received_when_the_server_is_killed(tmp_path, capsys):
     rng = np.random.default_rng(0)
     source = tmp_path / "frames.npz"
@@ -51,5 +53,31 @@ def test_stream_writes_what_it_received_when_the_server_is_killed(tmp_path, caps
     assert "UNAVAILABLE" in err and "partial outputs" in err
     summary = json.loads((out / "summary.json").read_text())
     assert 1 <= summary["frames"] < FRAMES and "UNAVAILABLE" in summary["error"]
+    with np.load(out / "results.npz") as z:
+        assert len(z["depth"]) == summary["frames"]
+
+
+def test_stream_writes_what_it_received_when_the_source_fails(tmp_path, capsys):
+    """A folder whose last image has another size: the source fails after 30 frames, the session is
+    cancelled, and the results that came back before are written."""
+    from PIL import Image
+    from server_helpers import running_server
+
+    rng = np.random.default_rng(1)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    good = 30
+    for i in range(good):
+        Image.fromarray(rng.integers(0, 256, (28, 28, 3), dtype=np.uint8)).save(folder / f"{i:03d}.png")
+    Image.fromarray(np.zeros((42, 42, 3), np.uint8)).save(folder / f"{good:03d}.png")
+    out = tmp_path / "out"
+    with running_server() as srv:
+        rc = cli(["stream", str(folder), "--server", f"127.0.0.1:{srv.port}", "--out", str(out), "--fps", "20",
+                  "--resize", "none", "--cache", "xstream", "--no-progress", "--retries", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert "42x42" in err and "partial outputs" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert 1 <= summary["frames"] <= good and "42x42" in summary["error"]
     with np.load(out / "results.npz") as z:
         assert len(z["depth"]) == summary["frames"]
