@@ -77,7 +77,9 @@ class HealthProbe:
 def test_200_silent_streams_never_starve_health(model):
     from xstreamvggt_server.status import retry_after_seconds
 
-    with running_server(model, health_port=0, retry_after_s=0.5) as srv:
+    # Every silent stream that gets a slot may wait for its SessionOpen here (the unopened cap has its
+    # own test), so the slots alone decide which of the 200 are refused.
+    with running_server(model, health_port=0, retry_after_s=0.5, max_unopened_streams=SILENT) as srv:
         assert srv.health_port and srv.health_port != srv.port
         probe = HealthProbe(srv.health_port).start()
         stub, channel = stub_for(srv)
