@@ -128,7 +128,8 @@ def _check_encoded(seq: int, data: bytes, width: int, height: int, max_pixels: i
     if fmt is None:
         raise FrameError(grpc.StatusCode.INVALID_ARGUMENT,
                          f"frame {seq}: image is neither JPEG nor PNG (unrecognised leading bytes)")
-    errors = (UnidentifiedImageError, Image.DecompressionBombError, Image.DecompressionBombWarning, *_IMAGE_ERRORS)
+    errors: tuple[type[BaseException], ...] = (UnidentifiedImageError, Image.DecompressionBombError,
+                                               Image.DecompressionBombWarning, *_IMAGE_ERRORS)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)  # a bomb is refused, not decoded
