@@ -168,7 +168,7 @@ def test_hostile_clients_never_harm_a_parallel_session(model):
     rng = random.Random(1234)
     # room for the good session and about two small ones, so memory refusals and waiters happen too
     room = _budget(model, 500) + 2 * _budget(model, 3) + _budget(model, 3) // 2
-    capacity = server_fixed_bytes(model) + room  # + the weights and the batch workspace
+    capacity = server_fixed_bytes(model, max_frame_pixels=200 * 200) + room  # + weights, batch workspace, decode pool
     with running_server(model, max_frame_pixels=200 * 200, max_message_bytes=256 << 10, max_sessions=8,
                         admission_queue_size=4, idle_timeout_s=5.0, capacity_bytes=capacity,
                         max_session_bytes=room) as srv:
