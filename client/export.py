@@ -2,7 +2,8 @@
 
     DIR/results.npz            arrays of `recording.Recording.arrays`
     DIR/scene.ply, scene.glb   the accumulated coloured cloud (confidence-filtered, voxel-downsampled)
-    DIR/depth/<name>.png/.npy  per-frame depth: 16-bit millimetres (0 = invalid) and float32
+    DIR/depth/<name>.png/.npy  per-frame depth: 16-bit depth x DEPTH_PNG_SCALE (0 = invalid) and float32
+    DIR/depth_vis/<name>.png   the same depth colour-mapped (8-bit RGB, one range for the sequence)
     DIR/trajectory.txt         TUM trajectory (camera-to-world), one line per frame
     DIR/colmap/                cameras.txt, images.txt, points3D.txt (+ images/ of the model input)
 """
@@ -26,6 +27,7 @@ from xstreamvggt_client.sinks import (
     write_ply_points,
     write_tum_trajectory,
 )
+from xstreamvggt_client.sinks.depth import DEPTH_PNG_SCALE, depth_range
 from xstreamvggt_client.sinks.pointcloud import confidence_mask, to_uint8_rgb
 
 AUTO_VOXEL_DIVISIONS = 512  # auto voxel = robust scene diagonal / this
@@ -118,8 +120,10 @@ def write_outputs(out_dir: str | Path, arrays: dict, names: list[str], options: 
         valid = None
         if "depth_conf" in arrays:
             valid = confidence_mask(arrays["depth_conf"], options.conf_threshold, options.conf_percentile)
-        write_depth_maps(out / "depth", arrays["depth"], valid, stems)
-        written["depth_maps"] = S
+        write_depth_maps(out / "depth", arrays["depth"], valid, stems, vis_dir=out / "depth_vis")
+        near, far = depth_range(np.asarray(arrays["depth"], np.float32)[..., 0], valid)
+        written.update(depth_maps=S, depth_png_scale=DEPTH_PNG_SCALE, depth_vis="depth_vis",
+                       depth_vis_range=[round(near, 6), round(far, 6)])
 
     if "extrinsic" in arrays:
         write_tum_trajectory(out / "trajectory.txt", arrays["timestamp"], arrays["extrinsic"])

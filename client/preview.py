@@ -1,7 +1,11 @@
 """Render a picture of a `xstreamvggt stream` output folder: an input frame, its depth map, and
-the accumulated point cloud with the camera path (matplotlib, no display needed).
+the accumulated point cloud with the camera path.
 
-    python -m xstreamvggt_client.preview OUT_DIR --out preview.png [--frame 0] [--max-points 40000]
+`render_preview` draws a labelled figure with matplotlib (optional, extra `plot`); `compose_preview`
+needs only numpy and Pillow (what `make demo` uses): input | depth_vis | the cloud splatted from
+behind and above the first camera.
+
+    python -m xstreamvggt_client.preview OUT_DIR --out preview.png [--frame 0] [--max-points 40000] [--plain]
 """
 
 from __future__ import annotations
@@ -70,6 +74,77 @@ def render_preview(out_dir: str | Path, png: str | Path, frame: int = 0, max_poi
     return png
 
 
+PANEL_HEIGHT = 360  # pixels of each panel in compose_preview
+
+
+def _view_rotation(yaw_deg: float, pitch_deg: float) -> np.ndarray:
+    """[3, 3] rotation of OpenCV camera axes: turn by `yaw` about y, then look down by `pitch` about x."""
+    y, p = np.radians(yaw_deg), np.radians(pitch_deg)
+    ry = np.array([[np.cos(y), 0, np.sin(y)], [0, 1, 0], [-np.sin(y), 0, np.cos(y)]])
+    rx = np.array([[1, 0, 0], [0, np.cos(p), -np.sin(p)], [0, np.sin(p), np.cos(p)]])
+    return rx @ ry
+
+
+def splat_points(points: np.ndarray, colors: np.ndarray, size: tuple[int, int], yaw_deg: float = 25.0,
+                 pitch_deg: float = -20.0, background: int = 24) -> np.ndarray:
+    """Draw `points` [N, 3] (OpenCV world) with `colors` [N, 3] uint8 into an [H, W, 3] uint8 image: an
+    orthographic view from a camera turned by yaw/pitch, nearer points drawn over farther ones."""
+    h, w = size
+    img = np.full((h, w, 3), background, np.uint8)
+    if len(points) == 0:
+        return img
+    cam = (np.asarray(points, np.float64) - np.median(points, axis=0)) @ _view_rotation(yaw_deg, pitch_deg).T
+    lo, hi = np.percentile(cam[:, :2], [2, 98], axis=0)
+    scale = 0.9 * min(w / max(hi[0] - lo[0], 1e-9), h / max(hi[1] - lo[1], 1e-9))
+    centre = (lo + hi) / 2
+    col = np.rint((cam[:, 0] - centre[0]) * scale + w / 2).astype(np.int64)
+    row = np.rint((cam[:, 1] - centre[1]) * scale + h / 2).astype(np.int64)
+    order = np.argsort(-cam[:, 2], kind="stable")  # far first: later (nearer) writes win
+    for dr in (0, 1):
+        for dc in (0, 1):  # 2 x 2 splats so that a sparse cloud still reads as surfaces
+            r, c = row[order] + dr, col[order] + dc
+            ok = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+            img[r[ok], c[ok]] = np.asarray(colors, np.uint8)[order][ok]
+    return img
+
+
+def compose_preview(out_dir: str | Path, png: str | Path, frame: int = 0, max_points: int = 200000,
+                    seed: int = 0) -> Path:
+    """Write input | depth_vis | cloud side by side for the output folder `out_dir` (numpy + Pillow only)."""
+    from PIL import Image
+
+    out_dir = Path(out_dir)
+    arrays = np.load(out_dir / "results.npz")
+    frame = int(np.clip(frame, 0, len(arrays["images"]) - 1))
+    rgb = np.rint(np.moveaxis(arrays["images"][frame].astype(np.float32), 0, -1).clip(0, 1) * 255).astype(np.uint8)
+    H, W = rgb.shape[:2]
+    width = max(1, round(W * PANEL_HEIGHT / H))
+
+    def panel(a: np.ndarray, resample: Image.Resampling) -> Image.Image:
+        return Image.fromarray(a).resize((width, PANEL_HEIGHT), resample)
+
+    vis_files = sorted((out_dir / "depth_vis").glob("*.png"))
+    if vis_files:
+        depth_img = np.asarray(Image.open(vis_files[frame]).convert("RGB"))
+    else:
+        from xstreamvggt_client.sinks.depth import colorize_depth, depth_range
+
+        d = arrays["depth"][frame, ..., 0].astype(np.float32)
+        depth_img = colorize_depth(d, *depth_range(d))
+    points, colors = read_ply_points(out_dir / "scene.ply")
+    if len(points) > max_points:
+        idx = np.random.default_rng(seed).choice(len(points), max_points, replace=False)
+        points, colors = points[idx], colors[idx]
+    panels = [panel(rgb, Image.Resampling.BILINEAR), panel(depth_img, Image.Resampling.NEAREST),
+              Image.fromarray(splat_points(points, colors, (PANEL_HEIGHT, width)))]
+    canvas = Image.new("RGB", (3 * width + 2 * 4, PANEL_HEIGHT), (255, 255, 255))
+    for i, p in enumerate(panels):
+        canvas.paste(p, (i * (width + 4), 0))
+    png = Path(png)
+    canvas.save(png)
+    return png
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("out_dir", help="a `xstreamvggt stream --out` folder")
@@ -77,8 +152,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frame", type=int, default=0, help="frame shown in the image and depth panels")
     p.add_argument("--max-points", type=int, default=40000, help="points drawn (random subset)")
     p.add_argument("--title", default=None, help="figure title")
+    p.add_argument("--plain", action="store_true", help="numpy + Pillow only: three panels, no matplotlib")
     args = p.parse_args(argv)
-    print(render_preview(args.out_dir, args.out, args.frame, args.max_points, args.title))
+    if args.plain:
+        print(compose_preview(args.out_dir, args.out, args.frame, args.max_points))
+    else:
+        print(render_preview(args.out_dir, args.out, args.frame, args.max_points, args.title))
     return 0
 
 

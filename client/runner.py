@@ -69,10 +69,11 @@ class _LiveSinks:
             from xstreamvggt_client.sinks.rerun_sink import RerunSink
 
             spec = job.rerun
+            fallback = job.out_dir / "recording.rrd"  # where a live view goes when no viewer is there
             if spec == "spawn":
-                self.rr = RerunSink(spawn=True)
+                self.rr = RerunSink(spawn=True, fallback_path=fallback)
             elif "://" in spec:
-                self.rr = RerunSink(url=spec)
+                self.rr = RerunSink(url=spec, fallback_path=fallback)
             else:
                 self.rr = RerunSink(path=spec)
         if job.rosbag:
@@ -171,8 +172,8 @@ def run_stream(job: StreamJob) -> dict:
 
     arrays = recording.arrays()
     written = write_outputs(job.out_dir, arrays, recording.names, job.export)
-    if job.rerun and job.rerun not in ("spawn",) and "://" not in job.rerun:
-        written["rerun"] = str(job.rerun)
+    if sinks.rr is not None and sinks.rr.saved_to is not None:
+        written["rerun"] = str(sinks.rr.saved_to)
     if job.rosbag:
         written["rosbag"] = str(job.rosbag)
     summary = build_summary(job, session, recording, arrays, wall, written, cfg)

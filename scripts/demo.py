@@ -86,9 +86,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"session budget granted {s['granted_budget_bytes'] / 2**20:.1f} MiB "
           f"(cache {s['cache_budget_bytes'] / 2**20:.1f} MiB + workspace), "
           f"peak cache {s['peak_cache_bytes'] / 2**20:.1f} MiB; frames dropped {s['frames_dropped']}")
+    from xstreamvggt_client.preview import compose_preview
+
+    preview = compose_preview(args.out, args.out / "preview.png")
     print("\noutputs in", args.out)
     for p in sorted(args.out.iterdir()):
         print("  ", p.name + ("/" if p.is_dir() else ""))
+    print(f"\npreview picture (input | depth | point cloud): {preview}")
     if not args.checkpoint:
         print(UNTRAINED_BANNER, file=sys.stderr)
     return 0

@@ -63,6 +63,9 @@ def test_building_point_clouds_load_with_trimesh(building_run):
     (geom,) = glb.geometry.values()
     assert isinstance(geom, trimesh.PointCloud) and len(geom.vertices) == expected
     np.testing.assert_allclose(np.sort(geom.vertices[:, 0]), np.sort(ply.vertices[:, 0]))
+    # scene.glb is in glTF axes (y up, z towards the viewer), scene.ply in the model's OpenCV axes
+    np.testing.assert_allclose(np.sort(geom.vertices[:, 1]), np.sort(-np.asarray(ply.vertices[:, 1])), rtol=1e-6)
+    np.testing.assert_allclose(np.sort(geom.vertices[:, 2]), np.sort(-np.asarray(ply.vertices[:, 2])), rtol=1e-6)
     assert np.asarray(ply.colors).shape == (expected, 4)
 
 

@@ -69,7 +69,9 @@ def test_glb_loads_with_trimesh_as_points_with_colours(tmp_path):
     scene = trimesh.load(path)
     geoms = list(scene.geometry.values()) if isinstance(scene, trimesh.Scene) else [scene]
     assert len(geoms) == 1 and isinstance(geoms[0], trimesh.PointCloud)
-    np.testing.assert_allclose(np.asarray(geoms[0].vertices), c.points, rtol=0, atol=0)
+    # glTF axes (y up, z towards the viewer): OpenCV's y and z flipped
+    gltf = c.points * np.array([1, -1, -1], np.float32)
+    np.testing.assert_allclose(np.asarray(geoms[0].vertices), gltf, rtol=0, atol=0)
     np.testing.assert_array_equal(np.asarray(geoms[0].colors)[:, :3], c.colors)
     pts, cols = read_glb_points(path)
     np.testing.assert_array_equal(pts, c.points)
@@ -224,6 +226,40 @@ def test_rerun_recording_loads_back(tmp_path):
     assert {"frame", "capture_time"} <= timelines
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("how", ["url", "spawn"])
+def test_rerun_without_a_viewer_saves_a_file_with_a_warning(tmp_path, how, capsys, monkeypatch):
+    rr = pytest.importorskip("rerun")
+    from xstreamvggt_client.sinks.rerun_sink import RerunSink, viewer_listening
+
+    url = f"rerun+http://127.0.0.1:{_free_port()}/proxy"
+    assert not viewer_listening(url)
+    if how == "spawn":
+        monkeypatch.setenv("PATH", str(tmp_path))  # no viewer executable to start (a headless machine)
+        if viewer_listening(None):
+            pytest.skip("a Rerun viewer listens on this machine's default port")
+    kwargs = {"url": url} if how == "url" else {"spawn": True}
+    fallback = tmp_path / "recording.rrd"
+    ext, K, images, depth, points = _frames()
+    with RerunSink(fallback_path=fallback, **kwargs) as sink:
+        assert sink.saved_to == fallback
+        sink.log_frame(0, 0.0, ext[0], K[0], images[0], depth[0], points[0], images[0, 0, : len(points[0])])
+    err = capsys.readouterr().err
+    assert "warning:" in err and str(fallback) in err
+    entities = {c.entity_path for c in rr.chunk.RrdReader(fallback).stream().to_chunks()}
+    assert "/world/points" in entities
+    # Without a fallback the caller still gets an error that says what is missing.
+    with pytest.raises(RuntimeError, match="Rerun viewer"):
+        RerunSink(**kwargs)
+
+
 def test_rosbag_reads_back_with_types_counts_and_values(tmp_path):
     pytest.importorskip("rosbags")
     from rosbags.rosbag2 import Reader
@@ -286,3 +322,34 @@ def test_confidence_threshold_is_exact_for_float16_results():
         warnings.simplefilter("error")  # no overflow of the threshold to float16 inf
         assert not confidence_mask(conf, 1e9).any()
     assert confidence_mask(conf, 1.0004).tolist() == confidence_mask(conf.astype(np.float32), 1.0004).tolist()
+
+
+def test_depth_vis_is_colour_over_one_sequence_range_with_black_invalid(tmp_path):
+    from xstreamvggt_client.sinks.depth import DEPTH_PNG_SCALE, colorize_depth, colormap, depth_range
+
+    assert DEPTH_PNG_SCALE == 1000.0  # millimetres for a metric model; docs and summary.json say so
+    ramp = colormap(np.linspace(0, 1, 50))
+    assert ramp.shape == (50, 3) and ramp.dtype == np.uint8
+    brightness = ramp.astype(int).sum(1)
+    assert np.all(np.diff(brightness) <= 0)  # near is bright, far is dark: ordered even in greyscale
+    assert len({tuple(c) for c in ramp}) > 40  # a colour ramp, not a few bands
+
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(1.0, 3.0, size=(2, 6, 7)).astype(np.float32)
+    depth[0, 0, 0] = np.nan
+    depth[1, 0, 0] = 0.0
+    valid = np.ones(depth.shape, bool)
+    valid[1, 2, 3] = False
+    write_depth_maps(tmp_path / "depth", depth, valid, ["a", "b"], vis_dir=tmp_path / "vis")
+    vis = [np.asarray(Image.open(tmp_path / "vis" / f"{n}.png")) for n in ("a", "b")]
+    assert vis[0].shape == (6, 7, 3) and vis[0].dtype == np.uint8
+    assert (vis[0][0, 0] == 0).all() and (vis[1][0, 0] == 0).all() and (vis[1][2, 3] == 0).all()
+    near, far = depth_range(depth, valid)
+    assert 1.0 <= near < far <= 3.0
+    np.testing.assert_array_equal(vis[1], colorize_depth(depth[1], near, far, valid[1]))
+    # One range for the sequence: equal depths in two frames get equal colours.
+    d = float(depth[0, 3, 3])
+    same = colorize_depth(np.full((1, 1), d), near, far)[0, 0]
+    np.testing.assert_array_equal(vis[0][3, 3], same)
+    # The 16-bit PNG next to it keeps depth x 1000.
+    np.testing.assert_array_equal(np.asarray(Image.open(tmp_path / "depth" / "a.png"))[3, 3], np.rint(d * 1000))

@@ -257,3 +257,39 @@ def test_image_folder_skips_hidden_files(tmp_path):
     (tmp_path / "._2.png").write_bytes(b"\0\5\26\7 macOS AppleDouble")  # not an image
     seq = open_sequence(tmp_path, target=42)
     assert [f.name for f in seq] == ["2.png", "10.png"]
+
+
+def test_export_writes_the_stream_formats(tmp_path, tiny_dir, tiny_model_args):
+    import json
+
+    from PIL import Image
+
+    from xstreamvggt_client.sinks import read_glb_points, read_ply_points
+
+    out, export = tmp_path / "out.npz", tmp_path / "export"
+    assert main(["reconstruct", str(tiny_dir / "inputs.npz"), *tiny_model_args, "--out", str(out),
+                 "--export", str(export)]) == 0
+    got = np.load(out)
+    s = len(got["depth"])
+    summary = json.loads((export / "summary.json").read_text())
+    assert summary["frames"] == s and summary["outputs"]["depth_png_scale"] == 1000.0
+    # the same arrays in the export's results.npz, plus the timestamps the formats need
+    exported = np.load(export / "results.npz")
+    for key in got.files:
+        np.testing.assert_array_equal(exported[key], got[key])
+    pts, _ = read_ply_points(export / "scene.ply")
+    assert len(pts) == summary["outputs"]["points"] > 0
+    np.testing.assert_array_equal(read_glb_points(export / "scene.glb")[0], pts)
+    pngs = sorted((export / "depth").glob("*.png"))
+    assert len(pngs) == s and len(sorted((export / "depth_vis").glob("*.png"))) == s
+    d0 = np.asarray(Image.open(pngs[0]))
+    np.testing.assert_array_equal(d0, np.rint(got["depth"][0, ..., 0].astype(np.float64) * 1000).astype(np.uint16))
+    assert len((export / "trajectory.txt").read_text().splitlines()) == s
+    assert (export / "colmap" / "images.txt").is_file()
+
+
+def test_export_to_a_file_is_one_clear_error(tmp_path, tiny_dir, tiny_model_args, capsys):
+    (tmp_path / "f").write_text("x")
+    rc = main(["reconstruct", str(tiny_dir / "inputs.npz"), *tiny_model_args, "--out", str(tmp_path / "o.npz"),
+               "--export", str(tmp_path / "f")])
+    assert rc == 2 and "--export" in capsys.readouterr().err

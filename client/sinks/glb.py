@@ -1,7 +1,9 @@
 """Coloured point clouds as binary glTF 2.0 (.glb): one mesh with a POINTS primitive and COLOR_0.
 
-Coordinates are written as they are (first camera's frame, OpenCV axes: y down, z forward);
-glTF viewers are y-up, so a viewer shows the scene upside down unless it flips y and z.
+Points come in the world frame of the stream (the first camera's frame, OpenCV axes: x right, y down,
+z forward) and are written in glTF axes (x right, y up, z towards the viewer) by flipping y and z, so
+glTF viewers (three.js, Blender, Gradio's Model3D) show the scene upright, seen from the first camera.
+`read_glb_points` undoes the flip.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ _FLOAT = 5126
 _UNSIGNED_BYTE = 5121
 _ARRAY_BUFFER = 34962
 _MODE_POINTS = 0
+# OpenCV (x right, y down, z forward) -> glTF (x right, y up, z backward): a rotation by pi about x.
+OPENCV_TO_GLTF = np.array([1.0, -1.0, -1.0], dtype=np.float32)
 
 
 def _pad(data: bytes, fill: bytes) -> bytes:
@@ -26,8 +30,8 @@ def _pad(data: bytes, fill: bytes) -> bytes:
 
 
 def write_glb_points(path: str | Path, points: np.ndarray, colors: np.ndarray) -> Path:
-    """Write `points` [N, 3] with `colors` [N, 3] uint8 RGB as a .glb point cloud."""
-    points = np.ascontiguousarray(points, dtype="<f4").reshape(-1, 3)
+    """Write `points` [N, 3] (OpenCV axes) with `colors` [N, 3] uint8 RGB as a .glb point cloud in glTF axes."""
+    points = np.ascontiguousarray(np.asarray(points, dtype="<f4").reshape(-1, 3) * OPENCV_TO_GLTF, dtype="<f4")
     colors = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
     if len(points) != len(colors):
         raise ValueError(f"{len(points)} points but {len(colors)} colours")
@@ -72,7 +76,7 @@ def write_glb_points(path: str | Path, points: np.ndarray, colors: np.ndarray) -
 
 
 def read_glb_points(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read back a .glb written by `write_glb_points`: (points [N, 3] float32, colors [N, 3] uint8)."""
+    """Read back a .glb written by `write_glb_points`: (points [N, 3] float32 in OpenCV axes, colors [N, 3] uint8)."""
     data = Path(path).read_bytes()
     magic, version, length = struct.unpack_from("<III", data, 0)
     if magic != _GLB_MAGIC or version != 2 or length != len(data):
@@ -91,4 +95,5 @@ def read_glb_points(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         flat = np.frombuffer(data, dtype=dtype, count=acc["count"] * width, offset=bin_start + view["byteOffset"])
         return flat.reshape(-1, width)
 
-    return read(attrs["POSITION"], "<f4", 3).copy(), read(attrs["COLOR_0"], "u1", 4)[:, :3].copy()
+    points = read(attrs["POSITION"], "<f4", 3) * OPENCV_TO_GLTF  # the flip is its own inverse
+    return points.astype(np.float32), read(attrs["COLOR_0"], "u1", 4)[:, :3].copy()

@@ -10,15 +10,39 @@ Entity layout (timeline `frame` = frame index, `capture_time` = the frame's time
 
 from __future__ import annotations
 
+import socket
+import sys
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import numpy as np
 
 from xstreamvggt_client.sinks.camera import camera_to_world
 
 
+DEFAULT_VIEWER_PORT = 9876  # the port a spawned Rerun viewer listens on
+PROBE_TIMEOUT_S = 1.0
+
+
+def viewer_listening(url: str | None, timeout_s: float = PROBE_TIMEOUT_S) -> bool:
+    """Whether something accepts TCP connections at the viewer `url` (None: a local viewer's default port)."""
+    parts = urlsplit(url) if url else None
+    host = (parts.hostname if parts else None) or "127.0.0.1"
+    port = (parts.port if parts else None) or DEFAULT_VIEWER_PORT
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
 class RerunSink:
-    """Log stream results to an .rrd file (`path`), a spawned viewer (`spawn=True`) or a viewer at `url`."""
+    """Log stream results to an .rrd file (`path`), a spawned viewer (`spawn=True`) or a viewer at `url`.
+
+    With `fallback_path`, a viewer that cannot be spawned or reached (a headless machine, nothing
+    listening at `url`) is not an error: a warning goes to stderr and the recording is saved there;
+    `saved_to` then names the file.
+    """
 
     def __init__(
         self,
@@ -27,6 +51,7 @@ class RerunSink:
         spawn: bool = False,
         url: str | None = None,
         application_id: str = "xstreamvggt",
+        fallback_path: str | Path | None = None,
     ) -> None:
         try:
             import rerun as rr
@@ -34,16 +59,37 @@ class RerunSink:
             raise RuntimeError("--rerun needs the rerun SDK: pip install 'xstreamvggt[rerun]'") from e
         self._rr = rr
         self.rec = rr.RecordingStream(application_id)
+        self.saved_to: Path | None = None
         if path is not None:
             self.rec.save(str(path))
-        elif url is not None:
-            self.rec.connect_grpc(url)
-        elif spawn:
-            self.rec.spawn()
+            self.saved_to = Path(path)
+        elif url is not None or spawn:
+            problem = self._connect(url)
+            if problem is not None:
+                if fallback_path is None:
+                    raise RuntimeError(problem)
+                print(f"warning: {problem}; saving the recording to {fallback_path} instead "
+                      f"(open it with `rerun {fallback_path}`)", file=sys.stderr)
+                self.rec = rr.RecordingStream(application_id)
+                self.rec.save(str(fallback_path))
+                self.saved_to = Path(fallback_path)
         else:
             raise ValueError("RerunSink needs a path, spawn=True or a url")
         self.rec.log("world", rr.ViewCoordinates.RDF, static=True)
         self._centres: list[np.ndarray] = []
+
+    def _connect(self, url: str | None) -> str | None:
+        """Connect to the viewer at `url`, or spawn one; None on success, else what went wrong."""
+        if url is None:
+            try:
+                self.rec.spawn()  # starts a local viewer (or reuses one on the default port), then connects
+            except RuntimeError as e:
+                return f"cannot start a Rerun viewer ({str(e).splitlines()[0]})"
+            return None
+        if not viewer_listening(url):
+            return f"no Rerun viewer listens at {url}"
+        self.rec.connect_grpc(url)
+        return None
 
     def log_frame(
         self,

@@ -4,6 +4,8 @@ INPUT is a folder of images, a video file, or an `.npz` with `images [S, 3, H, W
 OUT.npz holds per-frame arrays, frame axis first: depth [S,H,W,1], depth_conf [S,H,W],
 world_points [S,H,W,3], world_points_conf [S,H,W], pose_enc [S,9], cache_len_global [S,L],
 cache_len_camera [S,T], extrinsic [S,3,4], intrinsic [S,3,3], cache_bytes [S], images [S,3,H,W].
+With `--export DIR`, DIR also gets the formats of `xstreamvggt stream` (scene.ply/.glb, depth/,
+depth_vis/, trajectory.txt, colmap/, summary.json; see docs/client.md).
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter)
     p.add_argument("input", metavar="INPUT", help="folder of images, video file, or .npz with 'images' [S,3,H,W]")
     p.add_argument("--out", required=True, metavar="OUT.npz", help="output file")
+    p.add_argument("--export", metavar="DIR", default=None,
+                   help="also write the formats of `stream --out` (PLY, GLB, depth PNGs, TUM, COLMAP) into DIR")
     add_model_options(p.add_argument_group("model (one of: --checkpoint, --model-config + --weights, "
                                            "--random-model PRESET)"))
     i = p.add_argument_group("input")
@@ -52,6 +56,9 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"cannot write to the output folder {out.parent}")
     if args.max_frames is not None and args.max_frames < 1:
         raise CLIError(f"--max-frames must be >= 1, got {args.max_frames}")
+    export_dir = Path(args.export) if args.export else None
+    if export_dir is not None and export_dir.exists() and not export_dir.is_dir():
+        raise CLIError(f"--export {export_dir} exists and is not a folder")
     cache_cfg = cache_config_from_args(args, CACHE_DEFAULTS)
     try:
         sequence = open_sequence(args.input, target=size_from_args(args), mode=args.resize,
@@ -69,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     keys = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc", "cache_len_global",
             "cache_len_camera", "extrinsic", "intrinsic", "cache_bytes", "images")
     arrays: dict[str, list] = {k: [] for k in keys}
+    names: list[str] = []
     frames = iter(sequence)
     if sys.stderr.isatty():
         from tqdm import tqdm
@@ -85,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
             arrays["cache_len_camera"].append(r.cache_len_camera)
             arrays["cache_bytes"].append(r.cache_bytes)
             arrays["images"].append(frame.image.numpy())
+            names.append(frame.name)
     except (InputError, ValueError) as e:
         raise CLIError(str(e)) from None
     except torch.OutOfMemoryError:
@@ -109,8 +118,29 @@ def run(args: argparse.Namespace) -> int:
     except OSError as e:
         tmp.unlink(missing_ok=True)
         raise CLIError(f"cannot write {out}: {e.strerror or e}") from None
+    if export_dir is not None:
+        _export(export_dir, result, names, args)
     h, w = result["depth"].shape[1:3]
     print(f"wrote {out}: {n} frames of {h}x{w}, {1000 * elapsed / n:.0f} ms/frame on {device}, "
           f"final cache {result['cache_bytes'][-1] / 2**20:.1f} MiB ({cache_cfg.policy}, {cache_cfg.kv_bits}-bit)",
           file=sys.stderr)
     return 0
+
+
+def _export(out_dir: Path, result: dict, names: list[str], args: argparse.Namespace) -> None:
+    """Write the stream command's formats (client/export.py) for the in-process result."""
+    import json
+
+    import numpy as np
+
+    from xstreamvggt_client.export import ExportOptions, write_outputs
+
+    # No clock offline: a frame's timestamp (TUM, summary) is its index, in seconds.
+    arrays = dict(result, timestamp=np.arange(len(result["depth"]), dtype=np.float64))
+    try:
+        written = write_outputs(out_dir, arrays, names, ExportOptions())
+        summary = {"source": str(args.input), "frames": len(names), "outputs": written,
+                   "peak_cache_bytes": int(result["cache_bytes"].max())}
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    except OSError as e:
+        raise CLIError(f"--export {out_dir}: cannot write: {e.strerror or e}") from None
