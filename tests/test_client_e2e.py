@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import EXAMPLE_BUILDING, REPO, TINY, make_test_certificates
 from xstreamvggt.cli import main as cli
 from xstreamvggt_server.launcher import ServerProcess
+
+from conftest import EXAMPLE_BUILDING, REPO, TINY, make_test_certificates
 
 pytestmark = pytest.mark.slow  # a real `xstreamvggt serve` process
 

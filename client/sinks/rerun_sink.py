@@ -19,7 +19,6 @@ import numpy as np
 
 from xstreamvggt_client.sinks.camera import camera_to_world
 
-
 DEFAULT_VIEWER_PORT = 9876  # the port a spawned Rerun viewer listens on
 PROBE_TIMEOUT_S = 1.0
 
