@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from xstreamvggt.images import to_model_input
+from xstreamvggt.wire import RESIZE_MODES
 from xstreamvggt_client.errors import XStreamError
 from xstreamvggt_client.export import ExportOptions, auto_voxel_size, frame_points, write_outputs
 from xstreamvggt_client.recording import Recording
@@ -42,9 +43,54 @@ def model_input_image(frame: SourceFrame, resize: str, target: int) -> np.ndarra
     return image
 
 
+DEFAULT_TARGET_SIZE = 518  # only for servers that do not report their --size (older than Limits field 11)
+PROGRESS_EVERY_S = 10.0  # progress lines when stderr is not a terminal (logs, CI)
+
+
+def with_server_defaults(client: Any, cfg: SessionConfig, timeout_s: float = 10.0) -> SessionConfig:
+    """`cfg` with an unset resize mode and target size filled in from the server's GetServerInfo
+    (its --resize and --size), so that the colours computed here match the server's model input."""
+    if cfg.resize and cfg.target_size:
+        return cfg
+    limits = client.server_info(timeout=timeout_s).limits
+    resize = cfg.resize or RESIZE_MODES.name(limits.default_resize_mode, default="crop")
+    target = cfg.target_size or int(limits.default_target_size) or DEFAULT_TARGET_SIZE
+    return replace(cfg, resize=resize, target_size=target)
+
+
+class ProgressLines:
+    """One line on stderr every `every_s` seconds (and at the end): frames, FPS, latency, cache.
+
+    The terminal gets a tqdm bar instead; these lines are for logs and CI, where a bar shows nothing."""
+
+    def __init__(self, total: int | None, every_s: float = PROGRESS_EVERY_S, file: Any = None) -> None:
+        self.total, self.every_s = total, every_s
+        self.file = file if file is not None else sys.stderr
+        self.t0 = self.last = time.monotonic()
+        self.frames = 0
+
+    def update(self, latency_s: float, cache_bytes: int, force: bool = False) -> None:
+        self.frames += 1
+        now = time.monotonic()
+        if not force and now - self.last < self.every_s:
+            return
+        self.last = now
+        of = f"/{self.total}" if self.total else ""
+        elapsed = now - self.t0
+        fps = f"{self.frames / elapsed:.2f}" if elapsed > 1e-3 else "-"  # no rate before any time passed
+        print(f"stream: {self.frames}{of} frames, {fps} FPS, latency {1000 * latency_s:.0f} ms, "
+              f"cache {cache_bytes / 2**20:.2f} MiB", file=self.file, flush=True)
+
+    def close(self) -> None:
+        of = f"/{self.total}" if self.total else ""
+        elapsed = time.monotonic() - self.t0
+        print(f"stream: done, {self.frames}{of} frames in {elapsed:.1f} s", file=self.file, flush=True)
+
+
 @dataclass
 class StreamJob:
-    """Everything a run needs. `rerun`: None, "spawn", an .rrd path or a viewer URL; `rosbag`: a bag folder."""
+    """Everything a run needs. `rerun`: None, "spawn", an .rrd path or a viewer URL; `rosbag`: a bag folder.
+    `progress`: a tqdm bar (for terminals); `progress_lines`: a line every that many seconds (for logs)."""
 
     source: Source
     client: Any  # XStreamClient
@@ -55,6 +101,7 @@ class StreamJob:
     rerun: str | None = None
     rosbag: Path | None = None
     progress: bool = False
+    progress_lines: float | None = None
     timeout: float | None = None
     server: str = ""
 
@@ -121,8 +168,8 @@ def run_stream(job: StreamJob) -> dict:
     first = source.peek()
     if cfg.frame_size is None:
         cfg = replace(cfg, frame_size=first.size)
-    resize = cfg.resize or "crop"
-    target = cfg.target_size or 518
+    cfg = with_server_defaults(job.client, cfg)
+    resize, target = cfg.resize or "crop", cfg.target_size
     job.out_dir.mkdir(parents=True, exist_ok=True)
 
     pending: dict[int, tuple[np.ndarray, str]] = {}
@@ -140,6 +187,7 @@ def run_stream(job: StreamJob) -> dict:
         from tqdm import tqdm
 
         bar = tqdm(total=source.num_frames, unit="frame", desc="stream", file=sys.stderr, dynamic_ncols=True)
+    lines = ProgressLines(source.num_frames, job.progress_lines) if job.progress_lines and bar is None else None
     t0 = time.monotonic()
     interrupted: XStreamError | None = None  # the session failed (e.g. the server drained): keep what arrived
     try:
@@ -158,11 +206,15 @@ def run_stream(job: StreamJob) -> dict:
                 elapsed = time.monotonic() - t0
                 bar.set_postfix(fps=f"{len(recording) / elapsed:.2f}", latency_ms=f"{1000 * r.latency_s:.0f}")
                 bar.update(1)
+            if lines is not None:
+                lines.update(r.latency_s, r.cache_bytes, force=len(recording) == 1)
     except XStreamError as e:
         interrupted = e
     finally:
         if bar is not None:
             bar.close()
+        if lines is not None:
+            lines.close()
         sinks.close()
         source.close()
     wall = time.monotonic() - t0

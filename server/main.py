@@ -144,6 +144,29 @@ class CheckOnlyHealth(health_pb2_grpc.HealthServicer):
         return self._servicer.Check(request, context)
 
 
+# HTTP/2 keepalive of the serving port: the server pings a silent client every KEEPALIVE_TIME_S and
+# drops the connection when an ack takes over KEEPALIVE_TIMEOUT_S (a vanished client's session then
+# ends as cancelled within seconds, not at the idle timeout); it accepts client pings as often as
+# every MIN_CLIENT_PING_INTERVAL_S, which must not exceed the client's keepalive time
+# (xstreamvggt_client.channel.KEEPALIVE_TIME_S = 10 s), or the server would answer them with GOAWAY.
+KEEPALIVE_TIME_S = 20.0
+KEEPALIVE_TIMEOUT_S = 5.0
+MIN_CLIENT_PING_INTERVAL_S = 5.0
+
+
+def grpc_server_options(max_message_bytes: int) -> list[tuple[str, int]]:
+    """Channel arguments of the serving port: message limits, keepalive, no port sharing."""
+    return [("grpc.max_receive_message_length", max_message_bytes),
+            ("grpc.max_send_message_length", max_message_bytes),
+            ("grpc.keepalive_time_ms", int(KEEPALIVE_TIME_S * 1000)),
+            ("grpc.keepalive_timeout_ms", int(KEEPALIVE_TIMEOUT_S * 1000)),
+            ("grpc.http2.ping_timeout_ms", int(KEEPALIVE_TIMEOUT_S * 1000)),  # what times out a ping ack now
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.min_ping_interval_without_data_ms", int(MIN_CLIENT_PING_INTERVAL_S * 1000)),
+            ("grpc.http2.max_pings_without_data", 0),
+            ("grpc.so_reuseport", 0)]
+
+
 class XsvServer:
     """One server process: one device, one model, one worker."""
 
@@ -258,9 +281,7 @@ class XsvServer:
         interceptors: list[grpc.ServerInterceptor] = [self.stream_slots]
         if cfg.auth_token:
             interceptors.insert(0, BearerTokenInterceptor(cfg.auth_token))  # unauthenticated: no slot taken
-        options = [("grpc.max_receive_message_length", cfg.max_message_bytes),
-                   ("grpc.max_send_message_length", cfg.max_message_bytes),
-                   ("grpc.so_reuseport", 0)]
+        options = grpc_server_options(cfg.max_message_bytes)
         self._executor = futures.ThreadPoolExecutor(max_workers=cfg.handler_threads, thread_name_prefix="xsv-grpc")
         # StreamSlots keeps streams below the pool size; gRPC's own limit is only a backstop (calls
         # beyond the pool wait for a thread: unary calls take milliseconds).

@@ -250,7 +250,9 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                 max_pending_frames=self.cfg.max_pending_frames,
                 default_cache=wire.cache_settings_message(self.cfg.default_cache),
                 max_session_bytes=self.admission.max_session_bytes,
-                max_sessions_per_client=self.cfg.max_sessions_per_client))
+                max_sessions_per_client=self.cfg.max_sessions_per_client,
+                default_target_size=self.cfg.default_target_size,
+                default_resize_mode=wire.RESIZE_MODES.value(self.cfg.default_resize_mode)))
         if request.HasField("session"):
             try:
                 _spec, res = self._spec(request.session)

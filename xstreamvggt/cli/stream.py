@@ -43,9 +43,10 @@ def add_session_args(p: argparse.ArgumentParser) -> None:
     c.add_argument("--cache-frames", type=int, default=0,
                    help="frames the session will send (needed by --cache full; default: the source's count)")
     c.add_argument("--precision", choices=("float16", "float32"), default="float32", help="output array precision")
-    add_resize_options(c, allow_none=True, default_resize=None,
-                       resize_help="how frames become model input: crop, pad or none (default: crop; none for "
-                                   f"an .npz of model input whose sides are multiples of {PATCH_SIZE})")
+    add_resize_options(c, default_size=None, allow_none=True, default_resize=None,  # type: ignore[arg-type]
+                       resize_help="how frames become model input: crop, pad or none (default: the server's "
+                                   f"--resize; none for an .npz of model input whose sides are multiples of "
+                                   f"{PATCH_SIZE})")
     c.add_argument("--backpressure", choices=("wait", "drop_oldest"), default=None,
                    help="server queue policy (drop_oldest for live cameras)")
     c.add_argument("--wait", action="store_true", help="wait in the server's admission queue when it is full")
@@ -75,7 +76,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--rerun", nargs="?", const="spawn", default=None, metavar="FILE.rrd|URL",
                    help="log to Rerun: a .rrd file, a viewer URL, or (no value) a spawned viewer")
     o.add_argument("--rosbag", metavar="DIR", help="write a rosbag2 (MCAP) folder")
-    o.add_argument("--no-progress", action="store_true", help="no progress bar")
+    o.add_argument("--no-progress", action="store_true", help="no progress bar or progress lines")
+    o.add_argument("--progress-every", type=float, default=None, metavar="S",
+                   help="when stderr is not a terminal, a progress line every S seconds (default: 10)")
     p.set_defaults(func=run)
 
 
@@ -106,13 +109,13 @@ def session_config(args: argparse.Namespace, source_kind: str, frame_count: int 
     """A SessionConfig from the session flags."""
     from xstreamvggt_client import CacheRequest, SessionConfig
 
-    size = size_from_args(args)
+    size = 0 if args.size is None else size_from_args(args)  # 0: the server's --size
     cache_config_from_args(args)  # the same checks as every subcommand, before anything is sent
     cache = cache_settings_from_args(args)  # only what was given: the server fills in the rest
     resize = args.resize
     if resize is None:
         fits = frame_size is not None and frame_size[0] % PATCH_SIZE == 0 and frame_size[1] % PATCH_SIZE == 0
-        resize = "none" if source_kind == "npz" and fits else "crop"
+        resize = "none" if source_kind == "npz" and fits else None  # None: the server's --resize
     max_frames = args.cache_frames or (frame_count or 0)
     if args.admission_timeout < 0:
         raise CLIError(f"--admission-timeout must be >= 0 seconds, got {args.admission_timeout:g}")
@@ -134,7 +137,7 @@ def session_config(args: argparse.Namespace, source_kind: str, frame_count: int 
 def run(args: argparse.Namespace) -> int:
     from xstreamvggt_client import XStreamError
     from xstreamvggt_client.export import ExportOptions
-    from xstreamvggt_client.runner import StreamJob, run_stream
+    from xstreamvggt_client.runner import PROGRESS_EVERY_S, StreamJob, run_stream
     from xstreamvggt_client.sources import SourceError, open_source
 
     out = Path(args.out)
@@ -165,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
         rerun=args.rerun,
         rosbag=Path(args.rosbag) if args.rosbag else None,
         progress=not args.no_progress and sys.stderr.isatty(),
+        progress_lines=None if args.no_progress else (args.progress_every or PROGRESS_EVERY_S),
         timeout=args.timeout,
         server=args.server,
     )

@@ -371,7 +371,7 @@ class Budget(_message.Message):
     def __init__(self, total_bytes: _Optional[int] = ..., cache_bytes: _Optional[int] = ..., workspace_bytes: _Optional[int] = ..., cache_parts: _Optional[_Mapping[str, int]] = ..., input_width: _Optional[int] = ..., input_height: _Optional[int] = ..., tokens_per_frame: _Optional[int] = ...) -> None: ...
 
 class Limits(_message.Message):
-    __slots__ = ("max_frame_pixels", "max_receive_message_bytes", "max_send_message_bytes", "max_cache_tokens", "full_policy_allowed", "max_full_frames", "max_pending_frames", "default_cache", "max_session_bytes", "max_sessions_per_client")
+    __slots__ = ("max_frame_pixels", "max_receive_message_bytes", "max_send_message_bytes", "max_cache_tokens", "full_policy_allowed", "max_full_frames", "max_pending_frames", "default_cache", "max_session_bytes", "max_sessions_per_client", "default_target_size", "default_resize_mode")
     MAX_FRAME_PIXELS_FIELD_NUMBER: _ClassVar[int]
     MAX_RECEIVE_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     MAX_SEND_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
@@ -382,6 +382,8 @@ class Limits(_message.Message):
     DEFAULT_CACHE_FIELD_NUMBER: _ClassVar[int]
     MAX_SESSION_BYTES_FIELD_NUMBER: _ClassVar[int]
     MAX_SESSIONS_PER_CLIENT_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_TARGET_SIZE_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_RESIZE_MODE_FIELD_NUMBER: _ClassVar[int]
     max_frame_pixels: int
     max_receive_message_bytes: int
     max_send_message_bytes: int
@@ -392,7 +394,9 @@ class Limits(_message.Message):
     default_cache: CacheSettings
     max_session_bytes: int
     max_sessions_per_client: int
-    def __init__(self, max_frame_pixels: _Optional[int] = ..., max_receive_message_bytes: _Optional[int] = ..., max_send_message_bytes: _Optional[int] = ..., max_cache_tokens: _Optional[int] = ..., full_policy_allowed: _Optional[bool] = ..., max_full_frames: _Optional[int] = ..., max_pending_frames: _Optional[int] = ..., default_cache: _Optional[_Union[CacheSettings, _Mapping]] = ..., max_session_bytes: _Optional[int] = ..., max_sessions_per_client: _Optional[int] = ...) -> None: ...
+    default_target_size: int
+    default_resize_mode: ResizeMode
+    def __init__(self, max_frame_pixels: _Optional[int] = ..., max_receive_message_bytes: _Optional[int] = ..., max_send_message_bytes: _Optional[int] = ..., max_cache_tokens: _Optional[int] = ..., full_policy_allowed: _Optional[bool] = ..., max_full_frames: _Optional[int] = ..., max_pending_frames: _Optional[int] = ..., default_cache: _Optional[_Union[CacheSettings, _Mapping]] = ..., max_session_bytes: _Optional[int] = ..., max_sessions_per_client: _Optional[int] = ..., default_target_size: _Optional[int] = ..., default_resize_mode: _Optional[_Union[ResizeMode, str]] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
     __slots__ = ("version", "model", "device", "capacity_bytes", "reserved_bytes", "cache_bytes_in_use", "sessions_active", "sessions_capacity", "sessions_free", "budget", "limits", "admission_queue_length", "draining", "measured_fps", "target_fps_per_session", "device_bytes", "weights_bytes", "batch_workspace_bytes", "sessions_fit")
