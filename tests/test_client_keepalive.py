@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from xstreamvggt.cli import main as cli
-from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt_client.channel import KEEPALIVE_TIME_S, ChannelSettings
 from xstreamvggt_server.launcher import ServerProcess
