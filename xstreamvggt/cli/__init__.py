@@ -12,7 +12,7 @@ import importlib
 import sys
 
 # module name in xstreamvggt.cli -> subcommand(s) it provides
-SUBCOMMANDS = ("reconstruct", "budget", "serve", "stream", "bench_client", "eval")
+SUBCOMMANDS = ("reconstruct", "budget", "serve", "stream", "bench_client", "eval", "ui")
 
 
 class CLIError(Exception):
