@@ -72,3 +72,22 @@ def test_non_positive_sizes_and_limits_are_refused(flag, value, tmp_path, capsys
     err = capsys.readouterr().err
     assert rc == 2 and f"{flag} must be positive, got" in err and "Traceback" not in err, err
     assert not (tmp_path / "eff").exists()
+
+
+def test_no_model_flag_is_refused_before_building_a_random_1b_model(tmp_path, capsys):
+    rc = main(["eval", "efficiency", "--lengths", "2", "--out", str(tmp_path / "eff"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no model" in err and "--random-weights" in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "eff").exists()
+    rc = main(["eval", "efficiency", "--random-model", "tiny", "--random-weights", "--lengths", "2",
+               "--out", str(tmp_path / "eff"), "--no-progress"])
+    assert rc == 2 and "--random-weights is for runs without a model flag" in capsys.readouterr().err
+
+
+def test_efficiency_says_what_model_it_builds(tmp_path, capsys):
+    rc = main(["eval", "efficiency", "--random-model", "tiny", "--configs", "full", "--lengths", "1",
+               "--size", "56", "--out", str(tmp_path / "eff"), "--no-progress"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert "eval efficiency: timing tiny: building tiny (random weights, seed 0) on auto" in err
+    assert " M parameters on cpu in " in err

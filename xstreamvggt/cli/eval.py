@@ -83,12 +83,31 @@ def register(subparsers) -> None:
     e.add_argument("--name", default="efficiency", help="file name stem of the outputs (default: efficiency)")
     e.add_argument("--title", default=None, help="plot title (default names model and device)")
     e.add_argument("--no-progress", action="store_true")
-    add_model_options(e.add_argument_group("model (--model-config without --weights, or no model flag at all: "
-                                           "random weights; timing does not depend on them)"))
+    m = e.add_argument_group("model (--model-config without --weights: random weights of that config; timing does "
+                             "not depend on the weights)")
+    add_model_options(m)
+    m.add_argument("--random-weights", action="store_true",
+                   help="with no model flag: time a randomly initialised streamvggt-1b (1.26B parameters, 5 GB; "
+                        "minutes per length on a CPU)")
     e.set_defaults(func=run_efficiency)
 
 
 # ------------------------------------------------------------------------------------------------
+
+
+def _announced_model(args, what: str):
+    """load_model_from_args, saying on stderr what is built before (it can take minutes) and its size after."""
+    import time
+
+    source = model_source_from_args(args)
+    label = source.name if source.untrained else f"{source.name} (trained weights)"  # name says "random weights"
+    print(f"{what}: building {label} on {args.device}...", file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    model = load_model_from_args(args)
+    params = sum(p.numel() for p in model.parameters())
+    print(f"{what}: built {params / 1e6:.1f} M parameters on {model.device} in {time.monotonic() - t0:.1f} s",
+          file=sys.stderr, flush=True)
+    return model
 
 
 def _cache_label(cc) -> str:
@@ -142,7 +161,7 @@ def run_task(args) -> int:
         check_run_settings(args.out, settings)
     except (LayoutError, SettingsMismatch) as e:
         raise CLIError(str(e)) from None
-    model = load_model_from_args(args)
+    model = _announced_model(args, f"eval {args.task}: evaluating {settings.model}")
     device = model.device
 
     def session_factory():
@@ -182,10 +201,16 @@ def run_efficiency(args) -> int:
     height = args.height or model_input_size(3, 4, "crop", width)[0]  # a 4:3 camera in crop mode
     if height % PATCH_SIZE:
         raise CLIError(f"--height must be a multiple of {PATCH_SIZE}, got {height}")
+    no_model = not (args.checkpoint or args.model_config or args.random_model)
+    if no_model and not args.random_weights:
+        raise CLIError("no model: pass --checkpoint, --model-config (+ --weights), --random-model PRESET, or "
+                       "--random-weights to time a randomly initialised streamvggt-1b (1.26B parameters)")
+    if args.random_weights and not no_model:
+        raise CLIError("--random-weights is for runs without a model flag; drop it or the model flags")
     model_name = args.checkpoint or args.model_config or args.random_model or "streamvggt-1b"
     if not (args.checkpoint or args.weights or args.random_model):  # timing only: random weights will do
         args.random_model, args.model_config = args.model_config or "streamvggt-1b", None
-    model = load_model_from_args(args)
+    model = _announced_model(args, f"eval efficiency: timing {model_name}")
     device = model.device
     report = measure(model, configs, lengths, (height, width), device=device, dtype=args.dtype,
                      memory_limit_bytes=None if args.memory_limit_gb is None else int(args.memory_limit_gb * 2**30),
