@@ -21,7 +21,6 @@ from typing import Any
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
 
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
@@ -34,6 +33,7 @@ from .concurrency import StreamSlots
 from .config import MAX_SESSION_FRACTION, GiB, ServerConfig
 from .logs import event, setup_logging
 from .metrics import GRPC_CONCURRENCY, Metrics, start_metrics_http
+from .reflection import enable_reflection
 from .service import ReconstructionService
 from .sessions import SessionRegistry
 from .sizing import BatchWorkspace, Sizer, estimate_batch_workspace, slot_size
@@ -238,8 +238,8 @@ class XsvServer:
         m.capacity_bytes.set(self.capacity)
         m.batch_workspace_bytes.set(self.workspace.total_bytes)
         m.weights_bytes.set(self.weights_bytes)
-        m.cache_bytes_reserved.set_function(lambda: self.admission.ledger.reserved)
-        m.cache_bytes_in_use.set_function(self.registry.cache_bytes_in_use)
+        m.cache_reserved_bytes.set_function(lambda: self.admission.ledger.reserved)
+        m.cache_in_use_bytes.set_function(self.registry.cache_bytes_in_use)
         m.device_memory_allocated_bytes.set_function(self.device_memory_allocated)
         m.pending_frames.set_function(self.registry.pending_frames)
 
@@ -292,9 +292,7 @@ class XsvServer:
                                              sizer=self.sizer)
         pb_grpc.add_ReconstructionServicer_to_server(self.service, server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
-        reflection.enable_server_reflection(
-            (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
-             reflection.SERVICE_NAME), server)
+        enable_reflection((SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name), server)
         address = f"{cfg.host}:{cfg.port}"
         if cfg.tls:
             creds = grpc.ssl_server_credentials(

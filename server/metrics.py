@@ -2,11 +2,18 @@
 
 The names are the project's contract with the dashboards and alerts: docs/server.md (Metrics)
 lists them; deploy/grafana/dashboards/xstreamvggt.json and deploy/prometheus/alerts.yml use them.
+Units come last (Prometheus naming: `..._bytes`, `..._seconds`, counters `..._total`); names renamed
+for that are still exported under their old names for one release (`DEPRECATED_ALIASES`). Process
+CPU, memory and file-descriptor metrics (`process_*`, Linux) come from prometheus_client's collector.
 """
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from collections.abc import Iterator
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, generate_latest
+from prometheus_client.core import GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
 
 from xstreamvggt import wire
 
@@ -33,6 +40,28 @@ LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
 BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32)
 
 
+# old name -> new name; the old ones are exported until the release after 0.1 (docs/server.md, Metrics)
+DEPRECATED_ALIASES = {
+    "xstreamvggt_cache_bytes_reserved": "xstreamvggt_cache_reserved_bytes",
+    "xstreamvggt_cache_bytes_in_use": "xstreamvggt_cache_in_use_bytes",
+}
+
+
+class _DeprecatedGaugeAliases(Collector):
+    """Re-exports unlabelled gauges under their old names, read at scrape time (one source of truth)."""
+
+    def __init__(self, gauges: dict[str, Gauge]) -> None:
+        self.gauges = gauges  # old name -> the gauge now holding the value
+
+    def collect(self) -> Iterator[Metric]:
+        for old, gauge in self.gauges.items():
+            for family in gauge.collect():
+                alias = GaugeMetricFamily(old, f"DEPRECATED, use {family.name} (removed in the next release).")
+                for sample in family.samples:
+                    alias.add_metric([], sample.value)
+                yield alias
+
+
 class Metrics:
     """All server metrics, registered in `self.registry` (never the global default registry,
     so several servers can live in one test process)."""
@@ -46,11 +75,11 @@ class Metrics:
         self.capacity_bytes = Gauge(
             p + "capacity_bytes", "Device memory available to sessions (after weights and batch workspace).",
             registry=r)
-        self.cache_bytes_reserved = Gauge(
-            p + "cache_bytes_reserved", "Bytes reserved by admitted sessions (cache budget + session buffers).",
+        self.cache_reserved_bytes = Gauge(
+            p + "cache_reserved_bytes", "Bytes reserved by admitted sessions (cache budget + session buffers).",
             registry=r)
-        self.cache_bytes_in_use = Gauge(
-            p + "cache_bytes_in_use", "Bytes actually held by the sessions' KV caches.", registry=r)
+        self.cache_in_use_bytes = Gauge(
+            p + "cache_in_use_bytes", "Bytes actually held by the sessions' KV caches.", registry=r)
         self.device_memory_allocated_bytes = Gauge(
             p + "device_memory_allocated_bytes",
             "Bytes allocated by tensors on the device (CUDA allocator; CPU: weights + caches).", registry=r)
@@ -77,6 +106,11 @@ class Metrics:
         self.batch_workspace_bytes = Gauge(
             p + "batch_workspace_bytes", "Activation workspace reserved once for a full batch.", registry=r)
         self.weights_bytes = Gauge(p + "weights_bytes", "Device memory held by the model weights.", registry=r)
+        r.register(_DeprecatedGaugeAliases({"xstreamvggt_cache_bytes_reserved": self.cache_reserved_bytes,
+                                            "xstreamvggt_cache_bytes_in_use": self.cache_in_use_bytes}))
+        # process_cpu_seconds_total, process_resident_memory_bytes, process_open_fds, ... (from /proc; the
+        # collector exports nothing where /proc is missing)
+        ProcessCollector(registry=r)
         # Every labelled series exists from the start (alerts on rate() need the zero).
         for reason in REJECTION_REASONS:
             self.admission_rejections.labels(reason=reason)

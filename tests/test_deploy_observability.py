@@ -134,7 +134,7 @@ def test_dashboard_shows_what_operators_need():
         used.setdefault(title, set()).update(metric_names(expr))
     everything = set().union(*used.values())
     need = {
-        "xstreamvggt_sessions_active", "xstreamvggt_sessions_capacity", "xstreamvggt_cache_bytes_reserved",
+        "xstreamvggt_sessions_active", "xstreamvggt_sessions_capacity", "xstreamvggt_cache_reserved_bytes",
         "xstreamvggt_capacity_bytes", "xstreamvggt_device_memory_allocated_bytes",
         "xstreamvggt_frames_processed_total", "xstreamvggt_end_to_end_latency_seconds_bucket",
         "xstreamvggt_batch_size_bucket", "xstreamvggt_admission_rejections_total",

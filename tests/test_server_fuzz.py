@@ -261,8 +261,8 @@ def test_hostile_clients_never_harm_a_parallel_session(model):
         assert watch.samples > 100 and not watch.violations, watch.violations[:5]
         assert srv.metrics.admission_rejections.labels(reason="memory")._value.get() > 0
         m = srv.metrics
-        assert _gauge(m.cache_bytes_reserved) == 0 and _gauge(m.sessions_active) == 0
-        assert _gauge(m.pending_frames) == 0 and _gauge(m.cache_bytes_in_use) == 0
+        assert _gauge(m.cache_reserved_bytes) == 0 and _gauge(m.sessions_active) == 0
+        assert _gauge(m.pending_frames) == 0 and _gauge(m.cache_in_use_bytes) == 0
         assert srv.worker.alive
         health = health_pb2_grpc.HealthStub(channel)
         assert health.Check(health_pb2.HealthCheckRequest(), timeout=5).status == \

@@ -227,6 +227,8 @@ def test_reservation_grows_with_resolution_and_budget():
 # ---------------------------------------------------------------- metrics / status
 EXPECTED_METRICS = [
     "xstreamvggt_sessions_active", "xstreamvggt_sessions_capacity", "xstreamvggt_capacity_bytes",
+    "xstreamvggt_cache_reserved_bytes", "xstreamvggt_cache_in_use_bytes",
+    # deprecated aliases, one release
     "xstreamvggt_cache_bytes_reserved", "xstreamvggt_cache_bytes_in_use",
     "xstreamvggt_device_memory_allocated_bytes", "xstreamvggt_frames_received_total",
     "xstreamvggt_frames_processed_total", "xstreamvggt_frames_dropped_total",
@@ -256,6 +258,32 @@ def test_metrics_names():
     assert 'xstreamvggt_admission_rejections_total{reason="memory"} 1.0' in text
     with pytest.raises(ValueError):
         Metrics().reject("bogus")
+
+
+def test_renamed_metrics_keep_their_old_names_as_aliases_with_the_same_value():
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from xstreamvggt_server.metrics import DEPRECATED_ALIASES, Metrics
+
+    m = Metrics()
+    m.cache_reserved_bytes.set(12345)
+    m.cache_in_use_bytes.set_function(lambda: 678)
+    values = {s.name: s.value for f in text_string_to_metric_families(m.exposition().decode()) for s in f.samples}
+    assert values["xstreamvggt_cache_reserved_bytes"] == values["xstreamvggt_cache_bytes_reserved"] == 12345
+    assert values["xstreamvggt_cache_in_use_bytes"] == values["xstreamvggt_cache_bytes_in_use"] == 678
+    for old, new in DEPRECATED_ALIASES.items():
+        assert new.endswith("_bytes") and old in values and new in values
+    assert "DEPRECATED, use xstreamvggt_cache_reserved_bytes" in m.exposition().decode()
+
+
+def test_process_metrics_are_exported():
+    import os
+
+    text = _exposition()
+    if not os.path.isdir("/proc/self"):
+        pytest.skip("prometheus_client reads process metrics from /proc")
+    for name in ("process_cpu_seconds_total", "process_resident_memory_bytes", "process_open_fds"):
+        assert f"\n{name} " in text, name
 
 
 @pytest.mark.deploy("promtool")

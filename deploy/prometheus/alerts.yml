@@ -9,7 +9,7 @@ groups:
       - alert: XStreamVGGTMemoryCapacityHigh
         expr: |
           max by (instance) (
-            xstreamvggt_cache_bytes_reserved / (xstreamvggt_capacity_bytes > 0)
+            xstreamvggt_cache_reserved_bytes / (xstreamvggt_capacity_bytes > 0)
           ) > 0.9
         for: 5m
         labels:

@@ -7,11 +7,11 @@ tests:
   # Memory: a at 95% of capacity fires after `for: 5m`; b at 50% never does.
   - interval: 1m
     input_series:
-      - series: 'xstreamvggt_cache_bytes_reserved{instance="a:9100", job="xstreamvggt"}'
+      - series: 'xstreamvggt_cache_reserved_bytes{instance="a:9100", job="xstreamvggt"}'
         values: '95x15'
       - series: 'xstreamvggt_capacity_bytes{instance="a:9100", job="xstreamvggt"}'
         values: '100x15'
-      - series: 'xstreamvggt_cache_bytes_reserved{instance="b:9100", job="xstreamvggt"}'
+      - series: 'xstreamvggt_cache_reserved_bytes{instance="b:9100", job="xstreamvggt"}'
         values: '50x15'
       - series: 'xstreamvggt_capacity_bytes{instance="b:9100", job="xstreamvggt"}'
         values: '100x15'
