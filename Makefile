@@ -4,16 +4,26 @@ VENV := .venv
 PY := $(VENV)/bin/python
 TORCH_VERSION ?= 2.13.0
 STAMP := $(VENV)/.installed
+# `make demo` needs only the package and its core dependencies (no test, lint, video or viewer tools)
+DEMO_STAMP := $(VENV)/.installed-demo
+TORCH_STAMP := $(VENV)/.installed-torch-$(TORCH_VERSION)
 
 .PHONY: setup demo test test-fast bench clean lint
 
-$(STAMP): pyproject.toml
+$(TORCH_STAMP):
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	# CPU build pinned here; on a GPU host install your own torch build first.
 	$(PY) -m pip install -q torch==$(TORCH_VERSION)
+	touch $@
+
+$(STAMP): pyproject.toml $(TORCH_STAMP)
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
+
+$(DEMO_STAMP): pyproject.toml $(TORCH_STAMP)
+	$(PY) -m pip install -q -e .
+	touch $@
 
 setup: $(STAMP)
 
@@ -26,7 +36,7 @@ lint: $(STAMP)
 	ln -sfn ../../client build/mypy_path/xstreamvggt_client
 	$(PY) -m ruff check .; ruff_rc=$$?; $(PY) -m mypy; mypy_rc=$$?; [ $$ruff_rc -eq 0 ] && [ $$mypy_rc -eq 0 ]
 
-demo: $(STAMP)
+demo: $(DEMO_STAMP)
 	$(PY) scripts/demo.py
 
 test: $(STAMP)

@@ -52,7 +52,8 @@ def memory_text(summary: dict) -> str:
         f"- latency p50 / p95: {lat.get('p50')} / {lat.get('p95')} ms",
         f"- cache: peak **{summary['peak_cache_bytes'] / mib:.2f} MiB** of a "
         f"{summary['cache_budget_bytes'] / mib:.2f} MiB budget; session granted "
-        f"{summary['granted_budget_bytes'] / mib:.2f} MiB (cache + workspace {summary['workspace_bytes'] / mib:.2f} MiB)",
+        f"{summary['granted_budget_bytes'] / mib:.2f} MiB "
+        f"(cache + workspace {summary['workspace_bytes'] / mib:.2f} MiB)",
         f"- frames dropped: {summary['frames_dropped']}",
     ]
     return "\n".join(lines)
@@ -120,9 +121,9 @@ class UIBackend:
         source = open_source(str(self.stage_inputs(files, webcam_frames, run_dir)))
         client = self.make_client()
         try:
-            job = StreamJob(source=source, client=client, config=SessionConfig(precision="float32", label="xstreamvggt-ui"),
-                            out_dir=run_dir / "out", export=ExportOptions(conf_percentile=percentile),
-                            server=self.server)
+            config = SessionConfig(precision="float32", label="xstreamvggt-ui")  # resize, size: the server's
+            job = StreamJob(source=source, client=client, config=config, out_dir=run_dir / "out",
+                            export=ExportOptions(conf_percentile=percentile), server=self.server)
             summary = run_stream(job)
         finally:
             client.close()

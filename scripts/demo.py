@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     with server:
         print(f"server ready on {server.address} (log: {args.out / 'server.log'})")
         rc = cli(["stream", str(sample), "--server", server.address, "--out", str(args.out),
-                  "--size", str(args.size), "--no-progress"])
+                  "--size", str(args.size), "--progress-every", "2"])
         if rc != 0:
             print(f"stream failed (exit {rc}); server log: {args.out / 'server.log'}", file=sys.stderr)
             return rc
