@@ -19,9 +19,10 @@ import numpy as np
 
 from xstreamvggt.images import to_model_input
 from xstreamvggt.wire import RESIZE_MODES
-from xstreamvggt_client.errors import XStreamError
+from xstreamvggt_client.errors import ServerUnavailable, XStreamError
 from xstreamvggt_client.export import ExportOptions, auto_voxel_size, frame_points, write_outputs
 from xstreamvggt_client.recording import Recording
+from xstreamvggt_client.retry import RetryPolicy
 from xstreamvggt_client.sinks.pointcloud import confidence_mask, select_points, to_uint8_rgb, voxel_downsample
 from xstreamvggt_client.sources import Source, SourceFrame, paced
 from xstreamvggt_client.wire import SessionConfig
@@ -52,7 +53,15 @@ def with_server_defaults(client: Any, cfg: SessionConfig, timeout_s: float = 10.
     (its --resize and --size), so that the colours computed here match the server's model input."""
     if cfg.resize and cfg.target_size:
         return cfg
-    limits = client.server_info(timeout=timeout_s).limits
+    policy = getattr(client, "retry", None) or RetryPolicy(max_attempts=1)
+    for attempt in range(policy.max_attempts):  # a restarting server: the same patience as the open
+        try:
+            limits = client.server_info(timeout=timeout_s).limits
+            break
+        except ServerUnavailable:
+            if attempt + 1 >= policy.max_attempts or not policy.retry_unavailable:
+                raise
+            time.sleep(policy.delay(attempt, None))
     resize = cfg.resize or RESIZE_MODES.name(limits.default_resize_mode, default="crop")
     target = cfg.target_size or int(limits.default_target_size) or DEFAULT_TARGET_SIZE
     return replace(cfg, resize=resize, target_size=target)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from xstreamvggt.cli import main as cli
-from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt_client.channel import KEEPALIVE_TIME_S, ChannelSettings
 from xstreamvggt_server.launcher import ServerProcess
 from xstreamvggt_server.main import grpc_server_options
@@ -132,3 +132,34 @@ def test_stream_prints_progress_lines_when_stderr_is_not_a_terminal(tmp_path, ca
     progress = [line for line in err.splitlines() if line.startswith("stream: ")]
     assert progress[0].startswith("stream: 1/3 frames") and progress[-1].startswith("stream: done, 3/3 frames")
     assert len(progress) == 4
+
+
+def test_server_defaults_are_asked_with_the_clients_retry_policy():
+    from types import SimpleNamespace
+
+    from xstreamvggt_client import RetryPolicy
+    from xstreamvggt_client.errors import ServerUnavailable
+    from xstreamvggt_client.runner import with_server_defaults
+    from xstreamvggt_client.wire import SessionConfig
+
+    class Flaky:
+        retry = RetryPolicy(max_attempts=3, initial_backoff_s=0.0)
+        calls = 0
+
+        def server_info(self, timeout):
+            self.calls += 1
+            if self.calls < 3:
+                raise ServerUnavailable("restarting")
+            return SimpleNamespace(limits=pb.Limits(default_target_size=280, default_resize_mode=pb.RESIZE_MODE_PAD))
+
+    client = Flaky()
+    cfg = with_server_defaults(client, SessionConfig())
+    assert (cfg.resize, cfg.target_size, client.calls) == ("pad", 280, 3)
+    # given flags win and cost no call; a server too old to say falls back to crop at 518
+    assert with_server_defaults(None, SessionConfig(resize="crop", target_size=112)).target_size == 112
+    old = SimpleNamespace(retry=None, server_info=lambda timeout: SimpleNamespace(limits=pb.Limits()))
+    assert (with_server_defaults(old, SessionConfig(resize="pad")).target_size,
+            with_server_defaults(old, SessionConfig(target_size=70)).resize) == (518, "crop")
+    client.calls = -10
+    with pytest.raises(ServerUnavailable):  # still down after the allowed attempts: the error, not a guess
+        with_server_defaults(client, SessionConfig())

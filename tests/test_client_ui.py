@@ -179,3 +179,14 @@ def test_page_streams_the_photos_and_shows_the_cloud_and_depth(tmp_path):
             except subprocess.TimeoutExpired:
                 ui.kill()
                 ui.wait()
+
+
+def test_ui_without_gradio_or_with_a_bad_port_is_one_line(monkeypatch, capsys):
+    from xstreamvggt.cli import main
+
+    assert main(["ui", "--server", "127.0.0.1:1", "--port", "0"]) == 2
+    assert "--port must be in 1..65535" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "gradio", None)  # import gradio -> ImportError
+    assert main(["ui", "--server", "127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err
+    assert "pip install 'xstreamvggt[ui]'" in err and len(err.strip().splitlines()) == 1
