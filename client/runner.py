@@ -72,8 +72,9 @@ class ProgressLines:
 
     The terminal gets a tqdm bar instead; these lines are for logs and CI, where a bar shows nothing."""
 
-    def __init__(self, total: int | None, every_s: float = PROGRESS_EVERY_S, file: Any = None) -> None:
-        self.total, self.every_s = total, every_s
+    def __init__(self, total: int | None, every_s: float = PROGRESS_EVERY_S, file: Any = None,
+                 label: str = "stream") -> None:
+        self.total, self.every_s, self.label = total, every_s, label
         self.file = file if file is not None else sys.stderr
         self.t0 = self.last = time.monotonic()
         self.frames = 0
@@ -87,13 +88,13 @@ class ProgressLines:
         of = f"/{self.total}" if self.total else ""
         elapsed = now - self.t0
         fps = f"{self.frames / elapsed:.2f}" if elapsed > 1e-3 else "-"  # no rate before any time passed
-        print(f"stream: {self.frames}{of} frames, {fps} FPS, latency {1000 * latency_s:.0f} ms, "
+        print(f"{self.label}: {self.frames}{of} frames, {fps} FPS, latency {1000 * latency_s:.0f} ms, "
               f"cache {cache_bytes / 2**20:.2f} MiB", file=self.file, flush=True)
 
     def close(self) -> None:
         of = f"/{self.total}" if self.total else ""
         elapsed = time.monotonic() - self.t0
-        print(f"stream: done, {self.frames}{of} frames in {elapsed:.1f} s", file=self.file, flush=True)
+        print(f"{self.label}: done, {self.frames}{of} frames in {elapsed:.1f} s", file=self.file, flush=True)
 
 
 @dataclass

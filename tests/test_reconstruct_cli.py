@@ -259,7 +259,7 @@ def test_image_folder_skips_hidden_files(tmp_path):
     assert [f.name for f in seq] == ["2.png", "10.png"]
 
 
-def test_export_writes_the_stream_formats(tmp_path, tiny_dir, tiny_model_args):
+def test_export_writes_the_stream_formats(tmp_path, tiny_dir, tiny_model_args, capsys):
     import json
 
     from PIL import Image
@@ -271,6 +271,8 @@ def test_export_writes_the_stream_formats(tmp_path, tiny_dir, tiny_model_args):
                  "--export", str(export)]) == 0
     got = np.load(out)
     s = len(got["depth"])
+    err = capsys.readouterr().err  # stderr is not a terminal here: progress lines, first and last
+    assert f"reconstruct: 1/{s} frames" in err and f"reconstruct: done, {s}/{s} frames" in err
     summary = json.loads((export / "summary.json").read_text())
     assert summary["frames"] == s and summary["outputs"]["depth_png_scale"] == 1000.0
     # the same arrays in the export's results.npz, plus the timestamps the formats need

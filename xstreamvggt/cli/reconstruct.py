@@ -78,14 +78,22 @@ def run(args: argparse.Namespace) -> int:
     arrays: dict[str, list] = {k: [] for k in keys}
     names: list[str] = []
     frames = iter(sequence)
+    lines = None
     if sys.stderr.isatty():
         from tqdm import tqdm
 
         frames = tqdm(frames, total=sequence.num_frames, unit="frame", desc="reconstruct")
+    else:  # logs and CI: a line every 10 s (the stream command's progress lines)
+        from xstreamvggt_client.runner import ProgressLines
+
+        lines = ProgressLines(sequence.num_frames, label="reconstruct")
     start = time.perf_counter()
     try:
         for frame in frames:
+            t_step = time.perf_counter()
             r = session.step(frame.image)
+            if lines is not None:
+                lines.update(time.perf_counter() - t_step, r.cache_bytes, force=not arrays["depth"])
             arrays["depth"].append(r.depth[..., None])
             for k in ("depth_conf", "world_points", "world_points_conf", "pose_enc", "extrinsic", "intrinsic"):
                 arrays[k].append(getattr(r, k))
@@ -102,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
                        f"a smaller --size or --max-frames {max(done, 1)}") from None
     finally:
         session.close()
+    if lines is not None:
+        lines.close()
     elapsed = time.perf_counter() - start
     n = len(arrays["depth"])
     if n == 0:
