@@ -79,7 +79,12 @@ def test_clients_send_what_was_given_and_leave_the_rest_to_the_server(name):
     m = cfg.to_proto().cache
     assert (m.policy, m.max_tokens, m.pool_size, m.kv_bits, m.group_size, m.quantize_camera) == \
         (0, 0, 0, 0, 0, False)  # 0 / UNSPECIFIED: the server's default
-    assert cfg.target_size == 518 and cfg.resize == "crop"
+    # no --size / --resize: 0 / None, the server's --size and --resize (stream reads them with GetServerInfo)
+    assert cfg.target_size == 0 and cfg.resize is None
+    m = cfg.to_proto()
+    assert (m.target_size, m.resize_mode) == (0, 0)
+    cfg = stream.session_config(parse([*prefix, "--size", "112", "--resize", "pad"]), "folder", 10, (28, 28))
+    assert cfg.target_size == 112 and cfg.resize == "pad"
 
 
 @pytest.mark.parametrize("name", list(CACHE_COMMANDS))

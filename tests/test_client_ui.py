@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -126,11 +127,11 @@ def test_page_streams_the_photos_and_shows_the_cloud_and_depth(tmp_path):
             url = f"http://127.0.0.1:{port}/"
             _wait_http(url, ui, 90)
             opts = webdriver.ChromeOptions()
-            opts.binary_location = "/usr/bin/chromium"
+            opts.binary_location = shutil.which("chromium")  # Debian's; Selenium's own downloads are not used
             for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1400,1050",
                       "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--ignore-gpu-blocklist"):
                 opts.add_argument(a)
-            driver = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=opts)
+            driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=opts)
             driver.get(url)
             upload = WebDriverWait(driver, 60).until(
                 lambda d: d.find_element(By.CSS_SELECTOR, "#xsv-files input[type=file]"))
