@@ -117,12 +117,12 @@ CACHE_FLAGS = {"policy": "--cache", "max_tokens": "--cache-tokens", "pool_size":
 SIZE_HELP = f"model input width in crop mode, long side in pad mode; pixels, a multiple of {PATCH_SIZE}"
 
 
-def add_size_option(group, default: int = 518, add: ArgparseAdder = ADD, help: str = SIZE_HELP) -> None:
+def add_size_option(group, default: int | None = 518, add: ArgparseAdder = ADD, help: str = SIZE_HELP) -> None:
     """--size N alone (for commands without a resize mode)."""
     add(group, "--size", type=int, default=default, metavar="N", help=help)
 
 
-def add_resize_options(group, default_size: int = 518, allow_none: bool = False, add: ArgparseAdder = ADD,
+def add_resize_options(group, default_size: int | None = 518, allow_none: bool = False, add: ArgparseAdder = ADD,
                        default_resize: str | None = "crop", resize_help: str = "") -> None:
     """--size N and --resize {crop,pad[,none]} (`none`: frames already are model input)."""
     add_size_option(group, default_size, add)

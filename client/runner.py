@@ -17,12 +17,14 @@ from typing import Any
 
 import numpy as np
 
-from xstreamvggt_client.errors import XStreamError
+from xstreamvggt_client.errors import ServerUnavailable, XStreamError
 from xstreamvggt_client.export import ExportOptions, auto_voxel_size, frame_points, write_outputs
 from xstreamvggt_client.images import to_model_input
 from xstreamvggt_client.recording import Recording
+from xstreamvggt_client.retry import RetryPolicy
 from xstreamvggt_client.sinks.pointcloud import confidence_mask, select_points, to_uint8_rgb, voxel_downsample
 from xstreamvggt_client.sources import Source, SourceError, SourceFrame, paced
+from xstreamvggt_client.v1.wire import RESIZE_MODES
 from xstreamvggt_client.wire import SessionConfig
 
 
@@ -42,10 +44,64 @@ def model_input_image(frame: SourceFrame, resize: str, target: int) -> np.ndarra
     return image
 
 
+DEFAULT_TARGET_SIZE = 518  # only for servers that do not report their --size (older than Limits field 11)
+PROGRESS_EVERY_S = 10.0  # progress lines when stderr is not a terminal (logs, CI)
+
+
+def with_server_defaults(client: Any, cfg: SessionConfig, timeout_s: float = 10.0) -> SessionConfig:
+    """`cfg` with an unset resize mode and target size filled in from the server's GetServerInfo
+    (its --resize and --size), so that the colours computed here match the server's model input."""
+    if cfg.resize and cfg.target_size:
+        return cfg
+    policy = getattr(client, "retry", None) or RetryPolicy(max_attempts=1)
+    for attempt in range(policy.max_attempts):  # a restarting server: the same patience as the open
+        try:
+            limits = client.server_info(timeout=timeout_s).limits
+            break
+        except ServerUnavailable:
+            if attempt + 1 >= policy.max_attempts or not policy.retry_unavailable:
+                raise
+            time.sleep(policy.delay(attempt, None))
+    resize = cfg.resize or RESIZE_MODES.name(limits.default_resize_mode, default="crop")
+    target = cfg.target_size or int(limits.default_target_size) or DEFAULT_TARGET_SIZE
+    return replace(cfg, resize=resize, target_size=target)
+
+
+class ProgressLines:
+    """One line on stderr every `every_s` seconds (and at the end): frames, FPS, latency, cache.
+
+    The terminal gets a tqdm bar instead; these lines are for logs and CI, where a bar shows nothing."""
+
+    def __init__(self, total: int | None, every_s: float = PROGRESS_EVERY_S, file: Any = None,
+                 label: str = "stream") -> None:
+        self.total, self.every_s, self.label = total, every_s, label
+        self.file = file if file is not None else sys.stderr
+        self.t0 = self.last = time.monotonic()
+        self.frames = 0
+
+    def update(self, latency_s: float, cache_bytes: int, force: bool = False) -> None:
+        self.frames += 1
+        now = time.monotonic()
+        if not force and now - self.last < self.every_s:
+            return
+        self.last = now
+        of = f"/{self.total}" if self.total else ""
+        elapsed = now - self.t0
+        fps = f"{self.frames / elapsed:.2f}" if elapsed > 1e-3 else "-"  # no rate before any time passed
+        print(f"{self.label}: {self.frames}{of} frames, {fps} FPS, latency {1000 * latency_s:.0f} ms, "
+              f"cache {cache_bytes / 2**20:.2f} MiB", file=self.file, flush=True)
+
+    def close(self) -> None:
+        of = f"/{self.total}" if self.total else ""
+        elapsed = time.monotonic() - self.t0
+        print(f"{self.label}: done, {self.frames}{of} frames in {elapsed:.1f} s", file=self.file, flush=True)
+
+
 @dataclass
 class StreamJob:
     """Everything a run needs. `rerun`: None, "spawn", an .rrd path or a viewer URL; `rosbag`: a bag folder;
-    `foxglove`: HOST:PORT of a live Foxglove server (also recorded to out_dir/foxglove.mcap)."""
+    `foxglove`: HOST:PORT of a live Foxglove server (also recorded to out_dir/foxglove.mcap).
+    `progress`: a tqdm bar (for terminals); `progress_lines`: a line every that many seconds (for logs)."""
 
     source: Source
     client: Any  # XStreamClient
@@ -56,6 +112,7 @@ class StreamJob:
     rerun: str | None = None
     rosbag: Path | None = None
     progress: bool = False
+    progress_lines: float | None = None
     timeout: float | None = None
     server: str = ""
     foxglove: str | None = None
@@ -72,10 +129,11 @@ class _LiveSinks:
             from xstreamvggt_client.sinks.rerun_sink import RerunSink
 
             spec = job.rerun
+            fallback = job.out_dir / "recording.rrd"  # where a live view goes when no viewer is there
             if spec == "spawn":
-                self.rr = RerunSink(spawn=True)
+                self.rr = RerunSink(spawn=True, fallback_path=fallback)
             elif "://" in spec:
-                self.rr = RerunSink(url=spec)
+                self.rr = RerunSink(url=spec, fallback_path=fallback)
             else:
                 self.rr = RerunSink(path=spec)
         if job.rosbag:
@@ -129,8 +187,8 @@ def run_stream(job: StreamJob) -> dict:
     first = source.peek()
     if cfg.frame_size is None:
         cfg = replace(cfg, frame_size=first.size)
-    resize = cfg.resize or "crop"
-    target = cfg.target_size or 518
+    cfg = with_server_defaults(job.client, cfg)
+    resize, target = cfg.resize or "crop", cfg.target_size
     job.out_dir.mkdir(parents=True, exist_ok=True)
 
     pending: dict[int, tuple[np.ndarray, str]] = {}
@@ -148,6 +206,7 @@ def run_stream(job: StreamJob) -> dict:
         from tqdm import tqdm
 
         bar = tqdm(total=source.num_frames, unit="frame", desc="stream", file=sys.stderr, dynamic_ncols=True)
+    lines = ProgressLines(source.num_frames, job.progress_lines) if job.progress_lines and bar is None else None
     t0 = time.monotonic()
     # The run broke off (the session failed, the server drained or died, the source failed, Ctrl-C):
     # the results that arrived are still written, then the error is raised again.
@@ -168,11 +227,15 @@ def run_stream(job: StreamJob) -> dict:
                 elapsed = time.monotonic() - t0
                 bar.set_postfix(fps=f"{len(recording) / elapsed:.2f}", latency_ms=f"{1000 * r.latency_s:.0f}")
                 bar.update(1)
+            if lines is not None:
+                lines.update(r.latency_s, r.cache_bytes, force=len(recording) == 1)
     except (XStreamError, SourceError, KeyboardInterrupt) as e:
         interrupted = e
     finally:
         if bar is not None:
             bar.close()
+        if lines is not None:
+            lines.close()
         sinks.close()
         source.close()
     wall = time.monotonic() - t0
@@ -182,8 +245,8 @@ def run_stream(job: StreamJob) -> dict:
 
     arrays = recording.arrays()
     written = write_outputs(job.out_dir, arrays, recording.names, job.export)
-    if job.rerun and job.rerun not in ("spawn",) and "://" not in job.rerun:
-        written["rerun"] = str(job.rerun)
+    if sinks.rr is not None and sinks.rr.saved_to is not None:
+        written["rerun"] = str(sinks.rr.saved_to)
     if job.rosbag:
         written["rosbag"] = str(job.rosbag)
     if job.foxglove:

@@ -16,7 +16,7 @@ from xstreamvggt_client.cli_options import CLIError  # one class: client code ra
 __all__ = ["CLIError", "SUBCOMMANDS", "build_parser", "main"]
 
 # module name in xstreamvggt.cli -> subcommand(s) it provides
-SUBCOMMANDS = ("reconstruct", "budget", "serve", "stream", "bench_client", "eval")
+SUBCOMMANDS = ("reconstruct", "budget", "serve", "stream", "bench_client", "eval", "ui")
 
 
 def build_parser() -> argparse.ArgumentParser:
