@@ -20,11 +20,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-from _report import RESULTS, figure, save_figure, table, write  # noqa: E402
+from xstreamvggt.cache import CacheConfig
+from xstreamvggt.config import ModelConfig
 
-from xstreamvggt.cache import CacheConfig  # noqa: E402
-from xstreamvggt.config import ModelConfig  # noqa: E402
+from _machine import machine
+from _report import RESULTS, figure, save_figure, table, write
 
 TINY = Path(__file__).resolve().parents[2] / "shared" / "reference" / "tiny"
 L_VALUES = (80, 120, 160, 240, 320, 480)
@@ -63,7 +63,8 @@ def main() -> int:
     runs = {}
     for L in L_VALUES:
         for bits in BITS:
-            runs[("xstream", L, bits)] = stream(model, frames, CacheConfig("xstream", L, 16, kv_bits=bits, group_size=64))
+            cfg = CacheConfig("xstream", L, 16, kv_bits=bits, group_size=64)
+            runs[("xstream", L, bits)] = stream(model, frames, cfg)
         runs[("xstream G16", L, 4)] = stream(model, frames, CacheConfig("xstream", L, 16, kv_bits=4, group_size=16))
         runs[("official fake int4", L, 4)] = stream(
             model, frames, CacheConfig("xstream", L, 16, kv_bits=4, group_size=64, fake_quant=True))
@@ -88,7 +89,8 @@ def main() -> int:
         rows.append(row)
     base_rows = []
     for L in L_VALUES:
-        base_rows.append([str(L)] + [f"{dev((p, L, 16))['world_points']:.2e}" for p in ("xstream", "sliding", "random")])
+        base_rows.append([str(L)] + [f"{dev((p, L, 16))['world_points']:.2e}"
+                                     for p in ("xstream", "sliding", "random")])
     mem_rows = [[str(L)] + [f"{runs[('xstream', L, b)][1]:,}" for b in BITS] for L in L_VALUES]
     text = "\n".join([
         "# Deviation from the full cache vs L_max and bits (tiny reference model)",
@@ -99,7 +101,8 @@ def main() -> int:
         f"{len(frames) * 40} tokens per layer. Cells: relative L2 deviation from `full` over all frames, "
         "world points / depth / pose encoding. L_max 80 = 2 frames: first + current frame only.",
         "",
-        table(["L_max"] + [f"xstream {b}-bit" for b in BITS] + ["xstream 4-bit, G 16", "official fake int4 (simulation)"],
+        table(["L_max"] + [f"xstream {b}-bit" for b in BITS]
+              + ["xstream 4-bit, G 16", "official fake int4 (simulation)"],
               rows),
         "",
         "Quantized columns use G = 64 unless noted. With G = 64 and caches of 80-480 tokens, up to 63 of the "
@@ -129,7 +132,8 @@ def main() -> int:
         return 0
     fig, ax = plot
     for bits in BITS:
-        ax.plot(L_VALUES, [dev(("xstream", L, bits))["world_points"] for L in L_VALUES], "o-", label=f"xstream {bits}-bit")
+        ax.plot(L_VALUES, [dev(("xstream", L, bits))["world_points"] for L in L_VALUES], "o-",
+                label=f"xstream {bits}-bit")
     ax.plot(L_VALUES, [dev(("xstream G16", L, 4))["world_points"] for L in L_VALUES], "s-", label="xstream 4-bit G16")
     ax.plot(L_VALUES, [dev(("official fake int4", L, 4))["world_points"] for L in L_VALUES], "k--",
             label="official fake int4")

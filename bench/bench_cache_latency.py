@@ -19,11 +19,11 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-from _report import RESULTS, figure, save_figure, table, write  # noqa: E402
+from xstreamvggt.cache import CacheConfig
+from xstreamvggt.config import ModelConfig
 
-from xstreamvggt.cache import CacheConfig  # noqa: E402
-from xstreamvggt.config import ModelConfig  # noqa: E402
+from _machine import machine
+from _report import RESULTS, figure, save_figure, table, write
 
 CONFIGS = {
     "full (fp32)": CacheConfig("full", kv_bits=16),
@@ -49,7 +49,7 @@ def slope_ms_per_frame(times: list[float], start: int) -> float:
     xs = list(range(start, len(times)))
     ys = [t * 1e3 for t in times[start:]]
     mx, my = statistics.fmean(xs), statistics.fmean(ys)
-    return sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
+    return sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sum((x - mx) ** 2 for x in xs)
 
 
 def main() -> int:

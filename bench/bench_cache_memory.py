@@ -19,11 +19,11 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-from _report import RESULTS, mib, figure, save_figure, table, write  # noqa: E402
+from xstreamvggt.cache import CacheConfig, build_stream_cache, cache_budget
+from xstreamvggt.config import ModelConfig
 
-from xstreamvggt.cache import CacheConfig, build_stream_cache, cache_budget  # noqa: E402
-from xstreamvggt.config import ModelConfig  # noqa: E402
+from _machine import machine
+from _report import RESULTS, figure, mib, save_figure, table, write
 
 CFG = ModelConfig.preset("streamvggt-1b")
 H, W = 392, 518
@@ -73,7 +73,7 @@ def main() -> int:
         t0 = time.perf_counter()
         real[name] = measure(c, n, tpf)
         print(f"{name}: {n} real frames in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-        for f, (r, b) in enumerate(zip(real[name], formula[name]), 1):
+        for f, (r, b) in enumerate(zip(real[name], formula[name], strict=False), 1):
             if r != b:
                 raise SystemExit(f"{name}, frame {f}: measured {r} != formula {b}")
     bounds = {name: (cache_budget(CFG, c, tpf, 2).total_bytes if c.bounded else None) for name, c in CONFIGS.items()}

@@ -20,14 +20,14 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-from _report import table, write  # noqa: E402
+from xstreamvggt.cache import CacheConfig
+from xstreamvggt.compile import compile_step, steady_state_frames
+from xstreamvggt.config import ModelConfig
+from xstreamvggt.model.streamvggt import build_model
+from xstreamvggt.session import StreamingSession, step_sessions
 
-from xstreamvggt.cache import CacheConfig  # noqa: E402
-from xstreamvggt.compile import compile_step, steady_state_frames  # noqa: E402
-from xstreamvggt.config import ModelConfig  # noqa: E402
-from xstreamvggt.model.streamvggt import build_model  # noqa: E402
-from xstreamvggt.session import StreamingSession, step_sessions  # noqa: E402
+from _machine import machine
+from _report import table, write
 
 
 def configs() -> dict[str, tuple[ModelConfig, int, int, CacheConfig]]:

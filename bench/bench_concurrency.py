@@ -22,9 +22,9 @@ import grpc
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-from _report import RESULTS, pyplot, write  # noqa: E402
-from grpc_common import CLIENT_OPTIONS, load_tiny_model, rgb_frames, start_server, stream_session  # noqa: E402
+from _machine import machine
+from _report import RESULTS, pyplot, write
+from grpc_common import CLIENT_OPTIONS, load_tiny_model, rgb_frames, start_server, stream_session
 
 SESSIONS = (1, 2, 4, 8)
 
@@ -61,8 +61,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
 
     from xstreamvggt.cache.config import CacheConfig
-    from xstreamvggt.v1 import reconstruction_pb2 as pb
-    from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+    from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 
     cache_cfg = CacheConfig(policy="xstream", max_tokens=512, kv_bits=4)
     cache_pb = pb.CacheSettings(policy=pb.CACHE_POLICY_XSTREAM, max_tokens=512, kv_bits=4)

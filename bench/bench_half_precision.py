@@ -19,15 +19,15 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-from _report import mib, table, write  # noqa: E402
+from xstreamvggt.cache import FULL
+from xstreamvggt.config import ModelConfig
+from xstreamvggt.model.streamvggt import build_model
+from xstreamvggt.precision import cast_model, weight_bytes
+from xstreamvggt.session import StreamingSession
+from xstreamvggt.weights import load_model
 
-from xstreamvggt.cache import FULL  # noqa: E402
-from xstreamvggt.config import ModelConfig  # noqa: E402
-from xstreamvggt.model.streamvggt import build_model  # noqa: E402
-from xstreamvggt.precision import cast_model, weight_bytes  # noqa: E402
-from xstreamvggt.session import StreamingSession  # noqa: E402
-from xstreamvggt.weights import load_model  # noqa: E402
+from _machine import machine
+from _report import mib, table, write
 
 TINY = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "tiny"
 DTYPES = ("float32", "bfloat16", "float16")

@@ -38,9 +38,9 @@ import grpc
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-from _report import table, write  # noqa: E402
-from grpc_common import CLIENT_OPTIONS, load_tiny_model, rgb_frames, start_server  # noqa: E402
+from _machine import machine
+from _report import table, write
+from grpc_common import CLIENT_OPTIONS, load_tiny_model, rgb_frames, start_server
 
 H, W = 70, 98
 RUN_TIMEOUT_S = 300  # every wait below is bounded
@@ -116,12 +116,13 @@ def full_batch_memory(model, cache_cfg, n: int = 8, size: int = 112) -> dict:
     """Peak tracked allocation bytes of a full batch of default sessions vs what the server reserves."""
     import math
 
-    from grpc_common import TINY
     from torch.profiler import ProfilerActivity, profile
+
+    from xstreamvggt.session import StreamingSession, step_sessions
     from xstreamvggt_server.config import ModelSource, ServerConfig
     from xstreamvggt_server.sizing import Sizer, estimate_batch_workspace, slot_size
 
-    from xstreamvggt.session import StreamingSession, step_sessions
+    from grpc_common import TINY
 
     cfg = ServerConfig(model=ModelSource(model_config=TINY / "config.json", weights=TINY / "weights.safetensors"),
                        device="cpu", default_cache=cache_cfg, default_target_size=size, max_batch_size=n)
@@ -157,14 +158,13 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
 
     from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from xstreamvggt.cache.config import CacheConfig
+    from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
     from xstreamvggt_server.codec import raw_frame
     from xstreamvggt_server.decode import decode_reservation
     from xstreamvggt_server.main import weights_bytes
     from xstreamvggt_server.sizing import Sizer, estimate_batch_workspace
-
-    from xstreamvggt.cache.config import CacheConfig
-    from xstreamvggt.v1 import reconstruction_pb2 as pb
-    from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 
     cache_cfg = CacheConfig(policy="xstream", max_tokens=512, kv_bits=4)
     cache_pb = pb.CacheSettings(policy=pb.CACHE_POLICY_XSTREAM, max_tokens=512, kv_bits=4)
@@ -172,8 +172,9 @@ def main(argv=None) -> int:
     frames = rgb_frames(args.frames, H, W)
 
     # ---- 1. admission: refusals by reason (the server's own sizing rule gives the room for K)
-    from grpc_common import TINY
     from xstreamvggt_server.config import ModelSource, ServerConfig
+
+    from grpc_common import TINY
 
     base = ServerConfig(model=ModelSource(model_config=TINY / "config.json", weights=TINY / "weights.safetensors"),
                         device="cpu", default_cache=cache_cfg, max_pending_frames=4)

@@ -20,13 +20,13 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-from _report import RESULTS, pyplot, write  # noqa: E402
+from xstreamvggt.cache import CacheConfig
+from xstreamvggt.config import ModelConfig
+from xstreamvggt.model.streamvggt import build_model
+from xstreamvggt.session import StreamingSession
 
-from xstreamvggt.cache import CacheConfig  # noqa: E402
-from xstreamvggt.config import ModelConfig  # noqa: E402
-from xstreamvggt.model.streamvggt import build_model  # noqa: E402
-from xstreamvggt.session import StreamingSession  # noqa: E402
+from _machine import machine
+from _report import RESULTS, pyplot, write
 
 
 def rss_bytes() -> int:

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import AsyncIterable, AsyncIterator, Iterable
-from typing import Any
+from typing import Any, cast
 
 import grpc
 import grpc.aio
 
-from xstreamvggt_client.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.core import ClientBase, SessionCore, sized_config
 from xstreamvggt_client.errors import ProtocolError, XStreamError, from_rpc_error
+from xstreamvggt_client.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.wire import SessionConfig, SessionInfo, StreamResult
 
 
@@ -33,7 +33,7 @@ class AsyncXStreamClient(ClientBase):
         except grpc.RpcError as e:
             raise from_rpc_error(e, "GetServerInfo") from None
 
-    def open_session(self, config: SessionConfig, *, timeout: float | None = None) -> "AsyncSession":
+    def open_session(self, config: SessionConfig, *, timeout: float | None = None) -> AsyncSession:
         """`async with client.open_session(config) as session:` opens (with retries) on entry."""
         return AsyncSession(self, config, timeout)
 
@@ -60,7 +60,7 @@ class AsyncXStreamClient(ClientBase):
     async def close(self) -> None:
         await self._channel.close()
 
-    async def __aenter__(self) -> "AsyncXStreamClient":
+    async def __aenter__(self) -> AsyncXStreamClient:
         return self
 
     async def __aexit__(self, *exc) -> None:
@@ -162,7 +162,7 @@ class AsyncSession(SessionCore):
                 msg = await self._live().read()
                 if msg is grpc.aio.EOF:
                     break
-                r = self._on_message(msg)
+                r = self._on_message(cast(pb.ServerMessage, msg))  # read() is typed as returning object
                 if r is not None:
                     yield r
             if await self._live().code() != grpc.StatusCode.OK:
@@ -213,7 +213,7 @@ class AsyncSession(SessionCore):
         if failure:
             raise failure[0]
 
-    async def __aenter__(self) -> "AsyncSession":
+    async def __aenter__(self) -> AsyncSession:
         await self.open()
         return self
 

@@ -12,8 +12,6 @@ from typing import Any
 
 import grpc
 
-from xstreamvggt_client.v1 import reconstruction_pb2 as pb
-from xstreamvggt_client.v1 import reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt_client.channel import ChannelSettings
 from xstreamvggt_client.errors import (
     ProtocolError,
@@ -24,6 +22,7 @@ from xstreamvggt_client.errors import (
     from_rpc_error,
 )
 from xstreamvggt_client.retry import OpenStats, RetryPolicy, classify_open_failure
+from xstreamvggt_client.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt_client.wire import (
     DroppedFrame,
     SessionConfig,

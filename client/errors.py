@@ -71,7 +71,7 @@ _BY_NUMBER = {c.value[0]: c for c in grpc.StatusCode}
 _MASKING_CODES = (grpc.StatusCode.CANCELLED, grpc.StatusCode.UNKNOWN)
 
 
-def effective_status(error: grpc.RpcError, end: "SessionEnd | None" = None) -> tuple[grpc.StatusCode | None, str]:
+def effective_status(error: grpc.RpcError, end: SessionEnd | None = None) -> tuple[grpc.StatusCode | None, str]:
     """The server's (code, message) for a failed call.
 
     The call's own code, except when it is CANCELLED or UNKNOWN and the server said otherwise:
@@ -100,7 +100,7 @@ _BY_CODE = {
 }
 
 
-def from_rpc_error(error: grpc.RpcError, during: str = "", end: "SessionEnd | None" = None) -> XStreamError:
+def from_rpc_error(error: grpc.RpcError, during: str = "", end: SessionEnd | None = None) -> XStreamError:
     """Map a grpc.RpcError (with the session's final in-band status `end`, if one arrived) to the
     matching exception class, by the server's effective code (see `effective_status`)."""
     code, details = effective_status(error, end)

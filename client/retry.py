@@ -7,13 +7,13 @@ from dataclasses import dataclass, field
 
 import grpc
 
-from xstreamvggt_client.v1.status_details import retry_after_seconds
 from xstreamvggt_client.errors import (
     AdmissionRefused,
     ServerUnavailable,
     effective_status,
     from_rpc_error,
 )
+from xstreamvggt_client.v1.status_details import retry_after_seconds
 
 RETRYABLE = (grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.UNAVAILABLE)
 

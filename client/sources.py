@@ -17,6 +17,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -234,7 +235,7 @@ class VideoSource(Source):
         self.path = Path(path)
         if not self.path.is_file():
             raise SourceError(f"{self.path}: no such video file")
-        self._reader = None
+        self._reader: Any = None  # the open imageio reader or cv2.VideoCapture
 
     def describe(self) -> str:
         return f"video {self.path}"
@@ -248,10 +249,11 @@ class VideoSource(Source):
             import imageio.v2 as iio
         except ImportError:
             raise SourceError(
-                "reading videos needs OpenCV or imageio: pip install 'xstreamvggt-client[video]' (or opencv-python-headless)"
+                "reading videos needs OpenCV or imageio: pip install 'xstreamvggt-client[video]' "
+                "(or opencv-python-headless)"
             ) from None
         try:
-            reader = iio.get_reader(str(self.path))
+            reader: Any = iio.get_reader(str(self.path))  # imageio types its Reader as not iterable
             fps = float(reader.get_meta_data().get("fps") or DEFAULT_FPS)
         except Exception as e:  # imageio raises a variety of plugin errors for unreadable files
             raise SourceError(f"{self.path}: cannot open video: {e}") from None

@@ -15,9 +15,9 @@ from typing import Any
 
 import grpc
 
-from xstreamvggt_client.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.core import ClientBase, SessionCore, SessionStats, sized_config  # noqa: F401  (public name)
 from xstreamvggt_client.errors import ProtocolError, XStreamError, from_rpc_error
+from xstreamvggt_client.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.wire import SessionConfig, StreamResult
 
 _END = object()
@@ -41,7 +41,7 @@ class XStreamClient(ClientBase):
         except grpc.RpcError as e:
             raise from_rpc_error(e, "GetServerInfo") from None
 
-    def open_session(self, config: SessionConfig, *, timeout: float | None = None) -> "SyncSession":
+    def open_session(self, config: SessionConfig, *, timeout: float | None = None) -> SyncSession:
         """Open a session (retrying refusals per `self.retry`); use it as a context manager.
 
         timeout: deadline in seconds for the whole session (None = no deadline).
@@ -72,7 +72,7 @@ class XStreamClient(ClientBase):
     def close(self) -> None:
         self._channel.close()
 
-    def __enter__(self) -> "XStreamClient":
+    def __enter__(self) -> XStreamClient:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -215,7 +215,7 @@ class SyncSession(SessionCore):
                 self.cancel()
             thread.join(timeout=5)
 
-    def __enter__(self) -> "SyncSession":
+    def __enter__(self) -> SyncSession:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

@@ -87,7 +87,7 @@ class SessionInfo:
     proto: Any = field(repr=False, default=None)
 
     @classmethod
-    def from_proto(cls, m: pb.SessionAccepted) -> "SessionInfo":
+    def from_proto(cls, m: pb.SessionAccepted) -> SessionInfo:
         prec = PRECISIONS.label(m.precision) if m.precision else "float32"
         return cls(
             session_id=m.session_id,
@@ -141,7 +141,7 @@ class StreamResult:
         return np.concatenate([R.T, (-R.T @ t)[:, None]], axis=1)
 
     @classmethod
-    def from_proto(cls, m: pb.FrameResult) -> "StreamResult":
+    def from_proto(cls, m: pb.FrameResult) -> StreamResult:
         cam = m.camera
         return cls(
             sequence_number=int(m.sequence_number),
@@ -172,7 +172,7 @@ class DroppedFrame:
     message: str
 
     @classmethod
-    def from_proto(cls, m: pb.FrameDropped) -> "DroppedFrame":
+    def from_proto(cls, m: pb.FrameDropped) -> DroppedFrame:
         return cls(int(m.sequence_number), DROP_REASONS.label(m.reason), m.message)
 
 
@@ -195,7 +195,7 @@ class SessionEnd:
     frames_dropped: int
 
     @classmethod
-    def from_proto(cls, m: pb.SessionStatus) -> "SessionEnd":
+    def from_proto(cls, m: pb.SessionStatus) -> SessionEnd:
         return cls(
             END_REASONS.label(m.reason),
             int(m.code),
@@ -246,7 +246,7 @@ def _set_pixels(msg: pb.Frame, a: np.ndarray) -> None:
 
 def frame_size_of(frame: Any) -> tuple[int, int]:
     """(H, W) of a frame-like value (decodes only the header of encoded bytes)."""
-    if hasattr(frame, "size") and isinstance(getattr(frame, "size"), tuple) and hasattr(frame, "rgb"):
+    if hasattr(frame, "size") and isinstance(frame.size, tuple) and hasattr(frame, "rgb"):
         return frame.size
     if isinstance(frame, (bytes, bytearray, memoryview)):
         from PIL import Image

@@ -18,7 +18,6 @@ from xstreamvggt import images
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt.wire import decode_tensor
 
-
 _MAGIC = {b"\x89PNG\r\n\x1a\n": "PNG", b"\xff\xd8\xff": "JPEG"}
 
 

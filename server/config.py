@@ -98,7 +98,7 @@ class ServerConfig:
 
     log_level: str = "INFO"
 
-    def validate(self) -> "ServerConfig":
+    def validate(self) -> ServerConfig:
         """Check every value once; raise ValueError naming the bad setting."""
         self.model.validate()
         if self.tls:
@@ -148,7 +148,7 @@ class ServerConfig:
             raise ValueError("the default cache policy is full but --no-allow-full forbids it")
         return self
 
-    def with_(self, **changes) -> "ServerConfig":
+    def with_(self, **changes) -> ServerConfig:
         return replace(self, **changes)
 
     @property

@@ -76,7 +76,7 @@ class ServerProcess:
     @classmethod
     def start(cls, serve_args: list[str], host: str | None = "127.0.0.1", port: int | None = 0,
               timeout_s: float = 120.0, log_path: str | Path | None = None, env: dict[str, str] | None = None,
-              cwd: str | Path | None = None, isolate_env: bool = False) -> "ServerProcess":
+              cwd: str | Path | None = None, isolate_env: bool = False) -> ServerProcess:
         """Start `python -m xstreamvggt serve --host HOST --port PORT <serve_args>` and return once ready.
 
         `port=0` lets the server pick a free port (read back from its start event); `host=None` /
@@ -156,7 +156,7 @@ class ServerProcess:
             time.sleep(0.05)
         raise TimeoutError(f"server logged no {name!r} event within {timeout_s} s")
 
-    def __enter__(self) -> "ServerProcess":
+    def __enter__(self) -> ServerProcess:
         return self
 
     def __exit__(self, *exc) -> None:

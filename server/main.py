@@ -22,16 +22,15 @@ from typing import Any
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
-from xstreamvggt.v1 import reconstruction_pb2 as pb
-from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt.images import model_input_size
+from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt.weights import UNTRAINED_WARNING, resolve_device
 
 from .admission import AdmissionController, Ledger
 from .auth import BearerTokenInterceptor
 from .concurrency import StreamSlots
-from .decode import DecodePool, decode_reservation
 from .config import MAX_SESSION_FRACTION, GiB, ServerConfig
+from .decode import DecodePool, decode_reservation
 from .logs import event, setup_logging
 from .metrics import GRPC_CONCURRENCY, Metrics, start_metrics_http
 from .reflection import enable_reflection
@@ -136,7 +135,7 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-class CheckOnlyHealth(health_pb2_grpc.HealthServicer):
+class CheckOnlyHealth(health_pb2_grpc.HealthServicer):  # type: ignore[misc]  # grpc_health has no stubs
     """grpc.health.v1 with `Check` only (what probes call); `Watch` answers UNIMPLEMENTED."""
 
     def __init__(self, servicer: health.HealthServicer) -> None:
@@ -294,7 +293,7 @@ class XsvServer:
         return self.measured_fps
 
     # ---- lifecycle ----
-    def start(self) -> "XsvServer":
+    def start(self) -> XsvServer:
         cfg = self.cfg
         if cfg.compile:
             self.warm_up_compiled()

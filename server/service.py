@@ -23,8 +23,7 @@ from typing import TYPE_CHECKING, Any
 import grpc
 
 from xstreamvggt import __version__, wire
-from xstreamvggt.v1 import reconstruction_pb2 as pb
-from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 
 from . import codec
 from .admission import AdmissionController, Cancelled, Refused
@@ -320,8 +319,10 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                                 self.cfg.max_pending_frames, self.metrics, on_finalize=self._finalize,
                                 wake_worker=self._wake_worker)
         self.registry.add(session)
-        context.add_callback(lambda: session.end(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED,
-                                                 "the client cancelled or disconnected"))
+        def on_call_done() -> None:
+            session.end(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED, "the client cancelled or disconnected")
+
+        context.add_callback(on_call_done)
         if cancelled.is_set():  # gone while we were opening
             session.end(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED, "the client cancelled")
             raise OpenFailed(None)

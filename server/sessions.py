@@ -262,7 +262,7 @@ class ServerSession:
                     self._cond.wait(0.5)
                 if self.ended:
                     return False
-                if self._state is SessionState.DRAINING:
+                if self.state is SessionState.DRAINING:  # re-read: a drain may have come while waiting
                     self._drop(frame, pb.DROP_REASON_DRAINING, "the server is draining; frame not processed")
                     return True
             self._frames.append(frame)

@@ -105,7 +105,7 @@ def frame_workspace_bytes(model_cfg: ModelConfig, height: int, width: int, cache
     heads = [h for h in (model_cfg.depth_head, model_cfg.point_head) if h is not None]
     dpt = 0
     for h in heads:
-        pyramid = sum(c * (rows * cols) * s * s for c, s in zip(h.out_channels, (4, 2, 1, 1)))
+        pyramid = sum(c * (rows * cols) * s * s for c, s in zip(h.out_channels, (4, 2, 1, 1), strict=True))
         fusion = h.features * (8 * rows) * (8 * cols) * 3
         full_res = (h.features // 2 + 32 + h.output_dim) * height * width * 2
         dpt = max(dpt, (pyramid + fusion + full_res) * dtype_bytes)

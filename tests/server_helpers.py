@@ -10,8 +10,7 @@ import grpc
 import numpy as np
 
 from xstreamvggt.cache.config import CacheConfig
-from xstreamvggt.v1 import reconstruction_pb2 as pb
-from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 
 TINY = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "tiny"
 FULL16 = CacheConfig(policy="full", kv_bits=16)

@@ -11,12 +11,13 @@ import sys
 
 import grpc
 import pytest
-from server_helpers import FULL16, Requests, open_msg, running_server, server_fixed_bytes, stub_for
-from xstreamvggt_server.admission import AdmissionController, Ledger, Refused
-from xstreamvggt_server.auth import client_identity
 
 from xstreamvggt.cache.config import CacheConfig
 from xstreamvggt.v1 import reconstruction_pb2 as pb
+from xstreamvggt_server.admission import AdmissionController, Ledger, Refused
+from xstreamvggt_server.auth import client_identity
+
+from server_helpers import FULL16, Requests, open_msg, running_server, server_fixed_bytes, stub_for
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -30,13 +31,14 @@ def model(tiny_dir):
 
 # ---------------------------------------------------------------- sizing
 def test_reservation_is_cache_plus_buffers_not_a_forward_pass(model):
-    from server_helpers import server_config
     from xstreamvggt_server.sizing import (
         estimate_batch_workspace,
         frame_workspace_bytes,
         session_buffer_bytes,
         session_reservation,
     )
+
+    from server_helpers import server_config
 
     cfg = server_config(default_target_size=112, max_batch_size=4)
     ws = estimate_batch_workspace(model.cfg, cfg)
@@ -102,11 +104,12 @@ def test_a_full_batch_stays_within_the_reservation(model):
     the peak. A full batch of default sessions, streamed until their caches hold their bound, needs
     at most the batch workspace + the sessions' reservations."""
     import torch
-    from server_helpers import server_config
     from torch.profiler import ProfilerActivity, profile
-    from xstreamvggt_server.sizing import Sizer, estimate_batch_workspace, slot_size
 
     from xstreamvggt.session import StreamingSession, step_sessions
+    from xstreamvggt_server.sizing import Sizer, estimate_batch_workspace, slot_size
+
+    from server_helpers import server_config
 
     cache = CacheConfig(policy="xstream", max_tokens=256, kv_bits=4)
     cfg = server_config(default_cache=cache, default_target_size=112, max_batch_size=4)

@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from xstreamvggt.cache.policy import (FullPolicy, RandomPolicy, SlidingPolicy, XStreamPolicy, make_policy,
-                                      max_stored_tokens)
+from xstreamvggt.cache.policy import (
+    FullPolicy,
+    RandomPolicy,
+    SlidingPolicy,
+    XStreamPolicy,
+    make_policy,
+    max_stored_tokens,
+)
 
 README_F3_L0 = (list(range(40)) + [40, 42, 45, 46, 48, 49, 53, 54, 57, 58, 60, 62, 65, 68, 69, 72, 73, 84, 85, 95]
                 + list(range(100, 140)))

@@ -9,10 +9,19 @@ from pathlib import Path
 import pytest
 
 from xstreamvggt.cache.config import KV_BITS, POLICIES, CacheConfig
-from xstreamvggt.wire import CacheRequest
-from xstreamvggt.cli import bench_client, budget, build_parser, eval as eval_cli, main, options, reconstruct, serve
-from xstreamvggt.cli import stream
+from xstreamvggt.cli import (
+    bench_client,
+    budget,
+    build_parser,
+    eval as eval_cli,
+    main,
+    options,
+    reconstruct,
+    serve,
+    stream,
+)
 from xstreamvggt.weights import ModelSource
+from xstreamvggt.wire import CacheRequest
 
 from conftest import EXAMPLE_BUILDING, TINY
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import EXAMPLE_BUILDING, TINY
 from xstreamvggt.cli import main as cli
+
+from conftest import EXAMPLE_BUILDING, TINY
 
 
 @pytest.mark.parametrize(

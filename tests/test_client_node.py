@@ -9,9 +9,9 @@ import subprocess
 
 import numpy as np
 import pytest
+from test_client_e2e import start_server
 
 from conftest import REPO
-from test_client_e2e import start_server
 
 pytestmark = pytest.mark.deploy("node", "npm")
 

@@ -55,7 +55,7 @@ def test_image_runs_as_non_root_with_health_check_and_ports():
     runtime = froms[-1]
     assert re.match(r"pytorch/pytorch:\d+\.\d+\.\d+-cuda12\.\d+-cudnn9-runtime\b", runtime), runtime
     users = [a for i, a in ins if i == "USER"]
-    assert users and not users[-1].split(":")[0] in ("root", "0"), users
+    assert users and users[-1].split(":")[0] not in ("root", "0"), users
     health = [a for i, a in ins if i == "HEALTHCHECK"]
     assert len(health) == 1 and "xsv-health" in health[0], health
     exposed = {p for i, a in ins if i == "EXPOSE" for p in a.split()}

@@ -186,8 +186,7 @@ class _Camera:
 
         import grpc
 
-        from xstreamvggt.v1 import reconstruction_pb2 as pb
-        from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+        from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 
         self.pb = pb
         self.channel = grpc.insecure_channel(addr)

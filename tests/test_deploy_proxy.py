@@ -23,8 +23,8 @@ import grpc
 import numpy as np
 import pytest
 
-from xstreamvggt.v1 import reconstruction_pb2 as pb
-from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
+
 # the client library's reading of a call's status: behind HAProxy 2.6 the server's code of a
 # stream it ended first survives only in the google.rpc.Status trailer and the in-band status
 from xstreamvggt_client.errors import effective_status, retry_after_seconds

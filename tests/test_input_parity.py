@@ -12,13 +12,14 @@ import pytest
 import torch
 from PIL import Image
 
-from conftest import EXAMPLE_BUILDING, SHARED
 from xstreamvggt.cli import main as cli
 from xstreamvggt.io import open_sequence
 from xstreamvggt_client.runner import model_input_image
 from xstreamvggt_client.sources import FolderSource, NpzSource
 from xstreamvggt_client.wire import frame_message
 from xstreamvggt_server import codec
+
+from conftest import EXAMPLE_BUILDING, SHARED
 
 OFFICIAL = SHARED / "reference" / "preprocess"
 MAX_PIXELS = 1 << 24
@@ -149,10 +150,11 @@ def test_streamed_photos_give_exactly_what_reconstruct_gives(tmp_path, tiny_dir)
 
 @pytest.mark.parametrize("mode,want", [("crop", (3, 392, 518)), ("pad", (3, 518, 518))])
 def test_calibration_measures_the_default_session_size(tiny_dir, monkeypatch, mode, want):
-    from server_helpers import server_config
     from xstreamvggt import session
     from xstreamvggt.weights import load_model
     from xstreamvggt_server.main import XsvServer
+
+    from server_helpers import server_config
 
     model = load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
     seen: list[tuple[int, ...]] = []

@@ -9,10 +9,11 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from conftest import REFERENCE
 from xstreamvggt.cache import FULL, build_stream_cache
 from xstreamvggt.config import ModelConfig
 from xstreamvggt.model.aggregator import Aggregator
+
+from conftest import REFERENCE
 
 PREFIX = "aggregator."
 REL_TOL = 1e-5  # README: a correct float32 reimplementation lands within a few 1e-6 of the max

@@ -9,9 +9,10 @@ import pytest
 import torch
 from PIL import Image
 
-from conftest import SHARED
 from xstreamvggt import images
 from xstreamvggt.preprocess import preprocess_image
+
+from conftest import SHARED
 
 
 def _marker_image(h: int, w: int, centre: tuple[float, float], radius: float = 6.0) -> np.ndarray:

@@ -34,8 +34,7 @@ def test_committed_stubs_match_regeneration(tmp_path):
 
 
 def test_package_is_versioned_and_importable():
-    from xstreamvggt.v1 import reconstruction_pb2 as pb
-    from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+    from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 
     assert pb.DESCRIPTOR.package == "xstreamvggt.v1"
     service = pb.DESCRIPTOR.services_by_name["Reconstruction"]

@@ -13,10 +13,19 @@ import zlib
 import grpc
 import numpy as np
 import pytest
-from server_helpers import (Requests, collect, kinds, open_msg, running_server, server_config, server_fixed_bytes,
-                            stub_for)
 
 from xstreamvggt.v1 import reconstruction_pb2 as pb
+
+from server_helpers import (
+    Requests,
+    collect,
+    kinds,
+    open_msg,
+    running_server,
+    server_config,
+    server_fixed_bytes,
+    stub_for,
+)
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -10,11 +10,21 @@ import grpc
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from server_helpers import CLIENT_OPTIONS, TINY, Requests, collect, open_msg, pixels_frame, running_server, \
-    seqs_of, stub_for, tiny_frames
-from xstreamvggt.v1 import reconstruction_pb2 as pb
+from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt_server.launcher import ServerProcess
-from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+
+from server_helpers import (
+    CLIENT_OPTIONS,
+    TINY,
+    Requests,
+    collect,
+    open_msg,
+    pixels_frame,
+    running_server,
+    seqs_of,
+    stub_for,
+    tiny_frames,
+)
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # real servers on loopback
 
@@ -164,8 +174,9 @@ def test_a_drain_after_the_client_half_closed_is_a_drain_for_the_sdk(monkeypatch
 def test_stream_cli_exits_nonzero_on_a_drain_and_writes_what_it_received(monkeypatch, tmp_path, capsys):
     import json
 
-    from server_helpers import TINY as tiny
     from xstreamvggt.cli import main as cli
+
+    from server_helpers import TINY as tiny
 
     _slow_steps(monkeypatch, 0.3)
     with running_server(drain_grace_s=10, max_pending_frames=8) as srv:

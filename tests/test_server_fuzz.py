@@ -17,9 +17,18 @@ import grpc
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from server_helpers import (Requests, collect, open_msg, pixels_frame, running_server, server_fixed_bytes, stub_for,
-                            tiny_frames)
 from xstreamvggt.v1 import reconstruction_pb2 as pb
+
+from server_helpers import (
+    Requests,
+    collect,
+    open_msg,
+    pixels_frame,
+    running_server,
+    server_fixed_bytes,
+    stub_for,
+    tiny_frames,
+)
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # real servers on loopback
 
@@ -135,8 +144,9 @@ def _gauge(metric) -> float:
 
 
 def _budget(model, max_frames: int) -> int:
-    from server_helpers import FULL16
     from xstreamvggt_server.sizing import session_reservation
+
+    from server_helpers import FULL16
 
     return session_reservation(model.cfg, FULL16, (70, 98), 4, max_frames).total_bytes
 

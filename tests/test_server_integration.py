@@ -14,10 +14,23 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from conftest import make_test_certificates
-from server_helpers import (FULL16, Requests, array, collect, kinds, open_msg, pixels_frame, running_server,
-                            seqs_of, server_fixed_bytes, stub_for, tiny_frames)
 from xstreamvggt.v1 import reconstruction_pb2 as pb
+
+from conftest import make_test_certificates
+from server_helpers import (
+    FULL16,
+    Requests,
+    array,
+    collect,
+    kinds,
+    open_msg,
+    pixels_frame,
+    running_server,
+    seqs_of,
+    server_fixed_bytes,
+    stub_for,
+    tiny_frames,
+)
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # real servers on loopback
 

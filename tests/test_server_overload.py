@@ -9,9 +9,10 @@ import time
 import grpc
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from server_helpers import collect, open_msg, pixels_frame, running_server, stub_for, tiny_frames
 
 from xstreamvggt.v1 import reconstruction_pb2 as pb
+
+from server_helpers import collect, open_msg, pixels_frame, running_server, stub_for, tiny_frames
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -145,9 +146,10 @@ def test_exposed_listen_warns_once(caplog):
     import logging
     from types import SimpleNamespace
 
-    from server_helpers import server_config
     from xstreamvggt_server.config import TLSConfig
     from xstreamvggt_server.main import XsvServer, is_loopback
+
+    from server_helpers import server_config
 
     def warnings(**cfg) -> list[dict]:
         caplog.clear()

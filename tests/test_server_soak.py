@@ -16,10 +16,11 @@ import time
 import grpc
 import numpy as np
 import pytest
-from server_helpers import Requests, collect, open_msg, running_server, stub_for
+
+from xstreamvggt.v1 import reconstruction_pb2 as pb
 
 from conftest import REPO, TINY
-from xstreamvggt.v1 import reconstruction_pb2 as pb
+from server_helpers import Requests, collect, open_msg, running_server, stub_for
 
 SIDE = 28  # the smallest input: 2 x 2 patches of the tiny model
 

@@ -116,7 +116,7 @@ def test_queue_full_timeout_cancel_and_drain():
     def waiter():
         try:
             adm.admit("w", 5, wait=True, timeout_s=10, cancelled=cancel)
-        except Exception as ex:  # noqa: BLE001 - recorded for the assertion
+        except Exception as ex:
             errors.append(ex)
 
     t = threading.Thread(target=waiter)

@@ -14,9 +14,10 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO, TINY
 from xstreamvggt.cli import main as cli
 from xstreamvggt_server.launcher import ServerProcess
+
+from conftest import REPO, TINY
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -61,6 +62,7 @@ def test_stream_writes_what_it_received_when_the_source_fails(tmp_path, capsys):
     """A folder whose last image has another size: the source fails after 30 frames, the session is
     cancelled, and the results that came back before are written."""
     from PIL import Image
+
     from server_helpers import running_server
 
     rng = np.random.default_rng(1)

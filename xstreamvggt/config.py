@@ -9,9 +9,10 @@ tiny reference model and any custom size can be built.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -146,7 +147,7 @@ class ModelConfig:
 
     # ---- constructors ----
     @classmethod
-    def preset(cls, name: str) -> "ModelConfig":
+    def preset(cls, name: str) -> ModelConfig:
         """Named configurations. `streamvggt-1b` is the official model."""
         try:
             return PRESETS[name]()
@@ -154,7 +155,7 @@ class ModelConfig:
             raise ValueError(f"unknown model preset {name!r}; known: {', '.join(sorted(PRESETS))}") from None
 
     @classmethod
-    def from_official_args(cls, model_section: Mapping[str, Any]) -> "ModelConfig":
+    def from_official_args(cls, model_section: Mapping[str, Any]) -> ModelConfig:
         """Build from the official constructor arguments (`model` section of the reference config.json)."""
         agg = dict(model_section["aggregator"])
         dino = dict(model_section.get("aggregator_patch_embed_dino", {}))
@@ -162,7 +163,8 @@ class ModelConfig:
         patch_size = int(agg.get("patch_size", dino.get("patch_size", 14)) or 14)
         dino_cfg = _pick(
             DinoConfig,
-            {"embed_dim": agg["embed_dim"], "num_heads": agg["num_heads"], **dino, "img_size": img_size, "patch_size": patch_size},
+            {"embed_dim": agg["embed_dim"], "num_heads": agg["num_heads"], **dino,
+             "img_size": img_size, "patch_size": patch_size},
         )
         agg_cfg = _pick(AggregatorConfig, agg)
 
@@ -183,7 +185,7 @@ class ModelConfig:
         )
 
     @classmethod
-    def from_json_file(cls, path: str | Path) -> "ModelConfig":
+    def from_json_file(cls, path: str | Path) -> ModelConfig:
         """Read a config file: either the reference format (with a `model` section of official
         constructor arguments) or this project's own `to_dict()` format."""
         try:
@@ -203,7 +205,7 @@ class ModelConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> ModelConfig:
         """Inverse of `to_dict`; absent sections take the defaults, unknown keys are refused (a
         misspelt key would otherwise silently build another model)."""
         _check_keys("model config", d, cls.__dataclass_fields__)
@@ -230,7 +232,7 @@ class ModelConfig:
             track_head=sub("track_head", TrackHeadConfig),
         )
 
-    def with_(self, **changes: Any) -> "ModelConfig":
+    def with_(self, **changes: Any) -> ModelConfig:
         return replace(self, **changes)
 
 

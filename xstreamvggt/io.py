@@ -7,15 +7,24 @@ so long videos never sit in memory whole.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 import torch
 
-from .images import (IMAGE_SUFFIXES, PATCH_SIZE, VIDEO_SUFFIXES, ImageReadError, PixelMapping, list_image_files,
-                     read_image_file, read_npz_images, to_model_input)
+from .images import (
+    IMAGE_SUFFIXES,
+    PATCH_SIZE,
+    VIDEO_SUFFIXES,
+    ImageReadError,
+    PixelMapping,
+    list_image_files,
+    read_image_file,
+    read_npz_images,
+    to_model_input,
+)
 from .preprocess import preprocess_image, to_tensor
 
 __all__ = ["IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "Frame", "FrameSequence", "InputError", "open_sequence"]

@@ -13,8 +13,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from .images import (INPUT_MODES, PATCH_SIZE, RESIZE_MODES, PixelMapping, ResizeGeometry, model_input_size,
-                     resize_geometry, to_model_input)
+from .images import (
+    INPUT_MODES,
+    PATCH_SIZE,
+    RESIZE_MODES,
+    PixelMapping,
+    ResizeGeometry,
+    model_input_size,
+    resize_geometry,
+    to_model_input,
+)
 
 MODES = RESIZE_MODES
 

@@ -7,8 +7,9 @@ thread-safe: one caller (e.g. the server's device worker) drives a session at a 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -201,7 +202,7 @@ def step_sessions(model: Any, sessions: Sequence[StreamingSession], frames: Sequ
     dtypes = {s.dtype for s in sessions}
     if len(dtypes) != 1:
         raise ValueError(f"sessions of one batch must share a dtype, got {sorted(map(str, dtypes))}")
-    tensors = [s._accept(f) for s, f in zip(sessions, frames)]
+    tensors = [s._accept(f) for s, f in zip(sessions, frames, strict=True)]
     sizes = {tuple(t.shape[1:]) for t in tensors}
     if len(sizes) != 1:
         raise ValueError(f"frames of one batch must share one size, got {sorted(sizes)}")

@@ -12,9 +12,10 @@ import logging
 import os
 import pickle
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -103,10 +104,13 @@ def download_from_hub(spec: str) -> Path:
     """Fetch ``owner/name[:file]`` into the standard Hugging Face cache; return the local file."""
     repo_id, _, filename = spec.partition(":")
     filename = filename or KNOWN_HUB_FILES.get(repo_id, DEFAULT_HUB_FILE)
-    from huggingface_hub import hf_hub_download
-    from huggingface_hub import constants as hf_constants
-    from huggingface_hub.errors import (EntryNotFoundError, HfHubHTTPError, LocalEntryNotFoundError,
-                                        RepositoryNotFoundError)
+    from huggingface_hub import constants as hf_constants, hf_hub_download
+    from huggingface_hub.errors import (
+        EntryNotFoundError,
+        HfHubHTTPError,
+        LocalEntryNotFoundError,
+        RepositoryNotFoundError,
+    )
 
     url = f"https://huggingface.co/{repo_id}/resolve/main/{filename}"
     try:
@@ -293,7 +297,7 @@ class ModelSource:
     def untrained(self) -> bool:
         return self.random_preset is not None
 
-    def validate(self) -> "ModelSource":
+    def validate(self) -> ModelSource:
         """Check the combination (and that named files exist); raise ValueError saying what to change."""
         given = [name for name, v in (("--checkpoint", self.checkpoint), ("--weights", self.weights),
                                       ("--random-model", self.random_preset)) if v is not None]

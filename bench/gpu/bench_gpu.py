@@ -29,15 +29,15 @@ import torch
 
 BENCH = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(BENCH))
-from _machine import machine  # noqa: E402
-from _report import RESULTS, mib, table, write  # noqa: E402
-
 from xstreamvggt.cache import CacheConfig, cache_budget  # noqa: E402
 from xstreamvggt.compile import compile_step, steady_state_frames  # noqa: E402
 from xstreamvggt.config import ModelConfig  # noqa: E402
 from xstreamvggt.precision import weight_bytes  # noqa: E402
 from xstreamvggt.session import StreamingSession, step_sessions  # noqa: E402
 from xstreamvggt.weights import ModelSource  # noqa: E402
+
+from _machine import machine  # noqa: E402
+from _report import RESULTS, mib, table, write  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -141,12 +141,11 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
 def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
     """n clients, one thread each, lockstep (next frame after the previous result) through XsvServer."""
     import grpc
+
+    from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
     from xstreamvggt_server.codec import raw_frame
     from xstreamvggt_server.config import ServerConfig
     from xstreamvggt_server.main import XsvServer
-
-    from xstreamvggt.v1 import reconstruction_pb2 as pb
-    from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 
     device = model.device
     warm = steady_state_frames(model.cfg, plan.cache, plan.height, plan.width)
@@ -190,7 +189,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
                         got.release()
                     elif kind == "status" and msg.status.code != 0:
                         raise RuntimeError(f"server status {msg.status.code}: {msg.status.message}")
-            except Exception as e:  # noqa: BLE001 - reported in the table
+            except Exception as e:
                 with lock:
                     errors.append(f"{type(e).__name__}: {str(e).splitlines()[0][:120]}")
                 got.release()
@@ -278,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
             except torch.OutOfMemoryError:
                 torch.cuda.empty_cache()
                 rows.append(Row(mode, path, n, note="out of GPU memory"))
-            except Exception as e:  # noqa: BLE001 - a one-shot run reports a failure in its table and goes on
+            except Exception as e:
                 rows.append(Row(mode, path, n, note=f"failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}"))
             print(f"[{time.perf_counter() - t_begin:6.1f}s] {mode} {path} x{n}: {time.perf_counter() - t0:.1f}s",
                   file=sys.stderr, flush=True)

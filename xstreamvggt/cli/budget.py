@@ -43,10 +43,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _fit(args: argparse.Namespace, model_cfg, cache_cfg) -> dict:
     """sessions_fit on a CUDA server of `--capacity` bytes serving sessions of this configuration
     with this configuration as its default (imports torch and the server's sizing)."""
+    from xstreamvggt.model.streamvggt import build_model
     from xstreamvggt_server.config import ServerConfig
     from xstreamvggt_server.sizing import estimate_batch_workspace, session_reservation, sessions_fit
-
-    from xstreamvggt.model.streamvggt import build_model
 
     from .serve import parse_bytes
 

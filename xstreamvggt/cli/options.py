@@ -94,7 +94,7 @@ def add_model_options(group, add: ArgparseAdder = ADD) -> None:
              "meant for CUDA but also runs on CPU")
 
 
-def model_source_from_args(args: argparse.Namespace) -> "ModelSource":
+def model_source_from_args(args: argparse.Namespace) -> ModelSource:
     """The validated `ModelSource` of the model flags (CLIError says which flags to change)."""
     from ..weights import ModelSource
 
@@ -107,7 +107,7 @@ def model_source_from_args(args: argparse.Namespace) -> "ModelSource":
         raise CLIError(str(e)) from None
 
 
-def resolve_device(spec: str) -> "torch.device":
+def resolve_device(spec: str) -> torch.device:
     """--device value -> torch.device ('auto': CUDA when available); CLIError if bad or absent."""
     from ..weights import resolve_device as resolve
 
@@ -140,7 +140,7 @@ def load_model_from_args(args: argparse.Namespace):
 
 # ---------------------------------------------------------------- KV cache
 
-def cache_defaults(**fields) -> "CacheConfig":
+def cache_defaults(**fields) -> CacheConfig:
     """A command's default `CacheConfig(**fields)` for its parser (importing it needs no torch)."""
     from ..cache.config import CacheConfig
 

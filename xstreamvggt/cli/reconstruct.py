@@ -14,11 +14,24 @@ import argparse
 import os
 import sys
 import time
+from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from . import CLIError
-from .options import (HelpFormatter, add_cache_options, add_model_options, add_resize_options, cache_defaults,
-                      cache_config_from_args, load_model_from_args, size_from_args)
+from .options import (
+    HelpFormatter,
+    add_cache_options,
+    add_model_options,
+    add_resize_options,
+    cache_config_from_args,
+    cache_defaults,
+    load_model_from_args,
+    size_from_args,
+)
+
+if TYPE_CHECKING:
+    from ..io import Frame
 
 # StreamVGGT as published (keeps the reference parity command's outputs): every token, 16-bit.
 CACHE_DEFAULTS = cache_defaults(policy="full", kv_bits=16)
@@ -78,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
             "cache_len_camera", "extrinsic", "intrinsic", "cache_bytes", "images")
     arrays: dict[str, list] = {k: [] for k in keys}
     names: list[str] = []
-    frames = iter(sequence)
+    frames: Iterable[Frame] = iter(sequence)
     lines = None
     if sys.stderr.isatty():
         from tqdm import tqdm
@@ -124,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     tmp = out.with_name(out.name + ".partial")
     try:
         with open(tmp, "wb") as f:
-            np.savez(f, **result)
+            np.savez(f, **result)  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
         os.replace(tmp, out)
     except OSError as e:
         tmp.unlink(missing_ok=True)

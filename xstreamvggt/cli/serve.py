@@ -11,9 +11,18 @@ import os
 import re
 
 from xstreamvggt.cli import CLIError
-from xstreamvggt.cli.options import (ArgparseAdder, HelpFormatter, add_cache_options, add_model_options, add_resize_options,
-                                     cache_config_from_args, cache_defaults, model_source_from_args,
-                                     bearer_token, size_from_args)
+from xstreamvggt.cli.options import (
+    ArgparseAdder,
+    HelpFormatter,
+    add_cache_options,
+    add_model_options,
+    add_resize_options,
+    bearer_token,
+    cache_config_from_args,
+    cache_defaults,
+    model_source_from_args,
+    size_from_args,
+)
 
 # What a session gets for the cache fields its client leaves unset: the paper's XStreamVGGT setting.
 CACHE_DEFAULTS = cache_defaults(policy="xstream", max_tokens=2048, kv_bits=4)

@@ -15,7 +15,7 @@ from .options import HelpFormatter
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from .stream import add_connection_args
+    from xstreamvggt_client.cli import add_connection_args
 
     p = subparsers.add_parser("ui", help="web page: upload photos/video or use the webcam, see the 3D result",
                               description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter)
@@ -35,9 +35,8 @@ def run(args: argparse.Namespace) -> int:
         import gradio  # noqa: F401
     except ImportError:
         raise CLIError("the web page needs Gradio: pip install 'xstreamvggt[ui]'") from None
+    from xstreamvggt_client.cli import make_client
     from xstreamvggt_client.ui import UIBackend, launch
-
-    from .stream import make_client
 
     if not 0 < args.port < 65536:
         raise CLIError(f"--port must be in 1..65535, got {args.port}")

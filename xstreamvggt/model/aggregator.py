@@ -7,7 +7,7 @@ official `aggregator.*` state_dict entries.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -128,7 +128,7 @@ class Aggregator(nn.Module):
                         layer_caches = [c.global_layers[i] for c in caches]
                         tokens = self.global_blocks[i](tokens, pos=pos, caches=layer_caches)
                         global_out.append(tokens)
-        outputs = [torch.cat([f, g], dim=-1) for f, g in zip(frame_out, global_out)]
+        outputs = [torch.cat([f, g], dim=-1) for f, g in zip(frame_out, global_out, strict=False)]
         if return_patch_tokens:
             return outputs, self.patch_start_idx, patch_tokens
         return outputs, self.patch_start_idx

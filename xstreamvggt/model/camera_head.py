@@ -17,7 +17,7 @@ normalised), field of view height, width (2, radians, ReLU); camera-from-world, 
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -90,7 +90,7 @@ class CameraHead(nn.Module):
                 pose_in = raw_pose
             shift, scale, gate = self.poseLN_modulation(self.embed_pose(pose_in)).chunk(3, dim=-1)
             x = gate * (normed * (1 + scale) + shift) + pose_tokens
-            for block, block_caches in zip(self.trunk, layer_caches):
+            for block, block_caches in zip(self.trunk, layer_caches, strict=False):
                 x = block(x, caches=block_caches)
             delta = self.pose_branch(self.trunk_norm(x))
             raw_pose = delta if raw_pose is None else raw_pose + delta

@@ -7,8 +7,8 @@ their registration order follow the official state_dict, so checkpoints load unc
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Iterator, Sequence
 
 import torch
 from torch import Tensor, nn
