@@ -82,6 +82,8 @@ class ServerConfig:
     open_timeout_s: float = 5.0  # a stream must send its SessionOpen within this (0 = no limit)
     max_unopened_streams: int = 0  # streams not yet opened; more are refused (0 = a quarter of the handler threads)
     drain_grace_s: float = 30.0
+    resume_window_s: float = 30.0  # a resumable session whose stream broke is kept this long (0 = no resume)
+    resume_replay_frames: int = 8  # results kept per session for a client that resumes without them
 
     # batching worker
     batching: bool = True  # cross-session batching of same-size frames
@@ -130,7 +132,7 @@ class ServerConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         non_negative = ("target_fps", "idle_timeout_s", "drain_grace_s", "admission_timeout_s",
                         "retry_after_s", "memory_reserve_bytes", "admission_queue_size", "calibrate_frames",
-                        "open_timeout_s", "max_unopened_streams")
+                        "open_timeout_s", "max_unopened_streams", "resume_window_s", "resume_replay_frames")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

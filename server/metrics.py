@@ -27,6 +27,8 @@ UNOPENED = "unopened"
 GRPC_CONCURRENCY = "grpc_concurrency"
 REJECTION_REASONS = (*ADMISSION_REASONS, INVALID, UNOPENED, GRPC_CONCURRENCY)
 END_REASONS = wire.END_REASONS.names  # client_end, idle_timeout, cancelled, error, drain
+# How a `SessionOpen.resume_token` was answered (see server/resume.py).
+RESUME_OUTCOMES = ("resumed", "not_found", "permission_denied", "busy")
 
 # Seconds: from sub-millisecond queueing to multi-second frames of the 1B model on a CPU.
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
@@ -77,6 +79,13 @@ class Metrics:
         self.batch_workspace_bytes = Gauge(
             p + "batch_workspace_bytes", "Activation workspace reserved once for a full batch.", registry=r)
         self.weights_bytes = Gauge(p + "weights_bytes", "Device memory held by the model weights.", registry=r)
+        self.sessions_detached = Gauge(
+            p + "sessions_detached", "Sessions whose stream broke, kept for their resume window.", registry=r)
+        self.session_resumes = Counter(
+            p + "session_resumes", "Resume attempts (SessionOpen.resume_token), by outcome.", ["outcome"],
+            registry=r)
+        for outcome in RESUME_OUTCOMES:
+            self.session_resumes.labels(outcome=outcome)
         # Every labelled series exists from the start (alerts on rate() need the zero).
         for reason in REJECTION_REASONS:
             self.admission_rejections.labels(reason=reason)

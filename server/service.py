@@ -24,12 +24,21 @@ from xstreamvggt import __version__, wire
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 
-from . import codec
+from . import codec, resume
 from .admission import AdmissionController, Cancelled, Refused
 from .auth import client_identity
 from .config import ServerConfig
 from .logs import event
-from .sessions import Outcome, PendingFrame, ServerSession, SessionRegistry, SessionSpec
+from .sessions import (
+    InvalidTransition,
+    Outcome,
+    PendingFrame,
+    ResumeTicket,
+    ServerSession,
+    SessionRegistry,
+    SessionSpec,
+    SessionState,
+)
 from .sizing import Reservation, Sizer, session_reservation
 from .status import rich_status
 
@@ -44,6 +53,7 @@ log = logging.getLogger("xstreamvggt.server")
 ALL_OUTPUTS = wire.OUTPUTS.values
 MAX_LABEL = 128
 HALF_CLOSE_CONFIRM_S = 0.2  # SessionClose ends at once; a bare half-close is confirmed after this
+RESUME_TAKEOVER_S = 2.0  # a resume waits this long for the old stream of its session to let go
 
 
 class InvalidRequest(Exception):
@@ -68,6 +78,7 @@ class OpenedSession:
     session: ServerSession
     accepted: pb.ServerMessage
     cancelled: threading.Event  # set when the call ends (gRPC's termination callback)
+    attachment: int  # `ServerSession.attachment` of this stream
 
 
 # ---- status builders (what a refused open says) ----
@@ -185,7 +196,13 @@ def accepted_message(service: ReconstructionService, session: ServerSession, wai
         model=service.model_info, input_height=spec.input_hw[0], input_width=spec.input_hw[1],
         outputs=spec.outputs, precision=spec.precision, max_pending_frames=cfg.max_pending_frames,
         backpressure=spec.backpressure, idle_timeout_ms=int(cfg.idle_timeout_s * 1000),
-        admission_wait_ms=int(waited_s * 1000)))
+        admission_wait_ms=int(waited_s * 1000), resume_window_ms=int(cfg.resume_window_s * 1000),
+        frames_received=session.counters.received, last_sequence_number_received=session.last_sequence or 0,
+        frames_processed=session.counters.processed))
+
+
+def refused_resume(code: grpc.StatusCode, message: str, retry_after_s: float | None = None) -> OpenFailed:
+    return OpenFailed(rich_status(code, message, retry_after_s))
 
 
 class ReconstructionService(pb_grpc.ReconstructionServicer):
@@ -271,10 +288,12 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                 context.abort_with_status(failed.status)
             return
         yield opened.accepted
-        reader = threading.Thread(target=self._read, args=(opened.session, request_iterator, opened.cancelled),
+        reader = threading.Thread(target=self._read,
+                                  args=(opened.session, request_iterator, opened.cancelled, opened.attachment),
                                   name=f"xsv-reader-{opened.session.id}", daemon=True)
+        opened.session.reader = reader
         reader.start()
-        yield from self._pump(opened.session, context)
+        yield from self._pump(opened.session, context, opened.attachment)
 
     def _open(self, request_iterator: Iterator[pb.ClientMessage], context: grpc.ServicerContext) -> OpenedSession:
         """Read and validate the SessionOpen, admit, build and register the session.
@@ -285,6 +304,8 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             raise OpenFailed(None)
         if isinstance(first, OpenFailed):
             raise first
+        if first.open.resume_token:
+            return self._resume(first.open, context)
         try:
             spec, res = self._spec(first.open)
         except InvalidRequest as e:
@@ -295,10 +316,11 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         session_id = uuid.uuid4().hex[:16]
         cancelled = threading.Event()
         context.add_callback(cancelled.set)
+        identity = client_identity(context.invocation_metadata(), context.peer())
         try:
             waited = self.admission.admit(session_id, res.total_bytes, wait=spec.wait_for_admission,
                                           timeout_s=spec.admission_timeout_s, cancelled=cancelled,
-                                          identity=client_identity(context.invocation_metadata(), context.peer()))
+                                          identity=identity)
         except Cancelled:
             raise OpenFailed(None) from None
         except Refused as r:
@@ -310,9 +332,13 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         session = ServerSession(session_id, spec, res, self._build_stream(session_id, spec),
                                 self.cfg.max_pending_frames, self.metrics, on_finalize=self._finalize,
                                 wake_worker=self._wake_worker)
+        token = ""
+        if first.open.resumable and self.cfg.resume_window_s > 0:
+            token = resume.new_token()
+            session.resume = ResumeTicket(resume.token_hash(token), identity, self.cfg.resume_window_s)
         self.registry.add(session)
-        context.add_callback(lambda: session.end(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED,
-                                                 "the client cancelled or disconnected"))
+        attachment = session.attachment
+        context.add_callback(lambda: session.stream_broke(attachment))
         if cancelled.is_set():  # gone while we were opening
             session.end(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED, "the client cancelled")
             raise OpenFailed(None)
@@ -320,8 +346,60 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
               cache_bytes=res.cache_bytes, workspace_bytes=res.workspace_bytes, policy=spec.cache.policy,
               max_tokens=spec.cache.max_tokens, kv_bits=spec.cache.kv_bits,
               input=f"{spec.input_hw[1]}x{spec.input_hw[0]}", admission_wait_s=round(waited, 4),
-              peer=context.peer())
-        return OpenedSession(session, accepted_message(self, session, waited), cancelled)
+              peer=context.peer(), resumable=bool(token))
+        accepted = accepted_message(self, session, waited)
+        accepted.accepted.resume_token = token
+        return OpenedSession(session, accepted, cancelled, attachment)
+
+    def _resume(self, req: pb.SessionOpen, context: grpc.ServicerContext) -> OpenedSession:
+        """Reattach the detached session of `req.resume_token` to this stream (see docs/server.md,
+        Resume). Raises OpenFailed: NOT_FOUND (unknown, expired or ended), PERMISSION_DENIED
+        (another client's), UNAVAILABLE + RetryInfo (its old stream has not let go yet)."""
+        session = resume.find_session(self.registry.snapshot(), req.resume_token)
+        if session is None or session.resume is None:
+            self.metrics.session_resumes.labels(outcome="not_found").inc()
+            raise refused_resume(grpc.StatusCode.NOT_FOUND,
+                                 "unknown or expired resume token: the session ended or its resume window "
+                                 "passed; open a new session")
+        identity = client_identity(context.invocation_metadata(), context.peer())
+        if session.resume.identity.startswith("token:") and identity != session.resume.identity:
+            self.metrics.session_resumes.labels(outcome="permission_denied").inc()
+            raise refused_resume(grpc.StatusCode.PERMISSION_DENIED,
+                                 "this resume token belongs to another client's session")
+        # The old stream may not have noticed the break yet (the client saw it first): give its
+        # reader a moment to fail, so that every frame it received is counted before we answer.
+        deadline = time.monotonic() + RESUME_TAKEOVER_S
+        while session.state is SessionState.ACTIVE and time.monotonic() < deadline:
+            time.sleep(0.02)
+        old_reader = session.reader
+        if old_reader is not None:
+            old_reader.join(max(0.0, deadline - time.monotonic()))
+        cancelled = threading.Event()
+        context.add_callback(cancelled.set)
+        try:
+            if old_reader is not None and old_reader.is_alive():
+                raise InvalidTransition("the old stream's reader is still running")
+            attachment = session.reattach(int(req.next_frame_index))
+        except InvalidTransition:
+            if session.ended:
+                self.metrics.session_resumes.labels(outcome="not_found").inc()
+                raise refused_resume(grpc.StatusCode.NOT_FOUND, "the session ended before it could be resumed; "
+                                     "open a new session") from None
+            self.metrics.session_resumes.labels(outcome="busy").inc()
+            raise refused_resume(grpc.StatusCode.UNAVAILABLE,
+                                 f"session {session.id} is still attached to its previous stream; retry",
+                                 self.cfg.retry_after_s) from None
+        context.add_callback(lambda: session.stream_broke(attachment))
+        self.metrics.session_resumes.labels(outcome="resumed").inc()
+        event("session_resumed", session_id=session.id, label=session.spec.label, peer=context.peer(),
+              frames_received=session.counters.received, frames_processed=session.counters.processed,
+              next_frame_index=int(req.next_frame_index))
+        accepted = accepted_message(self, session, 0.0)
+        accepted.accepted.resumed = True
+        if cancelled.is_set():  # gone while we were resuming
+            session.stream_broke(attachment)
+            raise OpenFailed(None)
+        return OpenedSession(session, accepted, cancelled, attachment)
 
     def _build_stream(self, session_id: str, spec: SessionSpec) -> StreamingSession:
         """The library session of an admitted stream; on failure its reservation goes back and
@@ -341,12 +419,18 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             log.exception("opening session %s failed", session_id)
             raise OpenFailed(rich_status(grpc.StatusCode.INTERNAL, f"cannot open the session: {e}")) from None
 
-    def _pump(self, session: ServerSession, context: grpc.ServicerContext) -> Iterator[pb.ServerMessage]:
-        """Send the session's outbox in order until its final status (which sets the call's status)."""
+    def _pump(self, session: ServerSession, context: grpc.ServicerContext,
+              attachment: int) -> Iterator[pb.ServerMessage]:
+        """Send the session's outbox in order until its final status (which sets the call's status),
+        or until the session detaches from this stream or another stream resumes it."""
         encode_failed = False
         while True:
-            item = session.outbox.get()
+            item = session.outbox.get(stop=lambda: not session.attached_to(attachment))
+            if item is None:  # this stream lost the session: its call is over
+                return
             if isinstance(item, Outcome):
+                if session.resume is not None:
+                    session.took(item, self.cfg.resume_replay_frames)
                 if encode_failed:  # results after a gap would break the in-order promise
                     session.delivered()
                     continue
@@ -360,8 +444,10 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                     session.delivered()
                     continue
                 self.metrics.end_to_end_latency.observe(time.monotonic() - item.frame.arrived)
-                yield msg  # returns once gRPC took it (flow control): then the next frame may run
-                session.delivered()
+                try:
+                    yield msg  # returns once gRPC took it (flow control): then the next frame may run
+                finally:  # also when gRPC drops this generator (the call broke): the worker goes on
+                    session.delivered()
                 continue
             yield item
             if item.WhichOneof("kind") == "status":
@@ -411,13 +497,13 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                 f"the first message must be a SessionOpen, got {first.WhichOneof('kind') or 'nothing'}"))
         return first
 
-    def _read(self, session: ServerSession, request_iterator, cancelled: threading.Event) -> None:
+    def _read(self, session: ServerSession, request_iterator, cancelled: threading.Event, attachment: int) -> None:
         """Reader thread: validate, decode and queue the session's frames."""
         spec = session.spec
         h, w = spec.frame_hw
         try:
             for msg in request_iterator:
-                if session.ended:
+                if session.ended or not session.attached_to(attachment):
                     return
                 kind = msg.WhichOneof("kind")
                 if kind == "frame":
@@ -438,9 +524,10 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             # give the termination callback a moment before taking it as a half-close.
             if cancelled.wait(HALF_CLOSE_CONFIRM_S):
                 raise grpc.RpcError()
-            session.finish_input()  # half-close
+            if session.attached_to(attachment):
+                session.finish_input()  # half-close
         except grpc.RpcError:
-            session.end(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED, "the client cancelled or disconnected")
+            session.stream_broke(attachment)  # resumable: detach; else end CANCELLED
         except Exception as e:  # never let a reader die silently
             log.exception("reader of session %s failed", session.id)
             session.end(pb.END_REASON_ERROR, grpc.StatusCode.INTERNAL, f"internal error reading the stream: {e}")

@@ -42,6 +42,9 @@ class SessionState(enum.Enum):
     ACTIVE -> INPUT_DONE (the client closed its side) -> ENDED -> FINALIZED
     ACTIVE | INPUT_DONE -> DRAINING (the server shuts down; a drain is reported as a drain
     whatever the client's half-close state) -> ENDED
+    ACTIVE -> DETACHED (a resumable session's stream broke without a SessionClose: queued frames
+    still run, their results wait in the bounded outbox) -> ACTIVE (a new stream resumed it) |
+    DRAINING | ENDED (its resume window passed, idle timeout)
     any live state -> ENDED (cancel, error, idle timeout); ENDED -> FINALIZED once the worker holds
     no frame of the session (resources freed, the final status queued).
     """
@@ -49,6 +52,7 @@ class SessionState(enum.Enum):
     ACTIVE = "active"  # taking frames
     INPUT_DONE = "input_done"  # no more frames will come: finish the queued ones, then end CLIENT_END
     DRAINING = "draining"  # the server drains: take no new frames, finish the queued ones, then end DRAIN
+    DETACHED = "detached"  # no stream: kept for the resume window, queued frames still run
     ENDED = "ended"  # `end_info` is set; nothing more runs
     FINALIZED = "finalized"  # resources freed, final status in the outbox
 
@@ -57,9 +61,11 @@ class SessionState(enum.Enum):
         return self in _LIVE
 
 
-_LIVE = frozenset({SessionState.ACTIVE, SessionState.INPUT_DONE, SessionState.DRAINING})
+_LIVE = frozenset({SessionState.ACTIVE, SessionState.INPUT_DONE, SessionState.DRAINING, SessionState.DETACHED})
 _TRANSITIONS: dict[SessionState, frozenset[SessionState]] = {
-    SessionState.ACTIVE: frozenset({SessionState.INPUT_DONE, SessionState.DRAINING, SessionState.ENDED}),
+    SessionState.ACTIVE: frozenset({SessionState.INPUT_DONE, SessionState.DRAINING, SessionState.ENDED,
+                                    SessionState.DETACHED}),
+    SessionState.DETACHED: frozenset({SessionState.ACTIVE, SessionState.DRAINING, SessionState.ENDED}),
     SessionState.INPUT_DONE: frozenset({SessionState.DRAINING, SessionState.ENDED}),
     SessionState.DRAINING: frozenset({SessionState.ENDED}),
     SessionState.ENDED: frozenset({SessionState.FINALIZED}),
@@ -108,6 +114,16 @@ class Outcome:
     queue_seconds: float
     compute_seconds: float
     batch_size: int
+
+
+@dataclass(frozen=True)
+class ResumeTicket:
+    """What a resumable session keeps to recognise its resume token: a hash of the token (never
+    the token), the identity that opened it (`auth.client_identity`) and its resume window."""
+
+    token_hash: str
+    identity: str
+    window_s: float
 
 
 @dataclass
@@ -166,12 +182,26 @@ class Outbox:
                 self._items.append(pb.ServerMessage(dropped=notice))
             self._cond.notify()
 
-    def get(self, timeout: float | None = None) -> OutboxItem:
-        """The oldest message, waiting for one (raises TimeoutError after `timeout` seconds)."""
+    def get(self, timeout: float | None = None, stop: Callable[[], bool] | None = None) -> OutboxItem | None:
+        """The oldest message, waiting for one (raises TimeoutError after `timeout` seconds).
+        With `stop`: None as soon as stop() is true (checked before taking a message; `wake`
+        re-checks it), so a stream that lost its session takes nothing more."""
         with self._cond:
-            if not self._cond.wait_for(lambda: bool(self._items), timeout):
+            if not self._cond.wait_for(lambda: bool(self._items) or (stop is not None and stop()), timeout):
                 raise TimeoutError("no message")
+            if stop is not None and stop():
+                return None
             return self._items.popleft()
+
+    def put_front(self, items: list[OutboxItem]) -> None:
+        """Put `items` (oldest first) before every waiting message (results replayed on resume)."""
+        with self._cond:
+            self._items.extendleft(reversed(items))
+            self._cond.notify_all()
+
+    def wake(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
 
     def empty(self) -> bool:
         with self._cond:
@@ -215,6 +245,14 @@ class ServerSession:
         self._dropped_at_end = 0
         self._on_finalize = on_finalize
         self._wake_worker = wake_worker
+        # resume (see server/resume.py): which stream the session is attached to now, the results
+        # that stream took from the outbox (replayed on resume if the client did not get them)
+        self.resume: ResumeTicket | None = None
+        self.attachment = 0  # bumped on every detach and resume: an older stream's pump and reader stop
+        self.reader: threading.Thread | None = None  # the attached stream's reader thread
+        self.detached_at: float | None = None  # time.monotonic() of the detach
+        self._sent: deque[Outcome] = deque()  # the last results taken by a stream, oldest first
+        self._evicted: tuple[int, int] | None = None  # (frame_index, sequence_number) of the last one let go
 
     # ---- state ----
     @property
@@ -297,7 +335,9 @@ class ServerSession:
     def start_drain(self) -> None:
         """Server shutdown: take no new frames, finish the queued ones, then end with DRAIN."""
         with self._cond:
-            if self._state in (SessionState.ACTIVE, SessionState.INPUT_DONE):
+            if self._state in (SessionState.ACTIVE, SessionState.INPUT_DONE, SessionState.DETACHED):
+                if self._state is SessionState.DETACHED:
+                    self._set_detached(False)
                 self._to(SessionState.DRAINING)
                 self._cond.notify_all()
                 self._maybe_complete()
@@ -347,6 +387,81 @@ class ServerSession:
             self.last_activity = time.monotonic()
         self._wake_worker()
 
+    # ---- detach and resume ----
+    def attached_to(self, attachment: int) -> bool:
+        """Whether the stream that attached as `attachment` still owns the session."""
+        return self.attachment == attachment
+
+    def took(self, outcome: Outcome, replay_frames: int) -> None:
+        """The pump took `outcome` from the outbox: keep it (the last `replay_frames`) for a resume."""
+        with self._cond:
+            if self._sent and outcome.result.frame_index <= self._sent[-1].result.frame_index:
+                return  # a replayed result: kept already
+            self._sent.append(outcome)
+            while len(self._sent) > replay_frames:
+                old = self._sent.popleft()
+                self._evicted = (int(old.result.frame_index), old.frame.sequence_number)
+
+    def _set_detached(self, detached: bool) -> None:
+        # lock held: the one place the detached gauge moves
+        if detached:
+            self.detached_at = time.monotonic()
+            self.metrics.sessions_detached.inc()
+        else:
+            self.detached_at = None
+            self.metrics.sessions_detached.dec()
+
+    def stream_broke(self, attachment: int) -> None:
+        """The stream `attachment` broke (or was cancelled) without a SessionClose: a resumable
+        ACTIVE session detaches for its window, any other ends with CANCELLED."""
+        with self._cond:
+            if attachment != self.attachment or self.ended or self._state is SessionState.DETACHED:
+                return
+            if self.resume is not None and self._state is SessionState.ACTIVE:
+                self._to(SessionState.DETACHED)
+                self._set_detached(True)
+                self.attachment += 1
+                self._cond.notify_all()
+                self.outbox.wake()
+                return
+            self._end_locked(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED,
+                             "the client cancelled or disconnected")
+
+    def end_if_expired(self) -> bool:
+        """End a detached session whose resume window has passed."""
+        with self._cond:
+            if (self._state is not SessionState.DETACHED or self.resume is None or self.detached_at is None
+                    or time.monotonic() - self.detached_at <= self.resume.window_s):
+                return False
+            return self._end_locked(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED,
+                                    f"the stream broke and no client resumed the session within "
+                                    f"{self.resume.window_s:g} s (resume window)")
+
+    def reattach(self, next_frame_index: int) -> int:
+        """A new stream resumes the DETACHED session (see `ResumeTicket`): it becomes ACTIVE under
+        a new attachment number (returned). The results the old stream took from the outbox with
+        frame_index >= `next_frame_index` go out again first; those the session no longer keeps
+        are reported as one FrameDropped (RESULT_LOST). Raises InvalidTransition if not detached."""
+        with self._cond:
+            if self._state is not SessionState.DETACHED:
+                raise InvalidTransition(f"session {self.id}: {self._state.value} cannot be resumed")
+            self._to(SessionState.ACTIVE)
+            self._set_detached(False)
+            self.attachment += 1
+            self.last_activity = time.monotonic()
+            replay: list[OutboxItem] = [o for o in self._sent if o.result.frame_index >= next_frame_index]
+            if self._evicted is not None and next_frame_index <= self._evicted[0]:
+                lost = self._evicted[0] - next_frame_index + 1
+                # every frame the client sent up to the last lost one and holds no answer for
+                replay.insert(0, pb.ServerMessage(dropped=pb.FrameDropped(
+                    sequence_number=self._evicted[1], first_sequence_number=0, count=lost,
+                    reason=pb.DROP_REASON_RESULT_LOST,
+                    message=f"{lost} results were lost with the broken stream and are no longer kept")))
+            self._undelivered += sum(isinstance(o, Outcome) for o in replay)
+            self.outbox.put_front(replay)
+            self._cond.notify_all()
+            return self.attachment
+
     # ---- ending ----
     def end(self, reason: pb.EndReason, code: grpc.StatusCode, message: str) -> bool:
         """End the session (idempotent). Returns True if this call ended it."""
@@ -368,6 +483,8 @@ class ServerSession:
     def _end_locked(self, reason: pb.EndReason, code: grpc.StatusCode, message: str) -> bool:
         if self.ended:
             return False
+        if self._state is SessionState.DETACHED:
+            self._set_detached(False)
         self._to(SessionState.ENDED)
         self.end_info = EndInfo(reason, code, message)
         self._dropped_at_end = len(self._frames)
@@ -389,6 +506,7 @@ class ServerSession:
         except Exception:  # a broken cache must not keep the reservation
             log.exception("closing session %s failed", self.id)
         self.cache_bytes = 0
+        self._sent.clear()
         self._on_finalize(self)
         info = self.end_info
         assert info is not None
@@ -446,10 +564,16 @@ class SessionRegistry:
             self._work_flag = False
 
     def reap_idle(self, idle_timeout_s: float) -> int:
-        """End sessions that got no frame for `idle_timeout_s` and have nothing in flight."""
+        """End sessions that got no frame for `idle_timeout_s` and have nothing in flight, and
+        detached ones whose resume window has passed."""
+        ended = sum(s.end_if_expired() for s in self.snapshot())
         if idle_timeout_s <= 0:
-            return 0
-        return sum(s.end_if_idle(idle_timeout_s) for s in self.snapshot())
+            return ended
+        return ended + sum(s.end_if_idle(idle_timeout_s) for s in self.snapshot())
+
+    def find(self, session_id: str) -> ServerSession | None:
+        with self._lock:
+            return self._sessions.get(session_id)
 
     def drain(self) -> None:
         with self._lock:

@@ -30,7 +30,7 @@ def test_enum_names_come_from_the_proto_and_match_the_library():
     assert wire.PRECISIONS.names == ("float32", "float16")
     assert wire.OUTPUTS.names == ("depth", "depth_conf", "world_points", "world_points_conf", "camera")
     assert wire.END_REASONS.names == ("client_end", "idle_timeout", "cancelled", "error", "drain")
-    assert wire.DROP_REASONS.names == ("queue_full", "draining")
+    assert wire.DROP_REASONS.names == ("queue_full", "draining", "result_lost")
     assert wire.POLICIES.value("sliding") == pb.CACHE_POLICY_SLIDING and wire.POLICIES.value(None) == 0
     assert wire.END_REASONS.label(pb.END_REASON_DRAIN) == "drain" and wire.END_REASONS.label(0) == "unspecified"
     assert wire.RESIZE_MODES.name(0, default="pad") == "pad"

@@ -144,6 +144,10 @@ def register(subparsers) -> None:
     add(g, "--max-unopened-streams", type=int, default=0,
         help="streams waiting for their SessionOpen at once; more are refused (0 = a quarter of --grpc-threads)")
     add(g, "--drain-grace", type=float, default=30.0, help="seconds SIGTERM waits for sessions to finish")
+    add(g, "--resume-window", type=float, default=30.0,
+        help="seconds a resumable session whose stream broke waits for its client to resume it (0 = off)")
+    add(g, "--resume-replay-frames", type=int, default=8,
+        help="results kept per session for a client that resumes without having received them")
 
     g = p.add_argument_group("worker")
     add.switch(g, "--batching", default=True, help="batch same-size frames of different sessions")
@@ -186,7 +190,8 @@ def config_from_args(args):
             default_resize_mode=args.resize, max_frame_pixels=args.max_frame_pixels,
             max_pending_frames=args.max_pending_frames, idle_timeout_s=args.idle_timeout,
             open_timeout_s=args.open_timeout, max_unopened_streams=args.max_unopened_streams,
-            drain_grace_s=args.drain_grace, batching=args.batching, max_batch_size=args.max_batch_size,
+            drain_grace_s=args.drain_grace, resume_window_s=args.resume_window,
+            resume_replay_frames=args.resume_replay_frames, batching=args.batching, max_batch_size=args.max_batch_size,
             torch_threads=args.torch_threads,
             max_message_bytes=args.max_message_bytes, grpc_threads=args.grpc_threads, tls=tls,
             auth_token=token or None, log_level=args.log_level)

@@ -57,6 +57,7 @@ class DropReason(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     DROP_REASON_UNSPECIFIED: _ClassVar[DropReason]
     DROP_REASON_QUEUE_FULL: _ClassVar[DropReason]
     DROP_REASON_DRAINING: _ClassVar[DropReason]
+    DROP_REASON_RESULT_LOST: _ClassVar[DropReason]
 
 class EndReason(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -96,6 +97,7 @@ BACKPRESSURE_POLICY_DROP_OLDEST: BackpressurePolicy
 DROP_REASON_UNSPECIFIED: DropReason
 DROP_REASON_QUEUE_FULL: DropReason
 DROP_REASON_DRAINING: DropReason
+DROP_REASON_RESULT_LOST: DropReason
 END_REASON_UNSPECIFIED: EndReason
 END_REASON_CLIENT_END: EndReason
 END_REASON_IDLE_TIMEOUT: EndReason
@@ -142,7 +144,7 @@ class ClientMessage(_message.Message):
     def __init__(self, open: _Optional[_Union[SessionOpen, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ..., close: _Optional[_Union[SessionClose, _Mapping]] = ...) -> None: ...
 
 class SessionOpen(_message.Message):
-    __slots__ = ("cache", "outputs", "precision", "client_label", "frame_width", "frame_height", "resize_mode", "target_size", "backpressure", "wait_for_admission", "admission_timeout_ms")
+    __slots__ = ("cache", "outputs", "precision", "client_label", "frame_width", "frame_height", "resize_mode", "target_size", "backpressure", "wait_for_admission", "admission_timeout_ms", "resumable", "resume_token", "next_frame_index")
     CACHE_FIELD_NUMBER: _ClassVar[int]
     OUTPUTS_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
@@ -154,6 +156,9 @@ class SessionOpen(_message.Message):
     BACKPRESSURE_FIELD_NUMBER: _ClassVar[int]
     WAIT_FOR_ADMISSION_FIELD_NUMBER: _ClassVar[int]
     ADMISSION_TIMEOUT_MS_FIELD_NUMBER: _ClassVar[int]
+    RESUMABLE_FIELD_NUMBER: _ClassVar[int]
+    RESUME_TOKEN_FIELD_NUMBER: _ClassVar[int]
+    NEXT_FRAME_INDEX_FIELD_NUMBER: _ClassVar[int]
     cache: CacheSettings
     outputs: _containers.RepeatedScalarFieldContainer[Output]
     precision: Precision
@@ -165,7 +170,10 @@ class SessionOpen(_message.Message):
     backpressure: BackpressurePolicy
     wait_for_admission: bool
     admission_timeout_ms: int
-    def __init__(self, cache: _Optional[_Union[CacheSettings, _Mapping]] = ..., outputs: _Optional[_Iterable[_Union[Output, str]]] = ..., precision: _Optional[_Union[Precision, str]] = ..., client_label: _Optional[str] = ..., frame_width: _Optional[int] = ..., frame_height: _Optional[int] = ..., resize_mode: _Optional[_Union[ResizeMode, str]] = ..., target_size: _Optional[int] = ..., backpressure: _Optional[_Union[BackpressurePolicy, str]] = ..., wait_for_admission: _Optional[bool] = ..., admission_timeout_ms: _Optional[int] = ...) -> None: ...
+    resumable: bool
+    resume_token: str
+    next_frame_index: int
+    def __init__(self, cache: _Optional[_Union[CacheSettings, _Mapping]] = ..., outputs: _Optional[_Iterable[_Union[Output, str]]] = ..., precision: _Optional[_Union[Precision, str]] = ..., client_label: _Optional[str] = ..., frame_width: _Optional[int] = ..., frame_height: _Optional[int] = ..., resize_mode: _Optional[_Union[ResizeMode, str]] = ..., target_size: _Optional[int] = ..., backpressure: _Optional[_Union[BackpressurePolicy, str]] = ..., wait_for_admission: _Optional[bool] = ..., admission_timeout_ms: _Optional[int] = ..., resumable: _Optional[bool] = ..., resume_token: _Optional[str] = ..., next_frame_index: _Optional[int] = ...) -> None: ...
 
 class Frame(_message.Message):
     __slots__ = ("sequence_number", "client_timestamp_us", "encoded", "raw", "pixels")
@@ -208,7 +216,7 @@ class ServerMessage(_message.Message):
     def __init__(self, accepted: _Optional[_Union[SessionAccepted, _Mapping]] = ..., result: _Optional[_Union[FrameResult, _Mapping]] = ..., dropped: _Optional[_Union[FrameDropped, _Mapping]] = ..., status: _Optional[_Union[SessionStatus, _Mapping]] = ...) -> None: ...
 
 class SessionAccepted(_message.Message):
-    __slots__ = ("session_id", "granted_budget_bytes", "cache_budget_bytes", "workspace_bytes", "cache", "model", "input_width", "input_height", "outputs", "precision", "max_pending_frames", "backpressure", "idle_timeout_ms", "admission_wait_ms")
+    __slots__ = ("session_id", "granted_budget_bytes", "cache_budget_bytes", "workspace_bytes", "cache", "model", "input_width", "input_height", "outputs", "precision", "max_pending_frames", "backpressure", "idle_timeout_ms", "admission_wait_ms", "resume_token", "resume_window_ms", "resumed", "frames_received", "last_sequence_number_received", "frames_processed")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     GRANTED_BUDGET_BYTES_FIELD_NUMBER: _ClassVar[int]
     CACHE_BUDGET_BYTES_FIELD_NUMBER: _ClassVar[int]
@@ -223,6 +231,12 @@ class SessionAccepted(_message.Message):
     BACKPRESSURE_FIELD_NUMBER: _ClassVar[int]
     IDLE_TIMEOUT_MS_FIELD_NUMBER: _ClassVar[int]
     ADMISSION_WAIT_MS_FIELD_NUMBER: _ClassVar[int]
+    RESUME_TOKEN_FIELD_NUMBER: _ClassVar[int]
+    RESUME_WINDOW_MS_FIELD_NUMBER: _ClassVar[int]
+    RESUMED_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    LAST_SEQUENCE_NUMBER_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_PROCESSED_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     granted_budget_bytes: int
     cache_budget_bytes: int
@@ -237,7 +251,13 @@ class SessionAccepted(_message.Message):
     backpressure: BackpressurePolicy
     idle_timeout_ms: int
     admission_wait_ms: int
-    def __init__(self, session_id: _Optional[str] = ..., granted_budget_bytes: _Optional[int] = ..., cache_budget_bytes: _Optional[int] = ..., workspace_bytes: _Optional[int] = ..., cache: _Optional[_Union[CacheSettings, _Mapping]] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., input_width: _Optional[int] = ..., input_height: _Optional[int] = ..., outputs: _Optional[_Iterable[_Union[Output, str]]] = ..., precision: _Optional[_Union[Precision, str]] = ..., max_pending_frames: _Optional[int] = ..., backpressure: _Optional[_Union[BackpressurePolicy, str]] = ..., idle_timeout_ms: _Optional[int] = ..., admission_wait_ms: _Optional[int] = ...) -> None: ...
+    resume_token: str
+    resume_window_ms: int
+    resumed: bool
+    frames_received: int
+    last_sequence_number_received: int
+    frames_processed: int
+    def __init__(self, session_id: _Optional[str] = ..., granted_budget_bytes: _Optional[int] = ..., cache_budget_bytes: _Optional[int] = ..., workspace_bytes: _Optional[int] = ..., cache: _Optional[_Union[CacheSettings, _Mapping]] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., input_width: _Optional[int] = ..., input_height: _Optional[int] = ..., outputs: _Optional[_Iterable[_Union[Output, str]]] = ..., precision: _Optional[_Union[Precision, str]] = ..., max_pending_frames: _Optional[int] = ..., backpressure: _Optional[_Union[BackpressurePolicy, str]] = ..., idle_timeout_ms: _Optional[int] = ..., admission_wait_ms: _Optional[int] = ..., resume_token: _Optional[str] = ..., resume_window_ms: _Optional[int] = ..., resumed: _Optional[bool] = ..., frames_received: _Optional[int] = ..., last_sequence_number_received: _Optional[int] = ..., frames_processed: _Optional[int] = ...) -> None: ...
 
 class Camera(_message.Message):
     __slots__ = ("pose_enc", "extrinsic", "intrinsic")
