@@ -21,7 +21,7 @@ from xstreamvggt_client.errors import (
     SessionEnded,
     XStreamError,
 )
-from xstreamvggt_client.retry import RetryPolicy
+from xstreamvggt_client.retry import NO_RESUME, ResumePolicy, RetryPolicy
 from xstreamvggt_client.wire import CacheRequest, DroppedFrame, SessionConfig, SessionEnd, SessionInfo, StreamResult
 
 __all__ = [
@@ -33,6 +33,8 @@ __all__ = [
     "DroppedFrame",
     "InvalidRequest",
     "ProtocolError",
+    "NO_RESUME",
+    "ResumePolicy",
     "RetryPolicy",
     "ServerUnavailable",
     "SessionConfig",

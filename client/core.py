@@ -6,7 +6,9 @@
 
 from __future__ import annotations
 
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import replace
 from typing import Any
 
@@ -23,7 +25,14 @@ from xstreamvggt_client.errors import (
     effective_status,
     from_rpc_error,
 )
-from xstreamvggt_client.retry import OpenStats, RetryPolicy, classify_open_failure
+from xstreamvggt_client.retry import (
+    RESUMABLE,
+    OpenStats,
+    ResumePolicy,
+    RetryPolicy,
+    classify_open_failure,
+    resume_delay,
+)
 from xstreamvggt_client.wire import (
     DroppedFrame,
     SessionConfig,
@@ -53,6 +62,7 @@ class ClientBase:
         token: str | None = None,
         retry: RetryPolicy | None = None,
         max_message_bytes: int | None = None,
+        resume: ResumePolicy | None = None,
     ) -> None:
         kw = {} if max_message_bytes is None else {"max_message_bytes": max_message_bytes}
         self.settings = ChannelSettings(
@@ -60,6 +70,7 @@ class ClientBase:
         )
         self.settings.validate()
         self.retry = retry or RetryPolicy()
+        self.resume = resume or ResumePolicy()
         self._channel = self.settings.open_channel(self.grpc_module)
         self.stub = pb_grpc.ReconstructionStub(self._channel)
 
@@ -86,6 +97,9 @@ class SessionStats:
         self.opened_at = float("nan")
         self.first_sent_at = float("nan")
         self.last_result_at = float("nan")
+        self.reconnects = 0  # streams reopened with the resume token
+        self.resent = 0  # frames sent again after a reconnect
+        self.duplicates = 0  # results received twice (skipped)
 
 
 class SessionCore:
@@ -104,10 +118,70 @@ class SessionCore:
         self._sent_at: dict[int, float] = {}
         self._closed: bool = False
         self._finished: bool = False
+        # resume: the token, the frames sent and not yet answered (oldest first, at most
+        # `ResumePolicy.window_frames`), and the frame_index of the next result expected
+        self.resume_policy: ResumePolicy = client.resume
+        self.resume_token = ""
+        self._unacked: OrderedDict[int, pb.ClientMessage] = OrderedDict()
+        self._next_index = 0
+        self._window = threading.Condition()
 
     # ---- opening ----
     def _open_message(self) -> pb.ClientMessage:
-        return pb.ClientMessage(open=self.config.to_proto())
+        m = self.config.to_proto()
+        m.resumable = self.resume_policy.enabled
+        return pb.ClientMessage(open=m)
+
+    @property
+    def resumable(self) -> bool:
+        """Whether the server gave this session a resume token (and the policy allows reconnects)."""
+        return bool(self.resume_token) and self.resume_policy.enabled
+
+    def _resume_message(self) -> pb.ClientMessage:
+        return pb.ClientMessage(open=pb.SessionOpen(resume_token=self.resume_token,
+                                                    next_frame_index=self._next_index))
+
+    def _resend_after(self, accepted: pb.SessionAccepted) -> list[pb.ClientMessage]:
+        """The frames to send again on a resumed stream: those the server says it never received."""
+        if not accepted.resumed:
+            raise ProtocolError("expected a resumed SessionAccepted")
+        last = accepted.last_sequence_number_received if accepted.frames_received else -1
+        with self._window:
+            frames = [m for seq, m in self._unacked.items() if seq > last]
+        self.stats.reconnects += 1
+        self.stats.resent += len(frames)
+        return frames
+
+    def _should_reconnect(self, error: grpc.RpcError | None, cancelled_by_us: bool) -> bool:
+        """Whether a broken stream is worth resuming: a transport error (not one we caused) before
+        the server ended the session, or a drain (a server with a snapshot store keeps it)."""
+        if not self.resumable or cancelled_by_us or self.end is not None:
+            return False  # the server ended the session (a drain, too: it keeps none yet)
+        code = error.code() if error is not None else None
+        return code in RESUMABLE
+
+    def _reconnect_delay(self, error: grpc.RpcError | None, attempt: int) -> float | None:
+        """Seconds before reconnect `attempt` (0-based), None to give up (policy or deadline)."""
+        delay = resume_delay(error, self.resume_policy, attempt)
+        if delay is None or (self._deadline is not None and time.monotonic() + delay > self._deadline):
+            return None
+        return delay
+
+    def _wait_for_window(self, finished) -> None:
+        """Block until fewer than `window_frames` frames wait for an answer (or `finished()`)."""
+        with self._window:
+            while len(self._unacked) >= self.resume_policy.window_frames and not finished():
+                self._window.wait(0.1)
+
+    def _track(self, msg: pb.ClientMessage) -> None:
+        """Keep a frame sent on a resumable session until its result or drop notice arrives."""
+        with self._window:
+            self._unacked[msg.frame.sequence_number] = msg
+
+    def _answered(self, sequence_number: int) -> None:
+        with self._window:
+            if self._unacked.pop(sequence_number, None) is not None:
+                self._window.notify_all()
 
     def _remaining_s(self) -> float | None:
         """Seconds left of the session's deadline (None = no deadline)."""
@@ -132,6 +206,7 @@ class SessionCore:
             raise ProtocolError(f"expected SessionAccepted, got {first.WhichOneof('kind')}")
         self.stats.opened_at = time.monotonic()
         self.info = SessionInfo.from_proto(first.accepted)
+        self.resume_token = first.accepted.resume_token
         return self.info
 
     # ---- frames ----
@@ -145,6 +220,8 @@ class SessionCore:
         return msg
 
     def _record_sent(self, sequence_number: int) -> None:
+        if sequence_number in self._sent_at:  # sent again after a reconnect: latency from the first send
+            return
         now = time.monotonic()
         self._sent_at[sequence_number] = now
         if self.stats.sent == 0:
@@ -160,6 +237,11 @@ class SessionCore:
                 r = StreamResult.from_proto(msg.result)
             except ValueError as e:  # a Tensor whose bytes, shape and dtype disagree
                 raise ProtocolError(f"malformed result for frame {msg.result.sequence_number}: {e}") from None
+            if r.frame_index < self._next_index:  # replayed after a reconnect: we have it already
+                self.stats.duplicates += 1
+                return None
+            self._next_index = r.frame_index + 1
+            self._answered(r.sequence_number)
             now = time.monotonic()
             sent = self._sent_at.pop(r.sequence_number, None)
             r.latency_s = now - sent if sent is not None else float("nan")
@@ -182,8 +264,11 @@ class SessionCore:
         if first == last:
             seqs = [last]
         else:
-            seqs = sorted(seq for seq in self._sent_at if first <= seq <= last)
+            with self._window:
+                pending = set(self._sent_at) | set(self._unacked)
+            seqs = sorted(seq for seq in pending if first <= seq <= last)
         for seq in seqs:
+            self._answered(seq)
             self._sent_at.pop(seq, None)
             self.stats.dropped.append(replace(DroppedFrame.from_proto(m), sequence_number=seq))
 

@@ -110,3 +110,11 @@ def from_rpc_error(error: grpc.RpcError, during: str = "", end: "SessionEnd | No
     if cls is AdmissionRefused:
         return AdmissionRefused(message, code, retry_after_seconds(error))
     return cls(message, code)
+
+
+def resume_refused(broken: grpc.RpcError | None, refusal: grpc.RpcError) -> SessionEnded:
+    """The stream broke (`broken`) and the server refused to resume the session (`refusal`:
+    NOT_FOUND once it ended or its resume window passed, PERMISSION_DENIED for another identity)."""
+    how = f"the stream broke ({broken.code().name})" if broken is not None else "the server drained"
+    return SessionEnded(f"{how} and the session could not be resumed: {refusal.code().name}: "
+                        f"{refusal.details()}", refusal.code())

@@ -93,3 +93,47 @@ def classify_open_failure(error: grpc.RpcError, policy: RetryPolicy, stats: Open
         assert isinstance(exc, (AdmissionRefused, ServerUnavailable))
         return None, exc
     return policy.delay(retry, hint), None
+
+
+# Transport failures a resumable session reconnects after: the link or a proxy broke (UNAVAILABLE,
+# or a reset gRPC reports as INTERNAL / UNKNOWN), or a CANCELLED this client did not ask for.
+RESUMABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.INTERNAL, grpc.StatusCode.UNKNOWN,
+             grpc.StatusCode.CANCELLED)
+
+
+@dataclass(frozen=True)
+class ResumePolicy:
+    """Reconnecting a session whose stream broke (see docs/client.md, Reconnects).
+
+    The session asks the server to keep it (`SessionOpen.resumable`); when its stream fails with
+    a transport error (RESUMABLE) or the server drains it, it opens a new stream with the resume
+    token, resends the frames the server did not receive and skips results it already has. At most
+    `max_attempts` reconnects per break (0 = never reconnect: the session is not resumable), waiting
+    `backoff` between them (its RetryInfo hint first). `window_frames` bounds the frames sent but
+    not yet answered that the client keeps for resending: `send` waits while that many are out.
+    """
+
+    max_attempts: int = 5
+    backoff: RetryPolicy = field(default_factory=lambda: RetryPolicy(initial_backoff_s=0.2, max_backoff_s=5.0))
+    window_frames: int = 32
+
+    def __post_init__(self) -> None:
+        if self.max_attempts < 0:
+            raise ValueError(f"ResumePolicy.max_attempts must be >= 0, got {self.max_attempts}")
+        if self.window_frames < 1:
+            raise ValueError(f"ResumePolicy.window_frames must be >= 1, got {self.window_frames}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.max_attempts > 0
+
+
+NO_RESUME = ResumePolicy(max_attempts=0)
+
+
+def resume_delay(error: grpc.RpcError | None, policy: ResumePolicy, attempt: int) -> float | None:
+    """Seconds to wait before reconnect number `attempt` (0-based) after `error`; None: give up."""
+    if attempt >= policy.max_attempts:
+        return None
+    hint = retry_after_seconds(error) if error is not None else None
+    return policy.backoff.delay(attempt, hint)

@@ -17,7 +17,7 @@ import grpc
 
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.core import ClientBase, SessionCore, SessionStats, sized_config  # noqa: F401  (public name)
-from xstreamvggt_client.errors import ProtocolError, XStreamError, from_rpc_error
+from xstreamvggt_client.errors import ProtocolError, XStreamError, from_rpc_error, resume_refused
 from xstreamvggt_client.wire import SessionConfig, StreamResult
 
 _END = object()
@@ -79,6 +79,16 @@ class XStreamClient(ClientBase):
         self.close()
 
 
+def _end_requests(requests: queue.Queue) -> None:
+    """Let the request thread of a broken call finish (its queued frames are resent elsewhere)."""
+    while True:
+        try:
+            requests.get_nowait()
+        except queue.Empty:
+            break
+    requests.put(_END)
+
+
 def _prepend(first, rest) -> Iterator:
     yield first
     yield from rest
@@ -93,6 +103,12 @@ class SyncSession(SessionCore):
     def __init__(self, client: XStreamClient, config: SessionConfig, timeout: float | None = None) -> None:
         super().__init__(client, config, timeout)
         self._sender_error: BaseException | None = None
+        # Sending and reconnecting exclude each other: a frame is queued on exactly one stream,
+        # and a resumed stream gets the resent frames before any new one.
+        self._send_lock = threading.Lock()
+        self._cancelled = False
+        self._close_sent = False  # SessionClose queued (resumable: once every frame is answered)
+        self._status_lost = False  # the stream broke after the session ended cleanly on the server
         self.info = self._open()
 
     # ---- opening ----
@@ -131,38 +147,105 @@ class SyncSession(SessionCore):
     def send(self, frame: Any, timestamp: float | None = None, sequence_number: int | None = None) -> int:
         """Queue one frame (see `wire.frame_message` for accepted types); returns its sequence number.
 
-        Blocks while the client's small send buffer is full (the server's backpressure).
+        Blocks while the client's small send buffer is full (the server's backpressure), and on a
+        resumable session while `ResumePolicy.window_frames` frames wait for their results.
         """
         msg = self._frame(frame, timestamp, sequence_number)
-        self._put(msg)
+        if self.resumable:
+            self._wait_for_window(lambda: self._finished)
+        self._put(msg, track=self.resumable)
         return msg.frame.sequence_number
 
-    def _put(self, item) -> None:
+    def _put(self, item, track: bool = False) -> None:
         while True:
-            # done(): the call ended (server error, deadline) even if nobody reads results yet
-            if self._finished or self._call.done():
+            # done(): the call ended (server error, deadline) even if nobody reads results yet; a
+            # resumable session's reader may be reconnecting it: wait for the new stream
+            if self._finished or (self._call.done() and not self.resumable):
                 raise XStreamError("the session has ended; cannot send more frames (read results() for why)")
-            try:
-                self._requests.put(item, timeout=0.1)
+            with self._send_lock:
+                try:
+                    self._requests.put(item, timeout=0.1)
+                except queue.Full:
+                    continue
+                if track:
+                    self._track(item)
                 return
-            except queue.Full:
-                continue
 
     def close(self) -> None:
-        """No more frames: the server finishes the queued ones and ends the session."""
+        """No more frames: the server finishes the queued ones and ends the session.
+
+        A resumable session sends its SessionClose once every frame sent has its answer, so that a
+        stream breaking before the end can still be resumed (the server keeps only open sessions)."""
         if not self._closed:
             self._closed = True
-            try:
-                self._put(pb.ClientMessage(close=pb.SessionClose()))
-                self._put(_END)
-            except XStreamError:
-                pass
+            self._maybe_send_close()
+
+    def _maybe_send_close(self) -> None:
+        if not self._closed or self._close_sent or (self.resumable and self._unacked):
+            return
+        self._close_sent = True
+        try:
+            self._put(pb.ClientMessage(close=pb.SessionClose()))
+            self._put(_END)
+        except XStreamError:
+            pass
+
+    def _answered(self, sequence_number: int) -> None:
+        super()._answered(sequence_number)
+        if self._closed and not self._close_sent:
+            self._maybe_send_close()
 
     def cancel(self) -> None:
-        """Abort the session at once (the server frees its memory immediately)."""
+        """Abort the session at once. The server frees its memory immediately, or, for a resumable
+        session, when its resume window passes (`--resume-window`)."""
         self._closed = True
         self._finished = True
+        self._cancelled = True
         self._call.cancel()
+
+    # ---- reconnecting ----
+    def _reconnect(self, error: grpc.RpcError) -> bool:
+        """Resume the session on a new stream after `error` broke the current one (see
+        `ResumePolicy`). True: go on reading the new stream; False: the session cannot go on
+        (the caller reports `error`); raises SessionEnded when the server no longer has it."""
+        if not self._should_reconnect(error, self._cancelled):
+            return False
+        attempt, last = 0, error
+        while True:
+            delay = self._reconnect_delay(last, attempt)
+            if delay is None:
+                return False
+            time.sleep(delay)
+            attempt += 1
+            with self._send_lock:
+                requests: queue.Queue = queue.Queue(maxsize=SEND_QUEUE_FRAMES + self.resume_policy.window_frames + 3)
+                requests.put(self._resume_message())
+                call = self.client.stub.Stream(self._request_iter(requests), timeout=self._remaining_s(),
+                                               metadata=self.client.settings.metadata())
+                try:
+                    first = next(call)
+                except grpc.RpcError as e:
+                    requests.put(_END)
+                    if e.code() == grpc.StatusCode.NOT_FOUND and self._close_sent and not self._unacked:
+                        self._status_lost = True  # every frame answered, closed: it ended cleanly
+                        return False
+                    if e.code() in (grpc.StatusCode.NOT_FOUND, grpc.StatusCode.PERMISSION_DENIED):
+                        raise resume_refused(error, e) from None
+                    last = e
+                    continue
+                except StopIteration:
+                    raise ProtocolError("the server ended the stream without answering the resume") from None
+                if first.WhichOneof("kind") != "accepted":
+                    call.cancel()
+                    raise ProtocolError(f"expected SessionAccepted, got {first.WhichOneof('kind')}")
+                for m in self._resend_after(first.accepted):
+                    requests.put(m)
+                if self._close_sent:
+                    requests.put(pb.ClientMessage(close=pb.SessionClose()))
+                    requests.put(_END)
+                _end_requests(self._requests)
+                self._requests, self._call = requests, call
+                return True
 
     # ---- results ----
     def results(self) -> Iterator[StreamResult]:
@@ -171,10 +254,19 @@ class SyncSession(SessionCore):
         Raises SessionDrained if the server drained, or the matching XStreamError on failure.
         """
         try:
-            for msg in self._call:
-                r = self._on_message(msg)
-                if r is not None:
-                    yield r
+            while True:
+                try:
+                    for msg in self._call:
+                        r = self._on_message(msg)
+                        if r is not None:
+                            yield r
+                    break
+                except grpc.RpcError as e:
+                    if self._sender_error is None and self._reconnect(e):
+                        continue
+                    if self._status_lost:
+                        break
+                    raise
         except ProtocolError:
             self.cancel()  # the server is not speaking the protocol: end the call, free its session
             raise
