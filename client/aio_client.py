@@ -16,7 +16,7 @@ import grpc.aio
 
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.core import ClientBase, SessionCore, sized_config
-from xstreamvggt_client.errors import ProtocolError, XStreamError, from_rpc_error
+from xstreamvggt_client.errors import ProtocolError, XStreamError, from_rpc_error, resume_refused
 from xstreamvggt_client.wire import SessionConfig, SessionInfo, StreamResult
 
 
@@ -95,6 +95,10 @@ class AsyncSession(SessionCore):
     def __init__(self, client: AsyncXStreamClient, config: SessionConfig, timeout: float | None) -> None:
         super().__init__(client, config, timeout)
         self._call: grpc.aio.StreamStreamCall | None = None
+        self._write_lock = asyncio.Lock()  # a frame goes to one stream; resent frames go first
+        self._cancelled = False
+        self._close_sent = False  # SessionClose sent (a resumed stream sends it again)
+        self._status_lost = False  # the stream broke after the session ended cleanly on the server
 
     def _live(self) -> grpc.aio.StreamStreamCall:
         """The call of an opened session."""
@@ -126,13 +130,23 @@ class AsyncSession(SessionCore):
     async def send(self, frame: Any, timestamp: float | None = None, sequence_number: int | None = None) -> int:
         """Send one frame; waits while gRPC flow control holds it back. Returns its sequence number."""
         msg = self._frame(frame, timestamp, sequence_number)
-        self._record_sent(msg.frame.sequence_number)
-        try:
-            await self._live().write(msg)
-        except grpc.RpcError as e:
-            raise from_rpc_error(e, "sending a frame", self.end) from None
-        except asyncio.InvalidStateError:
-            raise XStreamError("the session has ended; cannot send more frames") from None
+        resumable = self.resumable
+        while resumable and len(self._unacked) >= self.resume_policy.window_frames and not self._finished:
+            await asyncio.sleep(0.005)  # the window is full: wait for results
+        if self._finished and resumable:
+            raise XStreamError("the session has ended; cannot send more frames")
+        async with self._write_lock:
+            self._record_sent(msg.frame.sequence_number)
+            if resumable:
+                self._track(msg)
+            try:
+                await self._live().write(msg)
+            except (grpc.RpcError, asyncio.InvalidStateError) as e:
+                if resumable and not self._finished:
+                    return msg.frame.sequence_number  # the reader reconnects and resends it
+                if isinstance(e, grpc.RpcError):
+                    raise from_rpc_error(e, "sending a frame", self.end) from None
+                raise XStreamError("the session has ended; cannot send more frames") from None
         return msg.frame.sequence_number
 
     async def close(self) -> None:
@@ -140,15 +154,18 @@ class AsyncSession(SessionCore):
         if self._closed:
             return
         self._closed = True
-        try:
-            await self._live().write(pb.ClientMessage(close=pb.SessionClose()))
-            await self._live().done_writing()
-        except (grpc.RpcError, asyncio.InvalidStateError):
-            pass  # already ended: results() reports why
+        self._close_sent = True
+        async with self._write_lock:
+            try:
+                await self._live().write(pb.ClientMessage(close=pb.SessionClose()))
+                await self._live().done_writing()
+            except (grpc.RpcError, asyncio.InvalidStateError):
+                pass  # already ended (results() reports why) or broken (a resume sends it again)
 
     def cancel(self) -> None:
-        """Abort the session at once (the server frees its memory immediately)."""
-        self._closed = self._finished = True
+        """Abort the session at once. The server frees its memory immediately, or, for a resumable
+        session, when its resume window passes."""
+        self._closed = self._finished = self._cancelled = True
         if self._call is not None:
             self._call.cancel()
 
@@ -159,14 +176,23 @@ class AsyncSession(SessionCore):
         """
         try:
             while True:
-                msg = await self._live().read()
-                if msg is grpc.aio.EOF:
+                try:
+                    while True:
+                        msg = await self._live().read()
+                        if msg is grpc.aio.EOF:
+                            break
+                        r = self._on_message(msg)
+                        if r is not None:
+                            yield r
+                    if await self._live().code() != grpc.StatusCode.OK:
+                        raise await _status_error(self._live())
                     break
-                r = self._on_message(msg)
-                if r is not None:
-                    yield r
-            if await self._live().code() != grpc.StatusCode.OK:
-                raise await _status_error(self._live())
+                except grpc.RpcError as e:
+                    if await self._reconnect(e):
+                        continue
+                    if self._status_lost:
+                        break
+                    raise
         except ProtocolError:
             self.cancel()  # the server is not speaking the protocol: end the call, free its session
             raise
@@ -177,6 +203,50 @@ class AsyncSession(SessionCore):
         finally:
             self._finished = True
         self._raise_if_drained()
+
+    async def _reconnect(self, error: grpc.RpcError) -> bool:
+        """Resume the session on a new stream after `error` (see `ResumePolicy` and the blocking
+        twin `SyncSession._reconnect`)."""
+        if not self._should_reconnect(error, self._cancelled):
+            return False
+        attempt, last = 0, error
+        while True:
+            delay = self._reconnect_delay(last, attempt)
+            if delay is None:
+                return False
+            await asyncio.sleep(delay)
+            attempt += 1
+            async with self._write_lock:
+                call = self.client.stub.Stream(timeout=self._remaining_s(), metadata=self.client.settings.metadata())
+                try:
+                    await call.write(self._resume_message())
+                    first = await call.read()
+                    if first is grpc.aio.EOF:
+                        raise await _status_error(call)
+                except grpc.RpcError as e:
+                    code = e.code()
+                    if code == grpc.StatusCode.NOT_FOUND and self._close_sent and not self._unacked:
+                        self._status_lost = True
+                        return False
+                    if code in (grpc.StatusCode.NOT_FOUND, grpc.StatusCode.PERMISSION_DENIED):
+                        raise resume_refused(error, e) from None
+                    last = e
+                    continue
+                if first.WhichOneof("kind") != "accepted":
+                    call.cancel()
+                    raise ProtocolError(f"expected SessionAccepted, got {first.WhichOneof('kind')}")
+                old, self._call = self._call, call
+                if old is not None:
+                    old.cancel()
+                try:
+                    for m in self._resend_after(first.accepted):
+                        await call.write(m)
+                    if self._close_sent:
+                        await call.write(pb.ClientMessage(close=pb.SessionClose()))
+                        await call.done_writing()
+                except (grpc.RpcError, asyncio.InvalidStateError):
+                    pass  # broke again: the reader sees it and reconnects once more
+                return True
 
     async def stream(self, frames: Iterable[Any] | AsyncIterable[Any]) -> AsyncIterator[StreamResult]:
         """Send `frames` in a task, close, and yield every result."""

@@ -211,6 +211,7 @@ def build_summary(job, session, recording, arrays, wall, written, cfg) -> dict:
         "refusals": st.open.refusals,
         "retries": st.open.retries,
         "admission": st.open.as_dict(),
+        "reconnects": {"count": st.reconnects, "frames_resent": st.resent, "duplicate_results": st.duplicates},
         "granted_budget_bytes": info.granted_budget_bytes,
         "cache_budget_bytes": info.cache_budget_bytes,
         "workspace_bytes": info.workspace_bytes,

@@ -107,7 +107,7 @@ class SyncSession(SessionCore):
         # and a resumed stream gets the resent frames before any new one.
         self._send_lock = threading.Lock()
         self._cancelled = False
-        self._close_sent = False  # SessionClose queued (resumable: once every frame is answered)
+        self._close_sent = False  # SessionClose queued
         self._status_lost = False  # the stream broke after the session ended cleanly on the server
         self.info = self._open()
 
@@ -172,28 +172,16 @@ class SyncSession(SessionCore):
                 return
 
     def close(self) -> None:
-        """No more frames: the server finishes the queued ones and ends the session.
-
-        A resumable session sends its SessionClose once every frame sent has its answer, so that a
-        stream breaking before the end can still be resumed (the server keeps only open sessions)."""
+        """No more frames: the server finishes the queued ones and ends the session (a resumable
+        session's stream that breaks now is resumed, and the close sent again)."""
         if not self._closed:
             self._closed = True
-            self._maybe_send_close()
-
-    def _maybe_send_close(self) -> None:
-        if not self._closed or self._close_sent or (self.resumable and self._unacked):
-            return
-        self._close_sent = True
-        try:
-            self._put(pb.ClientMessage(close=pb.SessionClose()))
-            self._put(_END)
-        except XStreamError:
-            pass
-
-    def _answered(self, sequence_number: int) -> None:
-        super()._answered(sequence_number)
-        if self._closed and not self._close_sent:
-            self._maybe_send_close()
+            self._close_sent = True
+            try:
+                self._put(pb.ClientMessage(close=pb.SessionClose()))
+                self._put(_END)
+            except XStreamError:
+                pass
 
     def cancel(self) -> None:
         """Abort the session at once. The server frees its memory immediately, or, for a resumable

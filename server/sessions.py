@@ -42,9 +42,10 @@ class SessionState(enum.Enum):
     ACTIVE -> INPUT_DONE (the client closed its side) -> ENDED -> FINALIZED
     ACTIVE | INPUT_DONE -> DRAINING (the server shuts down; a drain is reported as a drain
     whatever the client's half-close state) -> ENDED
-    ACTIVE -> DETACHED (a resumable session's stream broke without a SessionClose: queued frames
-    still run, their results wait in the bounded outbox) -> ACTIVE (a new stream resumed it) |
-    DRAINING | ENDED (its resume window passed, idle timeout)
+    ACTIVE | INPUT_DONE -> DETACHED (a resumable session's stream broke before its final status:
+    queued frames still run, their results wait in the bounded outbox; a closed session does not
+    complete while detached) -> the state it left (a new stream resumed it) | DRAINING | ENDED (its
+    resume window passed, idle timeout)
     any live state -> ENDED (cancel, error, idle timeout); ENDED -> FINALIZED once the worker holds
     no frame of the session (resources freed, the final status queued).
     """
@@ -65,8 +66,9 @@ _LIVE = frozenset({SessionState.ACTIVE, SessionState.INPUT_DONE, SessionState.DR
 _TRANSITIONS: dict[SessionState, frozenset[SessionState]] = {
     SessionState.ACTIVE: frozenset({SessionState.INPUT_DONE, SessionState.DRAINING, SessionState.ENDED,
                                     SessionState.DETACHED}),
-    SessionState.DETACHED: frozenset({SessionState.ACTIVE, SessionState.DRAINING, SessionState.ENDED}),
-    SessionState.INPUT_DONE: frozenset({SessionState.DRAINING, SessionState.ENDED}),
+    SessionState.DETACHED: frozenset({SessionState.ACTIVE, SessionState.INPUT_DONE, SessionState.DRAINING,
+                                      SessionState.ENDED}),
+    SessionState.INPUT_DONE: frozenset({SessionState.DRAINING, SessionState.ENDED, SessionState.DETACHED}),
     SessionState.DRAINING: frozenset({SessionState.ENDED}),
     SessionState.ENDED: frozenset({SessionState.FINALIZED}),
     SessionState.FINALIZED: frozenset(),
@@ -251,6 +253,7 @@ class ServerSession:
         self.attachment = 0  # bumped on every detach and resume: an older stream's pump and reader stop
         self.reader: threading.Thread | None = None  # the attached stream's reader thread
         self.detached_at: float | None = None  # time.monotonic() of the detach
+        self._resume_to = SessionState.ACTIVE  # the state a resume returns to (ACTIVE or INPUT_DONE)
         self._sent: deque[Outcome] = deque()  # the last results taken by a stream, oldest first
         self._evicted: tuple[int, int] | None = None  # (frame_index, sequence_number) of the last one let go
 
@@ -412,12 +415,13 @@ class ServerSession:
             self.metrics.sessions_detached.dec()
 
     def stream_broke(self, attachment: int) -> None:
-        """The stream `attachment` broke (or was cancelled) without a SessionClose: a resumable
-        ACTIVE session detaches for its window, any other ends with CANCELLED."""
+        """The stream `attachment` broke (or was cancelled) before the session's final status: a
+        resumable session detaches for its window, any other ends with CANCELLED."""
         with self._cond:
             if attachment != self.attachment or self.ended or self._state is SessionState.DETACHED:
                 return
-            if self.resume is not None and self._state is SessionState.ACTIVE:
+            if self.resume is not None and self._state in (SessionState.ACTIVE, SessionState.INPUT_DONE):
+                self._resume_to = self._state
                 self._to(SessionState.DETACHED)
                 self._set_detached(True)
                 self.attachment += 1
@@ -445,7 +449,7 @@ class ServerSession:
         with self._cond:
             if self._state is not SessionState.DETACHED:
                 raise InvalidTransition(f"session {self.id}: {self._state.value} cannot be resumed")
-            self._to(SessionState.ACTIVE)
+            self._to(self._resume_to)
             self._set_detached(False)
             self.attachment += 1
             self.last_activity = time.monotonic()
@@ -460,6 +464,7 @@ class ServerSession:
             self._undelivered += sum(isinstance(o, Outcome) for o in replay)
             self.outbox.put_front(replay)
             self._cond.notify_all()
+            self._maybe_complete()  # a closed session whose frames finished while detached ends now
             return self.attachment
 
     # ---- ending ----

@@ -116,3 +116,43 @@ def test_asyncio_sdk_resumes_after_a_cut_bit_identically(server, uninterrupted):
         assert_bit_identical(outputs(results), uninterrupted)
     finally:
         proxy.close()
+
+
+def test_stream_cli_resumes_after_a_cut_bit_identically(server, tmp_path):
+    import json
+    import threading
+    import time
+
+    from server_helpers import TINY
+    from xstreamvggt.cli import main as cli
+
+    args = ["stream", str(TINY / "inputs.npz"), "--out", "", "--cache", "full", "--kv-bits", "16",
+            "--precision", "float32", "--no-progress"]
+
+    def run(target: str, out) -> int:
+        a = list(args)
+        a[a.index("--out") + 1] = str(out)
+        return cli([*a, "--server", target])
+
+    assert run(f"127.0.0.1:{server.port}", tmp_path / "ref") == 0
+    proxy = TcpProxy(server.port)
+    stop = threading.Event()
+
+    def cutter() -> None:  # once about two results went down the link
+        while not stop.is_set() and proxy.bytes_down < 300_000:
+            time.sleep(0.001)
+        proxy.cut()
+
+    t = threading.Thread(target=cutter, daemon=True)
+    t.start()
+    try:
+        assert run(proxy.target, tmp_path / "cut") == 0
+    finally:
+        stop.set()
+        t.join(5)
+        proxy.close()
+    summary = json.loads((tmp_path / "cut" / "summary.json").read_text())
+    assert summary["reconnects"]["count"] >= 1
+    ref, got = np.load(tmp_path / "ref" / "results.npz"), np.load(tmp_path / "cut" / "results.npz")
+    for k in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc", "cache_len_global"):
+        assert np.array_equal(ref[k], got[k]), k

@@ -33,6 +33,10 @@ def add_connection_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--token-file", metavar="FILE", help="read the bearer token from FILE")
     g.add_argument("--retries", type=int, default=5, help="attempts to open a session (refusals, unavailable)")
     g.add_argument("--timeout", type=float, default=None, help="deadline in seconds for the whole session")
+    g.add_argument("--reconnect-attempts", type=int, default=5, metavar="N",
+                   help="reconnects to resume the session after its stream breaks (0 = never)")
+    g.add_argument("--no-resume", action="store_true",
+                   help="do not ask the server to keep the session when the stream breaks (no reconnects)")
 
 
 def add_session_args(p: argparse.ArgumentParser) -> None:
@@ -81,7 +85,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def make_client(args: argparse.Namespace):
     """An XStreamClient from the connection flags."""
-    from xstreamvggt_client import RetryPolicy
+    from xstreamvggt_client import NO_RESUME, ResumePolicy, RetryPolicy
     from xstreamvggt_client.sync_client import XStreamClient
 
     token = bearer_token(args.token, args.token_file, "--token-file")
@@ -94,10 +98,14 @@ def make_client(args: argparse.Namespace):
         raise CLIError("--retries must be >= 1")
     if args.timeout is not None and args.timeout <= 0:
         raise CLIError(f"--timeout must be > 0 seconds, got {args.timeout:g}")
+    if args.reconnect_attempts < 0:
+        raise CLIError(f"--reconnect-attempts must be >= 0 (0 = never), got {args.reconnect_attempts}")
+    resume = NO_RESUME if args.no_resume or args.reconnect_attempts == 0 else \
+        ResumePolicy(max_attempts=args.reconnect_attempts)
     try:
         return XStreamClient(args.server, tls=tls, root_certificates=args.tls_ca, client_certificate=args.tls_cert,
                              client_key=args.tls_key, server_name=args.tls_server_name, token=token,
-                             retry=RetryPolicy(max_attempts=args.retries))
+                             retry=RetryPolicy(max_attempts=args.retries), resume=resume)
     except ValueError as e:
         raise CLIError(str(e)) from None
 
