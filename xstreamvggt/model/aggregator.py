@@ -16,7 +16,7 @@ from ..cache.base import StreamCache
 from ..config import ModelConfig
 from .dinov2 import DinoVisionTransformer
 from .layers import Block
-from .rope import RotaryPositionEmbedding2D, patch_positions
+from .rope import GridPositions, RotaryPositionEmbedding2D
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -76,10 +76,14 @@ class Aggregator(nn.Module):
 
     def _special_tokens(self, caches: Sequence[StreamCache], dtype: torch.dtype) -> Tensor:
         """Camera + register tokens `[B, 1 + R, C]`, variant 0 for streams at their first frame."""
-        variant = torch.tensor([0 if c.frames_seen == 0 else 1 for c in caches],
-                               device=self.camera_token.device)
-        cam = self.camera_token[0, variant]  # [B, 1, C]
-        reg = self.register_token[0, variant]  # [B, R, C]
+        variants = [0 if c.frames_seen == 0 else 1 for c in caches]
+        if len(set(variants)) == 1:  # the usual case: one slice for the batch, no index tensor to upload
+            v = variants[0]
+            cam = self.camera_token[:, v].expand(len(caches), -1, -1)  # [B, 1, C]
+            reg = self.register_token[:, v].expand(len(caches), -1, -1)  # [B, R, C]
+        else:
+            cam = torch.cat([self.camera_token[:, v] for v in variants])
+            reg = torch.cat([self.register_token[:, v] for v in variants])
         return torch.cat([cam, reg], dim=1).to(dtype)
 
     def forward_step(self, images: Tensor, caches: Sequence[StreamCache],
@@ -104,7 +108,7 @@ class Aggregator(nn.Module):
         x = (images.float() - self._resnet_mean.float()) / self._resnet_std.float()
         patch_tokens = self.patch_embed(x.to(compute_dtype))
         tokens = torch.cat([self._special_tokens(caches, patch_tokens.dtype), patch_tokens], dim=1)
-        pos = patch_positions(rows, cols, self.patch_start_idx, B, device=images.device)
+        pos = GridPositions(rows, cols, self.patch_start_idx)  # RoPE caches its tables per grid
 
         frame_out: list[Tensor] = []
         global_out: list[Tensor] = []
