@@ -103,6 +103,20 @@ class StreamingSession:
         self.frame_size = None
         self.failed = None
 
+    def snapshot(self) -> bytes:
+        """The whole state of this session as bytes (see `xstreamvggt.snapshot`)."""
+        from .snapshot import snapshot
+
+        return snapshot(self)
+
+    @classmethod
+    def restore(cls, model: Any, data: bytes, cache_config: CacheConfig | None = None,
+                device: str | torch.device | None = None) -> StreamingSession:
+        """A session on `model` that continues the one `data` was taken from, bit-identically."""
+        from .snapshot import restore
+
+        return restore(model, data, cache_config, device)
+
     def close(self) -> None:
         """Free the caches; any later `step` raises. Closing twice is fine."""
         if self.cache is not None:

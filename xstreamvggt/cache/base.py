@@ -71,3 +71,18 @@ class StreamCache:
         for c in (*self.global_layers, *self.camera_layers):
             c.reset()
         self.frames_seen = 0
+
+    def state_dict(self) -> dict:
+        """Every layer's state and the frame counter (see `cache.state`)."""
+        return {"frames_seen": self.frames_seen,
+                "global": [c.state_dict() for c in self.global_layers],  # type: ignore[attr-defined]
+                "camera": [c.state_dict() for c in self.camera_layers]}  # type: ignore[attr-defined]
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, layers in (("global", self.global_layers), ("camera", self.camera_layers)):
+            if len(state[name]) != len(layers):
+                raise ValueError(f"the saved stream has {len(state[name])} {name} layer caches, this model "
+                                 f"{len(layers)}")
+            for c, s in zip(layers, state[name]):
+                c.load_state_dict(s)  # type: ignore[attr-defined]
+        self.frames_seen = int(state["frames_seen"])

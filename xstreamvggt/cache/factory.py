@@ -31,6 +31,18 @@ class CompressedStreamCache(StreamCache):
         if self.workspace is not None:
             self.workspace.reset()
 
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        state["workspace"] = self.workspace.state_dict() if self.workspace is not None else {"numel": 0}
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        state = dict(state)
+        ws = state.pop("workspace")
+        super().load_state_dict(state)
+        if self.workspace is not None:
+            self.workspace.load_state_dict(ws)
+
 
 def _storage(cache_cfg: CacheConfig, quantized: bool, ws: Workspace, device, dtype) -> Storage:
     """The layer's storage, of the kind `specs.storage_kind` gives (the budget asks the same rule)."""

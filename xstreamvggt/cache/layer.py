@@ -54,6 +54,23 @@ class PolicyCache(LayerCache):
     def nbytes(self) -> int:
         return self.storage.nbytes()
 
+    def state_dict(self) -> dict:
+        """The layer between two frames: its policy, storage and prune counters."""
+        if self._n is not None:
+            raise RuntimeError("cannot save a layer cache between update and after_attention")
+        last = None if self.last_prune is None else {"total": self.last_prune.total,
+                                                     "kept": self.last_prune.kept.detach().cpu()}
+        return {"policy": self.policy.state_dict(), "storage": self.storage.state_dict(),
+                "prune_count": self.prune_count, "last_prune": last}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.storage.load_state_dict(state["storage"])
+        self.prune_count = int(state["prune_count"])
+        last = state["last_prune"]
+        self.last_prune = None if last is None else PruneRecord(int(last["total"]), last["kept"].clone())
+        self._n = None
+
     def reset(self) -> None:
         self.storage.reset()
         self.policy.reset()

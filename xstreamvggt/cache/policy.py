@@ -67,6 +67,14 @@ class Policy:
     def reset(self) -> None:
         pass
 
+    def state_dict(self) -> dict:
+        """What the policy carries from frame to frame (nothing, but for `RandomPolicy`)."""
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state:
+            raise ValueError(f"{type(self).__name__} has no state, got {sorted(state)}")
+
 
 class FullPolicy(Policy):
     """StreamVGGT: keep everything."""
@@ -159,6 +167,12 @@ class RandomPolicy(_FirstLastMiddle):
 
     def reset(self) -> None:
         self._gen = torch.Generator().manual_seed(self.seed)
+
+    def state_dict(self) -> dict:
+        return {"generator": self._gen.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._gen.set_state(state["generator"])
 
     def middle_scores(self, total, n_new, keys, q):
         scores = torch.rand(total - 2 * n_new, generator=self._gen)

@@ -29,6 +29,7 @@ from torch import Tensor
 
 from . import quant
 from .sizing import check_packable, max_key_groups, value_group
+from .state import Stateful
 from .specs import grown_capacity
 
 if TYPE_CHECKING:
@@ -74,9 +75,18 @@ class Workspace:
     def reset(self) -> None:
         self.buf, self.owner = None, None
 
+    def state_dict(self) -> dict:
+        """Only the scratch size (its contents are rewritten before each use)."""
+        return {"numel": 0 if self.buf is None else self.buf.numel()}
 
-class Storage:
-    """Interface; see the module docstring."""
+    def load_state_dict(self, state: dict) -> None:
+        n = int(state["numel"])
+        self.buf = torch.empty(n, device=self.device, dtype=self.dtype) if n else None
+        self.owner = None
+
+
+class Storage(Stateful):
+    """Interface; see the module docstring. `STATE`: see `state.Stateful`."""
 
     num_tokens: int
 
@@ -124,6 +134,8 @@ def _resized(buf: Tensor | None, rows: int, dim: int, shape_fn: Callable[[int], 
 
 class DenseStorage(Storage):
     """Unquantized K/V in the model dtype, `[1, H, rows, D]` each; attention reads them in place."""
+
+    STATE = ("k", "v", "num_tokens", "_rows")
 
     def __init__(self, device: torch.device | str, dtype: torch.dtype) -> None:
         self.device, self.dtype = torch.device(device), dtype
@@ -205,6 +217,10 @@ class SimulatedQuantStorage(DenseStorage):
     def policy_keys(self):
         return self._fake()[0]
 
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        self._fq = None
+
     def commit(self, keep):
         fk, fv = self._fake()
         self._fq = None
@@ -255,6 +271,13 @@ class PackedStorage(Storage):
     @classmethod
     def build(cls, cache_cfg, device, dtype, workspace):
         return cls(device, dtype, cache_cfg.kv_bits, cache_cfg.group_size, workspace)
+
+    STATE = ("kcodes", "kscale", "kzero", "kres", "vcodes", "vscale", "vzero", "gid", "gtab", "ctr",
+             "cap", "_wcap", "num_tokens", "tokens_stored", "_h", "_d", "_n")
+
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        self._win, self._c = None, []
 
     # ---- state
     def reset(self) -> None:
