@@ -116,3 +116,29 @@ def test_a_failed_session_cannot_be_snapshotted(model):
     s.failed = "RuntimeError: boom"
     with pytest.raises(RuntimeError, match="failed"):
         s.snapshot()
+
+
+def test_reconstruct_save_and_resume_session_continue_bit_identically(tmp_path, tiny_dir, capsys):
+    from xstreamvggt.cli import main
+
+    model_args = ["--model-config", str(tiny_dir / "config.json"), "--weights", str(tiny_dir / "weights.safetensors")]
+    cache = ["--cache", "xstream", "--cache-tokens", "64", "--kv-bits", "4", "--group-size", "16"]
+    images = np.load(tiny_dir / "inputs.npz")["images"]
+    np.savez(tmp_path / "head.npz", images=images[:3])
+    np.savez(tmp_path / "tail.npz", images=images[3:])
+    run = lambda src, out, *extra: main(["reconstruct", str(src), *model_args, *cache, "--out", str(out), *extra])  # noqa: E731
+    assert run(tiny_dir / "inputs.npz", tmp_path / "all.npz") == 0
+    assert run(tmp_path / "head.npz", tmp_path / "head_out.npz", "--save-session", str(tmp_path / "s.xsv")) == 0
+    # the snapshot's cache settings apply, whatever the flags say
+    assert main(["reconstruct", str(tmp_path / "tail.npz"), *model_args, "--out", str(tmp_path / "tail_out.npz"),
+                 "--resume-session", str(tmp_path / "s.xsv")]) == 0
+    whole, head, tail = (np.load(tmp_path / n) for n in ("all.npz", "head_out.npz", "tail_out.npz"))
+    for k in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc", "cache_len_global",
+              "cache_bytes"):
+        assert np.array_equal(np.concatenate([head[k], tail[k]]), whole[k]), k
+    (tmp_path / "bad.xsv").write_bytes(b"garbage")
+    capsys.readouterr()
+    assert main(["reconstruct", str(tmp_path / "tail.npz"), *model_args, "--out", str(tmp_path / "x.npz"),
+                 "--resume-session", str(tmp_path / "bad.xsv")]) != 0
+    err = capsys.readouterr().err
+    assert "--resume-session" in err and "snapshot" in err and "Traceback" not in err

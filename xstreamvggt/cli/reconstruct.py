@@ -34,6 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_resize_options(i)
     add_cache_options(p.add_argument_group("KV cache"), CACHE_DEFAULTS)
     p.add_argument("--compile", action="store_true", help="torch.compile the streaming step (the first frames compile)")
+    s = p.add_argument_group("session snapshots")
+    s.add_argument("--save-session", metavar="FILE", help="after the last frame, write the session's state to FILE")
+    s.add_argument("--resume-session", metavar="FILE",
+                   help="continue the session saved in FILE (its cache settings apply; INPUT's frames follow "
+                        "its frames)")
     p.set_defaults(func=run)
 
 
@@ -63,7 +68,11 @@ def run(args: argparse.Namespace) -> int:
     device = model.device
 
     try:
-        session = StreamingSession(model, cache_cfg, device=device, dtype=args.dtype, compile=args.compile)
+        if args.resume_session:
+            session = _resumed_session(model, args.resume_session, device)
+            cache_cfg = session.cache_config
+        else:
+            session = StreamingSession(model, cache_cfg, device=device, dtype=args.dtype, compile=args.compile)
     except (ValueError, NotImplementedError) as e:
         raise CLIError(f"cannot open a session: {e}") from None
 
@@ -86,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
             arrays["cache_len_camera"].append(r.cache_len_camera)
             arrays["cache_bytes"].append(r.cache_bytes)
             arrays["images"].append(frame.image.numpy())
+        if args.save_session and arrays["depth"]:
+            _save_session(session, Path(args.save_session))
     except (InputError, ValueError) as e:
         raise CLIError(str(e)) from None
     except torch.OutOfMemoryError:
@@ -115,3 +126,29 @@ def run(args: argparse.Namespace) -> int:
           f"final cache {result['cache_bytes'][-1] / 2**20:.1f} MiB ({cache_cfg.policy}, {cache_cfg.kv_bits}-bit)",
           file=sys.stderr)
     return 0
+
+
+def _resumed_session(model, path: str, device):
+    """The session saved in `path` (`--resume-session`), on `model`."""
+    from ..session import StreamingSession
+    from ..snapshot import SnapshotError
+
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise CLIError(f"--resume-session {path}: {e.strerror or e}") from None
+    try:
+        return StreamingSession.restore(model, data, device=device)
+    except SnapshotError as e:
+        raise CLIError(f"--resume-session {path}: {e}") from None
+
+
+def _save_session(session, path: Path) -> None:
+    """Write the session's snapshot to `path` (`--save-session`), atomically."""
+    tmp = path.with_name(path.name + ".partial")
+    try:
+        tmp.write_bytes(session.snapshot())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise CLIError(f"--save-session {path}: {e.strerror or e}") from None
