@@ -8,11 +8,12 @@ import asyncio
 
 import numpy as np
 import pytest
-
-from server_helpers import running_server, tiny_frames
 from tcp_proxy import TcpProxy
+
 from xstreamvggt_client import CacheRequest, ResumePolicy, RetryPolicy, SessionConfig, XStreamClient
 from xstreamvggt_client.aio_client import AsyncXStreamClient
+
+from server_helpers import running_server, tiny_frames
 
 pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]  # real servers on loopback
 
@@ -123,8 +124,9 @@ def test_stream_cli_resumes_after_a_cut_bit_identically(server, tmp_path):
     import threading
     import time
 
-    from server_helpers import TINY
     from xstreamvggt.cli import main as cli
+
+    from server_helpers import TINY
 
     args = ["stream", str(TINY / "inputs.npz"), "--out", "", "--cache", "full", "--kv-bits", "16",
             "--precision", "float32", "--no-progress"]

@@ -10,8 +10,9 @@ import grpc
 import numpy as np
 import pytest
 
-from server_helpers import Requests, array, collect, open_msg, pixels_frame, running_server, stub_for, tiny_frames
 from xstreamvggt.v1 import reconstruction_pb2 as pb
+
+from server_helpers import Requests, array, collect, open_msg, pixels_frame, running_server, stub_for, tiny_frames
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # real servers on loopback
 

@@ -80,7 +80,7 @@ def snapshot(session: StreamingSession) -> bytes:
         "torch": torch.__version__,
     }
     buf = io.BytesIO()
-    torch.save({"cache": cache.state_dict()}, buf)  # type: ignore[attr-defined]
+    torch.save({"cache": cache.state_dict()}, buf)
     head = json.dumps(header, sort_keys=True).encode()
     body = _PREFIX.pack(MAGIC, FORMAT_VERSION, len(head)) + head + buf.getvalue()
     return body + hashlib.sha256(body).digest()
@@ -134,7 +134,7 @@ def restore(model: Any, data: bytes, cache_config: CacheConfig | None = None,
     session = StreamingSession(model, cache_config=saved, device=device, dtype=header["dtype"])
     try:
         state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
-        session._live_cache().load_state_dict(state["cache"])  # type: ignore[attr-defined]
+        session._live_cache().load_state_dict(state["cache"])
     except (ValueError, KeyError, RuntimeError) as e:
         session.close()
         raise SnapshotError(f"cannot restore the snapshot's caches: {e}") from None

@@ -47,6 +47,14 @@ class LayerCache(ABC):
     def reset(self) -> None:
         """Drop everything; the next `update` starts a new stream."""
 
+    def state_dict(self) -> dict:
+        """The layer's state between two frames (see `cache.state`), for snapshots."""
+        raise NotImplementedError(f"{type(self).__name__} cannot be snapshotted")
+
+    def load_state_dict(self, state: dict) -> None:
+        """Put back a `state_dict()` of a layer built with the same settings."""
+        raise NotImplementedError(f"{type(self).__name__} cannot be restored")
+
 
 @dataclass
 class StreamCache:
@@ -75,14 +83,14 @@ class StreamCache:
     def state_dict(self) -> dict:
         """Every layer's state and the frame counter (see `cache.state`)."""
         return {"frames_seen": self.frames_seen,
-                "global": [c.state_dict() for c in self.global_layers],  # type: ignore[attr-defined]
-                "camera": [c.state_dict() for c in self.camera_layers]}  # type: ignore[attr-defined]
+                "global": [c.state_dict() for c in self.global_layers],
+                "camera": [c.state_dict() for c in self.camera_layers]}
 
     def load_state_dict(self, state: dict) -> None:
         for name, layers in (("global", self.global_layers), ("camera", self.camera_layers)):
             if len(state[name]) != len(layers):
                 raise ValueError(f"the saved stream has {len(state[name])} {name} layer caches, this model "
                                  f"{len(layers)}")
-            for c, s in zip(layers, state[name]):
-                c.load_state_dict(s)  # type: ignore[attr-defined]
+            for c, s in zip(layers, state[name], strict=True):
+                c.load_state_dict(s)
         self.frames_seen = int(state["frames_seen"])

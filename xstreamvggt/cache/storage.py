@@ -29,8 +29,8 @@ from torch import Tensor
 
 from . import quant
 from .sizing import check_packable, max_key_groups, value_group
-from .state import Stateful
 from .specs import grown_capacity
+from .state import Stateful
 
 if TYPE_CHECKING:
     from .config import CacheConfig
@@ -275,10 +275,6 @@ class PackedStorage(Storage):
     STATE = ("kcodes", "kscale", "kzero", "kres", "vcodes", "vscale", "vzero", "gid", "gtab", "ctr",
              "cap", "_wcap", "num_tokens", "tokens_stored", "_h", "_d", "_n")
 
-    def load_state_dict(self, state):
-        super().load_state_dict(state)
-        self._win, self._c = None, []
-
     # ---- state
     def reset(self) -> None:
         self.kcodes: Tensor | None = None
@@ -299,6 +295,10 @@ class PackedStorage(Storage):
         self._win: tuple[Tensor, Tensor] | None = None
         self._c: list[Tensor] = []  # the counters during commit
         self._ranges: dict[int, Tensor] = {}  # n -> arange(n) on the device (constants, not cache state)
+
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        self._win, self._c = None, []  # scratch of a step in flight
         self.ws.release(self)
 
     def _range(self, n: int) -> Tensor:
