@@ -150,13 +150,16 @@ class SessionCore:
             frames = [m for seq, m in self._unacked.items() if seq > last]
         self.stats.reconnects += 1
         self.stats.resent += len(frames)
+        self.end = None  # a drained session resumed on another replica goes on
         return frames
 
     def _should_reconnect(self, error: grpc.RpcError | None, cancelled_by_us: bool) -> bool:
         """Whether a broken stream is worth resuming: a transport error (not one we caused) before
         the server ended the session, or a drain (a server with a snapshot store keeps it)."""
-        if not self.resumable or cancelled_by_us or self.end is not None:
-            return False  # the server ended the session (a drain, too: it keeps none yet)
+        if not self.resumable or cancelled_by_us:
+            return False
+        if self.end is not None:  # the server ended it: only a drain that saved it goes on elsewhere
+            return self.end.reason == "drain" and self.end.resumable
         code = error.code() if error is not None else None
         return code in RESUMABLE
 

@@ -193,6 +193,7 @@ class SessionEnd:
     frames_received: int
     frames_processed: int
     frames_dropped: int
+    resumable: bool = False  # a drained session the server saved: resume it (any replica sharing its store)
 
     @classmethod
     def from_proto(cls, m: pb.SessionStatus) -> "SessionEnd":
@@ -203,6 +204,7 @@ class SessionEnd:
             int(m.frames_received),
             int(m.frames_processed),
             int(m.frames_dropped),
+            bool(m.resumable),
         )
 
 

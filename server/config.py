@@ -85,6 +85,7 @@ class ServerConfig:
     drain_grace_s: float = 30.0
     resume_window_s: float = 30.0  # a resumable session whose stream broke is kept this long (0 = no resume)
     resume_replay_frames: int = 8  # results kept per session for a client that resumes without them
+    snapshot_store: str | None = None  # file:///dir or redis://...: drains save resumable sessions there
 
     # batching worker
     batching: bool = True  # cross-session batching of same-size frames

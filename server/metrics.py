@@ -28,7 +28,7 @@ GRPC_CONCURRENCY = "grpc_concurrency"
 REJECTION_REASONS = (*ADMISSION_REASONS, INVALID, UNOPENED, GRPC_CONCURRENCY)
 END_REASONS = wire.END_REASONS.names  # client_end, idle_timeout, cancelled, error, drain
 # How a `SessionOpen.resume_token` was answered (see server/resume.py).
-RESUME_OUTCOMES = ("resumed", "not_found", "permission_denied", "busy")
+RESUME_OUTCOMES = ("resumed", "restored", "not_found", "permission_denied", "busy")
 
 # Seconds: from sub-millisecond queueing to multi-second frames of the 1B model on a CPU.
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
@@ -86,6 +86,11 @@ class Metrics:
             registry=r)
         for outcome in RESUME_OUTCOMES:
             self.session_resumes.labels(outcome=outcome)
+        self.snapshot_bytes = Counter(
+            p + "snapshot_bytes", "Bytes of sessions saved to the snapshot store by drains.", registry=r)
+        self.snapshot_latency = Histogram(
+            p + "snapshot_seconds", "Time to snapshot one session and write it to the store.",
+            buckets=LATENCY_BUCKETS, registry=r)
         # Every labelled series exists from the start (alerts on rate() need the zero).
         for reason in REJECTION_REASONS:
             self.admission_rejections.labels(reason=reason)

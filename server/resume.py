@@ -10,10 +10,14 @@ which changes when a phone moves between networks, so it is not checked.
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import hmac
+import json
 import secrets
+import struct
 from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -40,3 +44,44 @@ def find_session(sessions: Iterable[ServerSession], token: str) -> ServerSession
         if ticket is not None and not s.ended and hmac.compare_digest(ticket.token_hash, wanted):
             found = s
     return found
+
+
+# ---- saved sessions (the snapshot store, see server/store.py) ----
+_RECORD_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SavedSession:
+    """What a replica needs to go on with a drained session: its id, SessionOpen, counters, resume
+    ticket and the library snapshot (`xstreamvggt.snapshot`)."""
+
+    session_id: str
+    open_request: bytes  # the serialized SessionOpen
+    received: int
+    processed: int
+    dropped: int
+    last_sequence: int | None
+    last_result: tuple[int, int] | None  # (frame_index, sequence_number)
+    identity: str
+    window_s: float
+    library: bytes
+
+    def encode(self) -> bytes:
+        head = json.dumps({
+            "version": _RECORD_VERSION, "session_id": self.session_id,
+            "open": base64.b64encode(self.open_request).decode(), "received": self.received,
+            "processed": self.processed, "dropped": self.dropped, "last_sequence": self.last_sequence,
+            "last_result": list(self.last_result) if self.last_result else None, "identity": self.identity,
+            "window_s": self.window_s}).encode()
+        return struct.pack("<I", len(head)) + head + self.library
+
+    @classmethod
+    def decode(cls, data: bytes) -> SavedSession:
+        (n,) = struct.unpack_from("<I", data)
+        h = json.loads(data[4:4 + n].decode())
+        if h.get("version") != _RECORD_VERSION:
+            raise ValueError(f"saved session record version {h.get('version')}, expected {_RECORD_VERSION}")
+        last = h["last_result"]
+        return cls(h["session_id"], base64.b64decode(h["open"]), int(h["received"]), int(h["processed"]),
+                   int(h["dropped"]), h["last_sequence"], (int(last[0]), int(last[1])) if last else None,
+                   h["identity"], float(h["window_s"]), data[4 + n:])

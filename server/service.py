@@ -30,6 +30,7 @@ from .auth import client_identity
 from .config import ServerConfig
 from .logs import event
 from .sessions import (
+    Counters,
     InvalidTransition,
     Outcome,
     PendingFrame,
@@ -221,6 +222,9 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         self._wake_worker = wake_worker
         self._info_extra = info_extra or (lambda: {})
         self._sizer = sizer
+        from .store import open_store
+
+        self.store = open_store(cfg.snapshot_store) if cfg.snapshot_store else None
         self._unopened = 0  # streams waiting for their SessionOpen (each holds a handler thread)
         self._unopened_lock = threading.Lock()
         self.model_info = pb.ModelInfo(
@@ -336,6 +340,9 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         if first.open.resumable and self.cfg.resume_window_s > 0:
             token = resume.new_token()
             session.resume = ResumeTicket(resume.token_hash(token), identity, self.cfg.resume_window_s)
+            session.open_request = first.open.SerializeToString()
+            if self.store is not None:
+                session.on_drained = self._save_drained
         self.registry.add(session)
         attachment = session.attachment
         context.add_callback(lambda: session.stream_broke(attachment))
@@ -356,6 +363,14 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         Resume). Raises OpenFailed: NOT_FOUND (unknown, expired or ended), PERMISSION_DENIED
         (another client's), UNAVAILABLE + RetryInfo (its old stream has not let go yet)."""
         session = resume.find_session(self.registry.snapshot(), req.resume_token)
+        if session is None and self.store is not None:
+            if self.admission.draining:  # leave the saved session in the store for another replica
+                self.metrics.session_resumes.labels(outcome="busy").inc()
+                raise refused_resume(grpc.StatusCode.UNAVAILABLE, "the server is draining; resume elsewhere",
+                                     self.cfg.retry_after_s)
+            saved = self.store.take(resume.token_hash(req.resume_token))
+            if saved is not None:
+                return self._resume_saved(req, resume.SavedSession.decode(saved), context)
         if session is None or session.resume is None:
             self.metrics.session_resumes.labels(outcome="not_found").inc()
             raise refused_resume(grpc.StatusCode.NOT_FOUND,
@@ -397,6 +412,77 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         accepted = accepted_message(self, session, 0.0)
         accepted.accepted.resumed = True
         if cancelled.is_set():  # gone while we were resuming
+            session.stream_broke(attachment)
+            raise OpenFailed(None)
+        return OpenedSession(session, accepted, cancelled, attachment)
+
+    def _save_drained(self, session: ServerSession) -> bool:
+        """A drain finished `session`: write it to the snapshot store (True when saved)."""
+        ticket, store = session.resume, self.store
+        if ticket is None or store is None or session.stream.failed is not None:
+            return False
+        t0 = time.monotonic()
+        record = resume.SavedSession(
+            session.id, session.open_request, session.counters.received, session.counters.processed,
+            session.counters.dropped, session.last_sequence, session.last_result, ticket.identity, ticket.window_s,
+            session.stream.snapshot()).encode()
+        store.put(ticket.token_hash, record, ticket.window_s)
+        self.metrics.snapshot_bytes.inc(len(record))
+        self.metrics.snapshot_latency.observe(time.monotonic() - t0)
+        event("session_saved", session_id=session.id, bytes=len(record), store=store.url.split("://")[0],
+              seconds=round(time.monotonic() - t0, 3))
+        return True
+
+    def _resume_saved(self, req: pb.SessionOpen, saved: resume.SavedSession,
+                      context: grpc.ServicerContext) -> OpenedSession:
+        """Rebuild a session another replica saved when it drained (same id, caches, counters)."""
+        from xstreamvggt.session import StreamingSession
+        from xstreamvggt.snapshot import SnapshotError
+
+        identity = client_identity(context.invocation_metadata(), context.peer())
+        if saved.identity.startswith("token:") and identity != saved.identity:
+            self.metrics.session_resumes.labels(outcome="permission_denied").inc()
+            raise refused_resume(grpc.StatusCode.PERMISSION_DENIED,
+                                 "this resume token belongs to another client's session")
+        open_req = pb.SessionOpen.FromString(saved.open_request)
+        try:
+            spec, res = self._spec(open_req)
+        except InvalidRequest as e:
+            raise refused_resume(grpc.StatusCode.FAILED_PRECONDITION,
+                                 f"this server cannot take the saved session: {e.message}") from None
+        cancelled = threading.Event()
+        context.add_callback(cancelled.set)
+        try:
+            waited = self.admission.admit(saved.session_id, res.total_bytes, wait=True,
+                                          timeout_s=spec.admission_timeout_s, cancelled=cancelled, identity=identity)
+        except Cancelled:
+            raise OpenFailed(None) from None
+        except Refused as r:
+            self.metrics.reject(r.reason)
+            raise OpenFailed(refused_status(r)) from None
+        try:
+            stream = StreamingSession.restore(self.model, saved.library, cache_config=spec.cache)
+        except SnapshotError as e:
+            self.admission.release(saved.session_id)
+            raise refused_resume(grpc.StatusCode.FAILED_PRECONDITION,
+                                 f"cannot restore the saved session here: {e}") from None
+        session = ServerSession(saved.session_id, spec, res, stream, self.cfg.max_pending_frames, self.metrics,
+                                on_finalize=self._finalize, wake_worker=self._wake_worker)
+        session.resume = ResumeTicket(resume.token_hash(req.resume_token), saved.identity, saved.window_s)
+        session.open_request = saved.open_request
+        session.on_drained = self._save_drained
+        session.restored(Counters(saved.received, saved.processed, saved.dropped), saved.last_sequence,
+                         saved.last_result, int(req.next_frame_index))
+        self.registry.add(session)
+        attachment = session.attachment
+        context.add_callback(lambda: session.stream_broke(attachment))
+        self.metrics.session_resumes.labels(outcome="restored").inc()
+        event("session_restored", session_id=session.id, label=spec.label, frames_processed=saved.processed,
+              admission_wait_s=round(waited, 4), peer=context.peer())
+        accepted = accepted_message(self, session, waited)
+        accepted.accepted.resumed = True
+        accepted.accepted.resume_token = req.resume_token
+        if cancelled.is_set():
             session.stream_broke(attachment)
             raise OpenFailed(None)
         return OpenedSession(session, accepted, cancelled, attachment)

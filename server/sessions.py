@@ -133,6 +133,7 @@ class EndInfo:
     reason: pb.EndReason
     code: grpc.StatusCode
     message: str
+    resumable: bool = False  # a drained session saved to the snapshot store
 
 
 @dataclass
@@ -256,6 +257,12 @@ class ServerSession:
         self._resume_to = SessionState.ACTIVE  # the state a resume returns to (ACTIVE or INPUT_DONE)
         self._sent: deque[Outcome] = deque()  # the last results taken by a stream, oldest first
         self._evicted: tuple[int, int] | None = None  # (frame_index, sequence_number) of the last one let go
+        # rolling restarts: the SessionOpen this session was opened with, the last result made, and
+        # the hook that saves the session to the snapshot store when a drain finishes it (True: saved)
+        self.open_request = b""
+        self.last_result: tuple[int, int] | None = None  # (frame_index, sequence_number)
+        self.on_drained: Callable[[ServerSession], bool] | None = None
+        self._last_kept_seq: int | None = None  # sequence number of the last frame queued or dropped
 
     # ---- state ----
     @property
@@ -289,7 +296,7 @@ class ServerSession:
             if self.ended:
                 return False
             if self._state is SessionState.DRAINING:
-                self._drop(frame, pb.DROP_REASON_DRAINING, "the server is draining; frame not processed")
+                self._refuse_in_drain(frame)
                 return True
             if self.spec.backpressure == pb.BACKPRESSURE_POLICY_DROP_OLDEST:
                 while len(self._frames) >= self.max_pending:
@@ -303,11 +310,22 @@ class ServerSession:
                 if self.ended:
                     return False
                 if self._state is SessionState.DRAINING:
-                    self._drop(frame, pb.DROP_REASON_DRAINING, "the server is draining; frame not processed")
+                    self._refuse_in_drain(frame)
                     return True
+            self._last_kept_seq = frame.sequence_number
             self._frames.append(frame)
         self._wake_worker()
         return True
+
+    def _refuse_in_drain(self, frame: PendingFrame) -> None:
+        # lock held. A session the drain will save forgets the frame (it was not received: the client
+        # resends it after resuming elsewhere); any other reports it dropped.
+        if self.resume is not None and self.on_drained is not None:
+            self.counters.received -= 1
+            self.last_sequence = self._last_kept_seq
+            return
+        self._last_kept_seq = frame.sequence_number
+        self._drop(frame, pb.DROP_REASON_DRAINING, "the server is draining; frame not processed")
 
     def _drop(self, frame: PendingFrame, reason: pb.DropReason, message: str) -> None:
         # lock held
@@ -352,8 +370,15 @@ class ServerSession:
         if self._state is SessionState.INPUT_DONE:
             self._end_locked(pb.END_REASON_CLIENT_END, grpc.StatusCode.OK, "session closed by the client")
         elif self._state is SessionState.DRAINING:
+            saved = False
+            if self.resume is not None and self.on_drained is not None:
+                try:
+                    saved = self.on_drained(self)
+                except Exception:  # a store that fails must not keep the session from ending
+                    log.exception("saving session %s to the snapshot store failed", self.id)
             self._end_locked(pb.END_REASON_DRAIN, grpc.StatusCode.UNAVAILABLE,
-                             "the server is shutting down; reconnect to continue")
+                             "the server is shutting down; the session was saved: resume it with its token"
+                             if saved else "the server is shutting down; reconnect to continue", resumable=saved)
 
     # ---- worker side ----
     def take(self) -> PendingFrame | None:
@@ -374,6 +399,7 @@ class ServerSession:
             self._in_flight = None
             if outcome is not None and not self.ended:
                 self.counters.processed += 1
+                self.last_result = (self.counters.processed - 1, outcome.frame.sequence_number)  # frame_index
                 self.cache_bytes = int(outcome.result.cache_bytes)
                 self._undelivered += 1
                 self.outbox.put(outcome)
@@ -431,6 +457,21 @@ class ServerSession:
             self._end_locked(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED,
                              "the client cancelled or disconnected")
 
+    def restored(self, counters: Counters, last_sequence: int | None, last_result: tuple[int, int] | None,
+                 next_frame_index: int) -> None:
+        """A session rebuilt from the snapshot store goes on where its drained replica stopped; the
+        results the client lacks were sent (or lost) there: report them as RESULT_LOST."""
+        with self._cond:
+            self.counters = counters
+            self.last_sequence = self._last_kept_seq = last_sequence
+            self.last_result = last_result
+            if last_result is not None and next_frame_index <= last_result[0]:
+                lost = last_result[0] - next_frame_index + 1
+                self.outbox.put(pb.ServerMessage(dropped=pb.FrameDropped(
+                    sequence_number=last_result[1], first_sequence_number=0, count=lost,
+                    reason=pb.DROP_REASON_RESULT_LOST,
+                    message=f"{lost} results were lost with the drained server's stream")))
+
     def end_if_expired(self) -> bool:
         """End a detached session whose resume window has passed."""
         with self._cond:
@@ -485,13 +526,14 @@ class ServerSession:
             return self._end_locked(pb.END_REASON_IDLE_TIMEOUT, grpc.StatusCode.DEADLINE_EXCEEDED,
                                     f"no frame sent or result read for {idle_timeout_s:g} s (idle timeout)")
 
-    def _end_locked(self, reason: pb.EndReason, code: grpc.StatusCode, message: str) -> bool:
+    def _end_locked(self, reason: pb.EndReason, code: grpc.StatusCode, message: str,
+                    resumable: bool = False) -> bool:
         if self.ended:
             return False
         if self._state is SessionState.DETACHED:
             self._set_detached(False)
         self._to(SessionState.ENDED)
-        self.end_info = EndInfo(reason, code, message)
+        self.end_info = EndInfo(reason, code, message, resumable)
         self._dropped_at_end = len(self._frames)
         self._frames.clear()  # frames of a failed or cancelled session are never run
         self._cond.notify_all()
@@ -518,7 +560,7 @@ class ServerSession:
         self.outbox.put(pb.ServerMessage(status=pb.SessionStatus(
             reason=info.reason, code=info.code.value[0], message=info.message,
             frames_received=self.counters.received, frames_processed=self.counters.processed,
-            frames_dropped=self.frames_dropped)))
+            frames_dropped=self.frames_dropped, resumable=info.resumable)))
 
 
 class SessionRegistry:

@@ -21,6 +21,10 @@ class TcpProxy:
         self.bytes_down = 0  # upstream -> client, all connections
         threading.Thread(target=self._accept, name="tcp-proxy", daemon=True).start()
 
+    def retarget(self, upstream_port: int) -> None:
+        """New connections go to `upstream_port` (open ones stay where they are)."""
+        self.upstream = (self.upstream[0], upstream_port)
+
     @property
     def target(self) -> str:
         return f"127.0.0.1:{self.port}"

@@ -150,6 +150,9 @@ def register(subparsers) -> None:
         help="seconds a resumable session whose stream broke waits for its client to resume it (0 = off)")
     add(g, "--resume-replay-frames", type=int, default=8,
         help="results kept per session for a client that resumes without having received them")
+    add(g, "--snapshot-store", default=None, metavar="URL",
+        help="file:///dir or redis://host:port/db: a drain saves resumable sessions there, any replica "
+             "sharing it resumes them")
 
     g = p.add_argument_group("worker")
     add.switch(g, "--batching", default=True, help="batch same-size frames of different sessions")
@@ -194,7 +197,7 @@ def config_from_args(args):
             max_pending_frames=args.max_pending_frames, idle_timeout_s=args.idle_timeout,
             open_timeout_s=args.open_timeout, max_unopened_streams=args.max_unopened_streams,
             drain_grace_s=args.drain_grace, resume_window_s=args.resume_window,
-            resume_replay_frames=args.resume_replay_frames, batching=args.batching, max_batch_size=args.max_batch_size,
+            resume_replay_frames=args.resume_replay_frames, snapshot_store=args.snapshot_store, batching=args.batching, max_batch_size=args.max_batch_size,
             torch_threads=args.torch_threads,
             max_message_bytes=args.max_message_bytes, grpc_threads=args.grpc_threads, tls=tls,
             auth_token=token or None, log_level=args.log_level)

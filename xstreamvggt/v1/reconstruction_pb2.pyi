@@ -316,20 +316,22 @@ class FrameDropped(_message.Message):
     def __init__(self, sequence_number: _Optional[int] = ..., reason: _Optional[_Union[DropReason, str]] = ..., message: _Optional[str] = ..., count: _Optional[int] = ..., first_sequence_number: _Optional[int] = ...) -> None: ...
 
 class SessionStatus(_message.Message):
-    __slots__ = ("reason", "code", "message", "frames_received", "frames_processed", "frames_dropped")
+    __slots__ = ("reason", "code", "message", "frames_received", "frames_processed", "frames_dropped", "resumable")
     REASON_FIELD_NUMBER: _ClassVar[int]
     CODE_FIELD_NUMBER: _ClassVar[int]
     MESSAGE_FIELD_NUMBER: _ClassVar[int]
     FRAMES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
     FRAMES_PROCESSED_FIELD_NUMBER: _ClassVar[int]
     FRAMES_DROPPED_FIELD_NUMBER: _ClassVar[int]
+    RESUMABLE_FIELD_NUMBER: _ClassVar[int]
     reason: EndReason
     code: int
     message: str
     frames_received: int
     frames_processed: int
     frames_dropped: int
-    def __init__(self, reason: _Optional[_Union[EndReason, str]] = ..., code: _Optional[int] = ..., message: _Optional[str] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ...) -> None: ...
+    resumable: bool
+    def __init__(self, reason: _Optional[_Union[EndReason, str]] = ..., code: _Optional[int] = ..., message: _Optional[str] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., resumable: _Optional[bool] = ...) -> None: ...
 
 class GetServerInfoRequest(_message.Message):
     __slots__ = ("session",)

@@ -1,0 +1,92 @@
+"""Rolling restarts: a draining replica saves its resumable sessions to the snapshot store
+(`--snapshot-store file:///...`) and the client resumes on another replica sharing it; outputs
+equal an uninterrupted float32 run bit for bit."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+from tcp_proxy import TcpProxy
+
+from xstreamvggt_client import CacheRequest, ResumePolicy, RetryPolicy, SessionConfig, XStreamClient
+
+from server_helpers import running_server, tiny_frames
+
+pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]  # real servers on loopback
+
+N = 18
+FAST = ResumePolicy(max_attempts=10, backoff=RetryPolicy(initial_backoff_s=0.05, max_backoff_s=0.5))
+
+
+@pytest.fixture(scope="module")
+def model(tiny_dir):
+    from xstreamvggt.weights import load_model
+
+    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
+
+
+def frames() -> list[np.ndarray]:
+    f = tiny_frames()
+    return [np.ascontiguousarray(f[i % len(f)].transpose(1, 2, 0)) for i in range(N)]
+
+
+def config() -> SessionConfig:
+    return SessionConfig(cache=CacheRequest(policy="xstream", max_tokens=64, kv_bits=4, group_size=16),
+                         precision="float32", resize="none")
+
+
+def outputs(results) -> dict[str, np.ndarray]:
+    return {name: np.stack([getattr(r, name) for r in results])
+            for name in ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsic")}
+
+
+def test_drained_session_resumes_on_another_replica_bit_identically(model, tmp_path):
+    store = f"file://{tmp_path / 'store'}"
+    with running_server(model, resume_window_s=30.0, snapshot_store=store) as a, \
+            running_server(model, resume_window_s=30.0, snapshot_store=store) as b:
+        with XStreamClient(f"127.0.0.1:{b.port}") as client:
+            ref = outputs(list(client.stream(frames(), config())))
+        proxy = TcpProxy(a.port)
+        drainer = None
+        try:
+            results, sessions = [], []
+            with XStreamClient(proxy.target, resume=FAST) as client:
+                for r in client.stream(frames(), config(), session_out=sessions):
+                    results.append(r)
+                    if len(results) == 5:  # roll out: new connections go to B, A drains (SIGTERM)
+                        proxy.retarget(b.port)
+                        drainer = threading.Thread(target=a.drain, args=(10.0,))
+                        drainer.start()
+            s = sessions[0]
+            assert s.stats.reconnects >= 1
+            assert [r.frame_index for r in results] == list(range(N))
+            assert [r.sequence_number for r in results] == list(range(N))
+            assert s.end is not None and s.end.reason == "client_end" and s.end.frames_processed == N
+            got = outputs(results)
+            for k, v in ref.items():
+                assert np.array_equal(got[k], v), k
+            assert a.metrics.snapshot_bytes._value.get() > 0
+            assert b.metrics.session_resumes.labels(outcome="restored")._value.get() == 1
+            assert not list((tmp_path / "store").glob("*.xsvsession"))  # taken by B
+        finally:
+            if drainer is not None:
+                drainer.join(15)
+            proxy.close()
+
+
+def test_file_store_entries_expire_and_are_taken_once(tmp_path):
+    import time
+
+    from xstreamvggt_server.store import open_store
+
+    st = open_store(f"file://{tmp_path}")
+    st.put("abc123", b"payload", ttl_s=30)
+    assert st.take("abc123") == b"payload"
+    assert st.take("abc123") is None  # one replica wins a resume
+    st.put("old", b"x", ttl_s=0.01)
+    time.sleep(0.05)
+    assert st.take("old") is None
+    with pytest.raises(ValueError, match="snapshot-store"):
+        open_store("ftp://nowhere")
