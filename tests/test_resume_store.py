@@ -90,3 +90,78 @@ def test_file_store_entries_expire_and_are_taken_once(tmp_path):
     assert st.take("old") is None
     with pytest.raises(ValueError, match="snapshot-store"):
         open_store("ftp://nowhere")
+
+
+@pytest.fixture()
+def redis_url(tmp_path):
+    """A private redis-server on a free loopback port (stopped by its PID)."""
+    import shutil
+    import socket
+    import subprocess
+    import time
+
+    if shutil.which("redis-server") is None:
+        pytest.skip("redis-server not installed (Debian package redis-server)")
+    pytest.importorskip("redis")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen(["redis-server", "--bind", "127.0.0.1", "--port", str(port), "--save", "",
+                             "--appendonly", "no", "--dir", str(tmp_path)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                break
+            except OSError:
+                assert time.monotonic() < deadline and proc.poll() is None, "redis-server did not start"
+                time.sleep(0.05)
+        yield f"redis://127.0.0.1:{port}/0"
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_redis_store_entries_expire_and_are_taken_once(redis_url):
+    import time
+
+    from xstreamvggt_server.store import open_store
+
+    st = open_store(redis_url)
+    st.put("abc123", b"payload" * 1000, ttl_s=30)
+    assert st.take("abc123") == b"payload" * 1000
+    assert st.take("abc123") is None
+    st.put("old", b"x", ttl_s=0.05)
+    time.sleep(0.2)
+    assert st.take("old") is None
+    with pytest.raises(ValueError, match="cannot reach Redis"):
+        open_store("redis://127.0.0.1:1/0")
+
+
+def test_drained_session_resumes_through_redis(model, redis_url):
+    with running_server(model, resume_window_s=30.0, snapshot_store=redis_url) as a, \
+            running_server(model, resume_window_s=30.0, snapshot_store=redis_url) as b:
+        with XStreamClient(f"127.0.0.1:{b.port}") as client:
+            ref = outputs(list(client.stream(frames(), config())))
+        proxy = TcpProxy(a.port)
+        drainer = None
+        try:
+            results = []
+            with XStreamClient(proxy.target, resume=FAST) as client:
+                for r in client.stream(frames(), config()):
+                    results.append(r)
+                    if len(results) == 4:
+                        proxy.retarget(b.port)
+                        drainer = threading.Thread(target=a.drain, args=(10.0,))
+                        drainer.start()
+            assert [r.frame_index for r in results] == list(range(N))
+            got = outputs(results)
+            for k, v in ref.items():
+                assert np.array_equal(got[k], v), k
+            assert b.metrics.session_resumes.labels(outcome="restored")._value.get() == 1
+        finally:
+            if drainer is not None:
+                drainer.join(15)
+            proxy.close()
