@@ -21,6 +21,12 @@ services:
       - "9100"
       - --health-port
       - "50052"
+      # a drain (SIGTERM, `docker compose up` of a new image) saves resumable sessions in Redis;
+      # the restarted server resumes them for clients that reconnect within the window
+      - --snapshot-store
+      - redis://redis:6379/0
+      - --resume-window
+      - "60"
     environment:
       - HF_TOKEN   # passed through from the host only when set (gated or private repos)
     ports:
@@ -43,8 +49,18 @@ services:
       timeout: 5s
       retries: 3
       start_period: 180s
-    # SIGTERM drains (finish in-flight frames, tell clients); must exceed the server's drain grace.
+    # SIGTERM drains (finish in-flight frames, snapshot resumable sessions into Redis, tell
+    # clients); must exceed the server's drain grace (30 s; one 1B session snapshots in seconds).
     stop_grace_period: 60s
+    depends_on:
+      - redis
+    restart: unless-stopped
+
+  redis:
+    # the snapshot store: sessions of a draining server wait here (TTL = the resume window)
+    image: redis:7.2-alpine
+    command: ["redis-server", "--save", "", "--appendonly", "no", "--maxmemory", "4gb",
+              "--maxmemory-policy", "volatile-ttl"]
     restart: unless-stopped
 
   prometheus:
