@@ -21,7 +21,9 @@ def _resources() -> dict[str, dict]:
     out = {}
     for name in kustomization["resources"]:
         for doc in yaml.safe_load_all((K8S / name).read_text()):
-            out[doc["kind"]] = doc
+            # the server's objects by kind; the others (the Redis snapshot store) by kind/name
+            key = doc["kind"] if doc["kind"] not in out else f"{doc['kind']}/{doc['metadata']['name']}"
+            out[key] = doc
     return out
 
 

@@ -29,8 +29,9 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 # static binary from PyPI) runs as PID 1: the kernel drops SIGTERM to a PID 1 without a handler,
 # and the server installs its drain handler only after the model has loaded (minutes on a cold
 # HF cache), so without it `docker stop` / a pod deletion during start-up waits for SIGKILL.
+# redis: the client of --snapshot-store redis://... (compose and k8s run a Redis for it).
 RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
-    pip install --no-cache-dir dumb-init==1.2.5.post1 /wheels/*.whl \
+    pip install --no-cache-dir dumb-init==1.2.5.post1 redis==5.2.1 /wheels/*.whl \
     && groupadd --system --gid "${APP_UID}" xsv \
     && useradd --system --uid "${APP_UID}" --gid "${APP_UID}" --create-home --home-dir /home/xsv xsv \
     && mkdir -p /var/cache/huggingface /models \

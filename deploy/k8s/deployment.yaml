@@ -65,6 +65,12 @@ spec:
             - "50052"
             - --drain-grace
             - "30"
+            # a drain saves resumable sessions in Redis (deploy/k8s/redis.yaml); the pod the client
+            # reconnects to resumes them (one 1B session snapshots in seconds, within the grace)
+            - --snapshot-store
+            - redis://xstreamvggt-redis:6379/0
+            - --resume-window
+            - "60"
           env:
             - name: HF_HOME
               value: /var/cache/huggingface

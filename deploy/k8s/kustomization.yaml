@@ -6,6 +6,7 @@ resources:
   - deployment.yaml
   - service.yaml
   - pdb.yaml
+  - redis.yaml
 images:
   - name: xstreamvggt
     newTag: 0.1.0
