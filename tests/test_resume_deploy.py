@@ -16,8 +16,7 @@ import grpc
 import numpy as np
 import pytest
 
-from xstreamvggt.v1 import reconstruction_pb2 as pb
-from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
+from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt_client import CacheRequest, ResumePolicy, RetryPolicy, SessionConfig, XStreamClient
 
 from server_helpers import TINY, tiny_frames
