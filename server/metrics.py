@@ -34,6 +34,8 @@ UNOPENED = "unopened"
 GRPC_CONCURRENCY = "grpc_concurrency"
 REJECTION_REASONS = (*ADMISSION_REASONS, INVALID, UNOPENED, GRPC_CONCURRENCY)
 END_REASONS = wire.END_REASONS.names  # client_end, idle_timeout, cancelled, error, drain
+# How a `SessionOpen.resume_token` was answered (see server/resume.py).
+RESUME_OUTCOMES = ("resumed", "restored", "not_found", "permission_denied", "busy")
 
 # Seconds: from sub-millisecond queueing to multi-second frames of the 1B model on a CPU.
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
@@ -106,6 +108,18 @@ class Metrics:
         self.batch_workspace_bytes = Gauge(
             p + "batch_workspace_bytes", "Activation workspace reserved once for a full batch.", registry=r)
         self.weights_bytes = Gauge(p + "weights_bytes", "Device memory held by the model weights.", registry=r)
+        self.sessions_detached = Gauge(
+            p + "sessions_detached", "Sessions whose stream broke, kept for their resume window.", registry=r)
+        self.session_resumes = Counter(
+            p + "session_resumes", "Resume attempts (SessionOpen.resume_token), by outcome.", ["outcome"],
+            registry=r)
+        for outcome in RESUME_OUTCOMES:
+            self.session_resumes.labels(outcome=outcome)
+        self.snapshot_bytes = Counter(
+            p + "snapshot_bytes", "Bytes of sessions saved to the snapshot store by drains.", registry=r)
+        self.snapshot_latency = Histogram(
+            p + "snapshot_seconds", "Time to snapshot one session and write it to the store.",
+            buckets=LATENCY_BUCKETS, registry=r)
         r.register(_DeprecatedGaugeAliases({"xstreamvggt_cache_bytes_reserved": self.cache_reserved_bytes,
                                             "xstreamvggt_cache_bytes_in_use": self.cache_in_use_bytes}))
         # process_cpu_seconds_total, process_resident_memory_bytes, process_open_fds, ... (from /proc; the

@@ -25,13 +25,23 @@ import grpc
 from xstreamvggt import __version__, wire
 from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 
-from . import codec
+from . import codec, resume
 from .admission import AdmissionController, Cancelled, Refused
 from .auth import client_identity
 from .config import ServerConfig
 from .decode import DecodePool, decode_reservation
 from .logs import event
-from .sessions import Outcome, PendingFrame, ServerSession, SessionRegistry, SessionSpec
+from .sessions import (
+    Counters,
+    InvalidTransition,
+    Outcome,
+    PendingFrame,
+    ResumeTicket,
+    ServerSession,
+    SessionRegistry,
+    SessionSpec,
+    SessionState,
+)
 from .sizing import Reservation, Sizer, session_reservation
 from .status import rich_status
 
@@ -48,6 +58,7 @@ log = logging.getLogger("xstreamvggt.server")
 ALL_OUTPUTS = wire.OUTPUTS.values
 MAX_LABEL = 128
 HALF_CLOSE_CONFIRM_S = 0.2  # SessionClose ends at once; a bare half-close is confirmed after this
+RESUME_TAKEOVER_S = 2.0  # a resume waits this long for the old stream of its session to let go
 
 
 class InvalidRequest(Exception):
@@ -72,6 +83,7 @@ class OpenedSession:
     session: ServerSession
     accepted: pb.ServerMessage
     cancelled: threading.Event  # set when the call ends (gRPC's termination callback)
+    attachment: int  # `ServerSession.attachment` of this stream
 
 
 # ---- status builders (what a refused open says) ----
@@ -189,7 +201,13 @@ def accepted_message(service: ReconstructionService, session: ServerSession, wai
         model=service.model_info, input_height=spec.input_hw[0], input_width=spec.input_hw[1],
         outputs=spec.outputs, precision=spec.precision, max_pending_frames=cfg.max_pending_frames,
         backpressure=spec.backpressure, idle_timeout_ms=int(cfg.idle_timeout_s * 1000),
-        admission_wait_ms=int(waited_s * 1000)))
+        admission_wait_ms=int(waited_s * 1000), resume_window_ms=int(cfg.resume_window_s * 1000),
+        frames_received=session.counters.received, last_sequence_number_received=session.last_sequence or 0,
+        frames_processed=session.counters.processed))
+
+
+def refused_resume(code: grpc.StatusCode, message: str, retry_after_s: float | None = None) -> OpenFailed:
+    return OpenFailed(rich_status(code, message, retry_after_s))
 
 
 class ReconstructionService(pb_grpc.ReconstructionServicer):
@@ -210,6 +228,9 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         self._info_extra = info_extra or (lambda: {})
         self._sizer = sizer
         self.decode_pool = decode_pool or DecodePool(decode_reservation(cfg))
+        from .store import open_store
+
+        self.store = open_store(cfg.snapshot_store) if cfg.snapshot_store else None
         self._unopened = 0  # streams waiting for their SessionOpen (each holds a handler thread)
         self._unopened_lock = threading.Lock()
         self.model_info = pb.ModelInfo(
@@ -279,10 +300,12 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                 context.abort_with_status(failed.status)
             return
         yield opened.accepted
-        reader = threading.Thread(target=self._read, args=(opened.session, request_iterator, opened.cancelled),
+        reader = threading.Thread(target=self._read,
+                                  args=(opened.session, request_iterator, opened.cancelled, opened.attachment),
                                   name=f"xsv-reader-{opened.session.id}", daemon=True)
+        opened.session.reader = reader
         reader.start()
-        yield from self._pump(opened.session, context)
+        yield from self._pump(opened.session, context, opened.attachment)
 
     def _open(self, request_iterator: Iterator[pb.ClientMessage], context: grpc.ServicerContext) -> OpenedSession:
         """Read and validate the SessionOpen, admit, build and register the session.
@@ -293,6 +316,8 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             raise OpenFailed(None)
         if isinstance(first, OpenFailed):
             raise first
+        if first.open.resume_token:
+            return self._resume(first.open, context)
         try:
             spec, res = self._spec(first.open)
         except InvalidRequest as e:
@@ -303,10 +328,11 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         session_id = uuid.uuid4().hex[:16]
         cancelled = threading.Event()
         context.add_callback(cancelled.set)
+        identity = client_identity(context.invocation_metadata(), context.peer())
         try:
             waited = self.admission.admit(session_id, res.total_bytes, wait=spec.wait_for_admission,
                                           timeout_s=spec.admission_timeout_s, cancelled=cancelled,
-                                          identity=client_identity(context.invocation_metadata(), context.peer()))
+                                          identity=identity)
         except Cancelled:
             raise OpenFailed(None) from None
         except Refused as r:
@@ -318,9 +344,18 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         session = ServerSession(session_id, spec, res, self._build_stream(session_id, spec),
                                 self.cfg.max_pending_frames, self.metrics, on_finalize=self._finalize,
                                 wake_worker=self._wake_worker)
+        token = ""
+        if first.open.resumable and self.cfg.resume_window_s > 0:
+            token = resume.new_token()
+            session.resume = ResumeTicket(resume.token_hash(token), identity, self.cfg.resume_window_s)
+            session.open_request = first.open.SerializeToString()
+            if self.store is not None:
+                session.on_drained = self._save_drained
         self.registry.add(session)
-        def on_call_done() -> None:
-            session.end(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED, "the client cancelled or disconnected")
+        attachment = session.attachment
+
+        def on_call_done() -> None:  # a broken stream: end the session, or detach it (resumable)
+            session.stream_broke(attachment)
 
         context.add_callback(on_call_done)
         if cancelled.is_set():  # gone while we were opening
@@ -330,8 +365,139 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
               cache_bytes=res.cache_bytes, workspace_bytes=res.workspace_bytes, policy=spec.cache.policy,
               max_tokens=spec.cache.max_tokens, kv_bits=spec.cache.kv_bits,
               input=f"{spec.input_hw[1]}x{spec.input_hw[0]}", admission_wait_s=round(waited, 4),
-              peer=context.peer())
-        return OpenedSession(session, accepted_message(self, session, waited), cancelled)
+              peer=context.peer(), resumable=bool(token))
+        accepted = accepted_message(self, session, waited)
+        accepted.accepted.resume_token = token
+        return OpenedSession(session, accepted, cancelled, attachment)
+
+    def _resume(self, req: pb.SessionOpen, context: grpc.ServicerContext) -> OpenedSession:
+        """Reattach the detached session of `req.resume_token` to this stream (see docs/server.md,
+        Resume). Raises OpenFailed: NOT_FOUND (unknown, expired or ended), PERMISSION_DENIED
+        (another client's), UNAVAILABLE + RetryInfo (its old stream has not let go yet)."""
+        session = resume.find_session(self.registry.snapshot(), req.resume_token)
+        if session is None and self.store is not None:
+            if self.admission.draining:  # leave the saved session in the store for another replica
+                self.metrics.session_resumes.labels(outcome="busy").inc()
+                raise refused_resume(grpc.StatusCode.UNAVAILABLE, "the server is draining; resume elsewhere",
+                                     self.cfg.retry_after_s)
+            saved = self.store.take(resume.token_hash(req.resume_token))
+            if saved is not None:
+                return self._resume_saved(req, resume.SavedSession.decode(saved), context)
+        if session is None or session.resume is None:
+            self.metrics.session_resumes.labels(outcome="not_found").inc()
+            raise refused_resume(grpc.StatusCode.NOT_FOUND,
+                                 "unknown or expired resume token: the session ended or its resume window "
+                                 "passed; open a new session")
+        identity = client_identity(context.invocation_metadata(), context.peer())
+        if session.resume.identity.startswith("token:") and identity != session.resume.identity:
+            self.metrics.session_resumes.labels(outcome="permission_denied").inc()
+            raise refused_resume(grpc.StatusCode.PERMISSION_DENIED,
+                                 "this resume token belongs to another client's session")
+        # The old stream may not have noticed the break yet (the client saw it first): give its
+        # reader a moment to fail, so that every frame it received is counted before we answer.
+        deadline = time.monotonic() + RESUME_TAKEOVER_S
+        while session.state is SessionState.ACTIVE and time.monotonic() < deadline:
+            time.sleep(0.02)
+        old_reader = session.reader
+        if old_reader is not None:
+            old_reader.join(max(0.0, deadline - time.monotonic()))
+        cancelled = threading.Event()
+        context.add_callback(cancelled.set)
+        try:
+            if old_reader is not None and old_reader.is_alive():
+                raise InvalidTransition("the old stream's reader is still running")
+            attachment = session.reattach(int(req.next_frame_index))
+        except InvalidTransition:
+            if session.ended:
+                self.metrics.session_resumes.labels(outcome="not_found").inc()
+                raise refused_resume(grpc.StatusCode.NOT_FOUND, "the session ended before it could be resumed; "
+                                     "open a new session") from None
+            self.metrics.session_resumes.labels(outcome="busy").inc()
+            raise refused_resume(grpc.StatusCode.UNAVAILABLE,
+                                 f"session {session.id} is still attached to its previous stream; retry",
+                                 self.cfg.retry_after_s) from None
+        context.add_callback(lambda: session.stream_broke(attachment))
+        self.metrics.session_resumes.labels(outcome="resumed").inc()
+        event("session_resumed", session_id=session.id, label=session.spec.label, peer=context.peer(),
+              frames_received=session.counters.received, frames_processed=session.counters.processed,
+              next_frame_index=int(req.next_frame_index))
+        accepted = accepted_message(self, session, 0.0)
+        accepted.accepted.resumed = True
+        if cancelled.is_set():  # gone while we were resuming
+            session.stream_broke(attachment)
+            raise OpenFailed(None)
+        return OpenedSession(session, accepted, cancelled, attachment)
+
+    def _save_drained(self, session: ServerSession) -> bool:
+        """A drain finished `session`: write it to the snapshot store (True when saved)."""
+        ticket, store = session.resume, self.store
+        if ticket is None or store is None or session.stream.failed is not None:
+            return False
+        t0 = time.monotonic()
+        record = resume.SavedSession(
+            session.id, session.open_request, session.counters.received, session.counters.processed,
+            session.counters.dropped, session.last_sequence, session.last_result, ticket.identity, ticket.window_s,
+            session.stream.snapshot()).encode()
+        store.put(ticket.token_hash, record, ticket.window_s)
+        self.metrics.snapshot_bytes.inc(len(record))
+        self.metrics.snapshot_latency.observe(time.monotonic() - t0)
+        event("session_saved", session_id=session.id, bytes=len(record), store=store.url.split("://")[0],
+              seconds=round(time.monotonic() - t0, 3))
+        return True
+
+    def _resume_saved(self, req: pb.SessionOpen, saved: resume.SavedSession,
+                      context: grpc.ServicerContext) -> OpenedSession:
+        """Rebuild a session another replica saved when it drained (same id, caches, counters)."""
+        from xstreamvggt.session import StreamingSession
+        from xstreamvggt.snapshot import SnapshotError
+
+        identity = client_identity(context.invocation_metadata(), context.peer())
+        if saved.identity.startswith("token:") and identity != saved.identity:
+            self.metrics.session_resumes.labels(outcome="permission_denied").inc()
+            raise refused_resume(grpc.StatusCode.PERMISSION_DENIED,
+                                 "this resume token belongs to another client's session")
+        open_req = pb.SessionOpen.FromString(saved.open_request)
+        try:
+            spec, res = self._spec(open_req)
+        except InvalidRequest as e:
+            raise refused_resume(grpc.StatusCode.FAILED_PRECONDITION,
+                                 f"this server cannot take the saved session: {e.message}") from None
+        cancelled = threading.Event()
+        context.add_callback(cancelled.set)
+        try:
+            waited = self.admission.admit(saved.session_id, res.total_bytes, wait=True,
+                                          timeout_s=spec.admission_timeout_s, cancelled=cancelled, identity=identity)
+        except Cancelled:
+            raise OpenFailed(None) from None
+        except Refused as r:
+            self.metrics.reject(r.reason)
+            raise OpenFailed(refused_status(r)) from None
+        try:
+            stream = StreamingSession.restore(self.model, saved.library, cache_config=spec.cache)
+        except SnapshotError as e:
+            self.admission.release(saved.session_id)
+            raise refused_resume(grpc.StatusCode.FAILED_PRECONDITION,
+                                 f"cannot restore the saved session here: {e}") from None
+        session = ServerSession(saved.session_id, spec, res, stream, self.cfg.max_pending_frames, self.metrics,
+                                on_finalize=self._finalize, wake_worker=self._wake_worker)
+        session.resume = ResumeTicket(resume.token_hash(req.resume_token), saved.identity, saved.window_s)
+        session.open_request = saved.open_request
+        session.on_drained = self._save_drained
+        session.restored(Counters(saved.received, saved.processed, saved.dropped), saved.last_sequence,
+                         saved.last_result, int(req.next_frame_index))
+        self.registry.add(session)
+        attachment = session.attachment
+        context.add_callback(lambda: session.stream_broke(attachment))
+        self.metrics.session_resumes.labels(outcome="restored").inc()
+        event("session_restored", session_id=session.id, label=spec.label, frames_processed=saved.processed,
+              admission_wait_s=round(waited, 4), peer=context.peer())
+        accepted = accepted_message(self, session, waited)
+        accepted.accepted.resumed = True
+        accepted.accepted.resume_token = req.resume_token
+        if cancelled.is_set():
+            session.stream_broke(attachment)
+            raise OpenFailed(None)
+        return OpenedSession(session, accepted, cancelled, attachment)
 
     def _build_stream(self, session_id: str, spec: SessionSpec) -> StreamingSession:
         """The library session of an admitted stream; on failure its reservation goes back and
@@ -351,12 +517,18 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             log.exception("opening session %s failed", session_id)
             raise OpenFailed(rich_status(grpc.StatusCode.INTERNAL, f"cannot open the session: {e}")) from None
 
-    def _pump(self, session: ServerSession, context: grpc.ServicerContext) -> Iterator[pb.ServerMessage]:
-        """Send the session's outbox in order until its final status (which sets the call's status)."""
+    def _pump(self, session: ServerSession, context: grpc.ServicerContext,
+              attachment: int) -> Iterator[pb.ServerMessage]:
+        """Send the session's outbox in order until its final status (which sets the call's status),
+        or until the session detaches from this stream or another stream resumes it."""
         encode_failed = False
         while True:
-            item = session.outbox.get()
+            item = session.outbox.get(stop=lambda: not session.attached_to(attachment))
+            if item is None:  # this stream lost the session: its call is over
+                return
             if isinstance(item, Outcome):
+                if session.resume is not None:
+                    session.took(item, self.cfg.resume_replay_frames)
                 if encode_failed:  # results after a gap would break the in-order promise
                     session.delivered()
                     continue
@@ -370,8 +542,10 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                     session.delivered()
                     continue
                 self.metrics.end_to_end_latency.observe(time.monotonic() - item.frame.arrived)
-                yield msg  # returns once gRPC took it (flow control): then the next frame may run
-                session.delivered()
+                try:
+                    yield msg  # returns once gRPC took it (flow control): then the next frame may run
+                finally:  # also when gRPC drops this generator (the call broke): the worker goes on
+                    session.delivered()
                 continue
             yield item
             if item.WhichOneof("kind") == "status":
@@ -421,13 +595,13 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                 f"the first message must be a SessionOpen, got {first.WhichOneof('kind') or 'nothing'}"))
         return first
 
-    def _read(self, session: ServerSession, request_iterator, cancelled: threading.Event) -> None:
+    def _read(self, session: ServerSession, request_iterator, cancelled: threading.Event, attachment: int) -> None:
         """Reader thread: validate, decode and queue the session's frames."""
         spec = session.spec
         h, w = spec.frame_hw
         try:
             for msg in request_iterator:
-                if session.ended:
+                if session.ended or not session.attached_to(attachment):
                     return
                 kind = msg.WhichOneof("kind")
                 if kind == "frame":
@@ -448,9 +622,10 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             # give the termination callback a moment before taking it as a half-close.
             if cancelled.wait(HALF_CLOSE_CONFIRM_S):
                 raise grpc.RpcError()
-            session.finish_input()  # half-close
+            if session.attached_to(attachment):
+                session.finish_input()  # half-close
         except grpc.RpcError:
-            session.end(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED, "the client cancelled or disconnected")
+            session.stream_broke(attachment)  # resumable: detach; else end CANCELLED
         except Exception as e:  # never let a reader die silently
             log.exception("reader of session %s failed", session.id)
             session.end(pb.END_REASON_ERROR, grpc.StatusCode.INTERNAL, f"internal error reading the stream: {e}")
