@@ -210,7 +210,8 @@ def config_from_args(args):
             idle_timeout_s=args.idle_timeout,
             open_timeout_s=args.open_timeout, max_unopened_streams=args.max_unopened_streams,
             drain_grace_s=args.drain_grace, resume_window_s=args.resume_window,
-            resume_replay_frames=args.resume_replay_frames, snapshot_store=args.snapshot_store, batching=args.batching, max_batch_size=args.max_batch_size,
+            resume_replay_frames=args.resume_replay_frames, snapshot_store=args.snapshot_store,
+            batching=args.batching, max_batch_size=args.max_batch_size,
             torch_threads=args.torch_threads,
             max_message_bytes=args.max_message_bytes, grpc_threads=args.grpc_threads, tls=tls,
             auth_token=token or None, log_level=args.log_level)
