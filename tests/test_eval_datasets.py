@@ -323,7 +323,11 @@ def test_corrupt_frame_is_one_clear_error_naming_the_file(tmp_path, capsys):
     rc = main(_tiny_eval("pose", "tum", tmp_path / "data", tmp_path / "out"))
     err = capsys.readouterr().err
     assert rc == 2 and bad.name in err and "cannot read image" in err, err
-    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    # the error is one line; the lines before it say what model `eval` builds (announced, not an error)
+    lines = err.strip().splitlines()
+    assert "Traceback" not in err and sum("error" in line for line in lines) == 1, err
+    assert lines[-1].startswith("xstreamvggt eval: error:") and all(
+        line.startswith("eval pose: evaluating") for line in lines[:-1]), err
 
 
 def test_scene_without_any_ground_truth_pose_is_one_clear_error(tmp_path, capsys):
