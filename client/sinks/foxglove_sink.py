@@ -24,17 +24,17 @@ import numpy as np
 from xstreamvggt_client.sinks.pointcloud import PointSet, voxel_downsample
 from xstreamvggt_client.sinks.robotics import (
     CAMERA_FRAME,
+    TOPIC_CAMERA_INFO,
+    TOPIC_DEPTH,
+    TOPIC_IMAGE,
+    TOPIC_POINTS,
+    TOPIC_TF,
     WORLD_FRAME,
     StampClock,
     camera_pose_rep103,
     world_points_rep103,
 )
 
-TOPIC_POINTS = "/xstreamvggt/points"
-TOPIC_TF = "/tf"
-TOPIC_IMAGE = "/xstreamvggt/image"
-TOPIC_DEPTH = "/xstreamvggt/depth"
-TOPIC_CAMERA_INFO = "/xstreamvggt/camera_info"
 DEFAULT_ADDRESS = "127.0.0.1:8765"  # Foxglove's default WebSocket port, loopback only unless asked
 
 

@@ -19,6 +19,12 @@ from xstreamvggt_client.sinks.camera import camera_to_world, rotation_to_quatern
 
 WORLD_FRAME = "world"
 CAMERA_FRAME = "camera_optical_frame"
+# Topics of the live Foxglove view and the rosbag2 file (the same names in both).
+TOPIC_POINTS = "/xstreamvggt/points"
+TOPIC_TF = "/tf"
+TOPIC_IMAGE = "/xstreamvggt/image"
+TOPIC_DEPTH = "/xstreamvggt/depth"
+TOPIC_CAMERA_INFO = "/xstreamvggt/camera_info"
 
 
 def world_points_rep103(points: np.ndarray) -> np.ndarray:

@@ -18,17 +18,17 @@ import numpy as np
 
 from xstreamvggt_client.sinks.robotics import (
     CAMERA_FRAME,
+    TOPIC_CAMERA_INFO,
+    TOPIC_DEPTH,
+    TOPIC_IMAGE,
+    TOPIC_POINTS,
+    TOPIC_TF,
     WORLD_FRAME,
     StampClock,
     camera_pose_rep103,
     world_points_rep103,
 )
 
-TOPIC_POINTS = "/xstreamvggt/points"
-TOPIC_DEPTH = "/xstreamvggt/depth"
-TOPIC_IMAGE = "/xstreamvggt/image"
-TOPIC_CAMERA_INFO = "/xstreamvggt/camera_info"
-TOPIC_TF = "/tf"
 __all__ = ["CAMERA_FRAME", "WORLD_FRAME", "RosbagSink"]
 
 
