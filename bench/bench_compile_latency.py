@@ -48,7 +48,10 @@ def configs() -> dict[str, tuple[ModelConfig, int, int, CacheConfig]]:
             "mid": (mid, 112, 154, CacheConfig(policy="xstream", max_tokens=256, kv_bits=4))}
 
 
-def run(model, cache: CacheConfig, h: int, w: int, frames: int) -> tuple[float, list[float]]:
+def run(model, cache: CacheConfig, h: int, w: int, frames: int) -> tuple[float, list[float], int]:
+    """Warm-up seconds, per-frame latencies after it, and dynamo graphs compiled during those frames."""
+    from torch._dynamo.utils import counters
+
     warm = steady_state_frames(model.cfg, cache, h, w)
     session = StreamingSession(model, cache)
     images = torch.rand(warm + frames, 3, h, w, generator=torch.Generator().manual_seed(0))
@@ -56,13 +59,14 @@ def run(model, cache: CacheConfig, h: int, w: int, frames: int) -> tuple[float, 
     for i in range(warm):
         step_sessions(model, [session], [images[i]])
     warm_s = time.perf_counter() - t0
+    graphs0 = counters["stats"].get("unique_graphs", 0)
     lat = []
     for i in range(warm, warm + frames):
         t0 = time.perf_counter()
         step_sessions(model, [session], [images[i]])
         lat.append(time.perf_counter() - t0)
     session.close()
-    return warm_s, lat
+    return warm_s, lat, counters["stats"].get("unique_graphs", 0) - graphs0
 
 
 def main() -> None:
@@ -81,16 +85,17 @@ def main() -> None:
         torch.manual_seed(0)
         model = build_model(cfg)
         params = sum(p.numel() for p in model.parameters())
-        warm_e, eager = run(model, cache, h, w, args.frames)
+        warm_e, eager, _ = run(model, cache, h, w, args.frames)
         counters.clear()
         compiled = compile_step(model, backend=args.backend)
-        warm_c, comp = run(model, cache, h, w, args.frames)
+        warm_c, comp, steady_graphs = run(model, cache, h, w, args.frames)
         graphs = counters["stats"].get("unique_graphs", 0)
         breaks = sum(counters["graph_break"].values())
         e, c = statistics.median(eager) * 1e3, statistics.median(comp) * 1e3
         cache_name = f"{cache.policy} INT{cache.kv_bits} L_max {cache.max_tokens}"
         rows.append([name, f"{params / 1e6:.1f}M", f"{h}x{w}", cache_name,
-                     f"{e:.1f}", f"{c:.1f}", f"{e / c:.2f}x", f"{warm_e:.1f}", f"{warm_c:.1f}", graphs, breaks])
+                     f"{e:.1f}", f"{c:.1f}", f"{e / c:.2f}x", f"{warm_e:.1f}", f"{warm_c:.1f}",
+                     steady_state_frames(cfg, cache, h, w), graphs, steady_graphs, breaks])
         print(rows[-1], file=sys.stderr, flush=True)
         del compiled, model
         torch._dynamo.reset()
@@ -103,13 +108,14 @@ Warm-up = the frames until the steady state (in the compiled run: compiling). Gr
 counters over the compiled run (unique graphs compiled, graph breaks).
 
 {table(["config", "params", "input", "cache", "eager ms/frame", "compiled ms/frame", "speed-up",
-        "eager warm-up s", "compiled warm-up s", "graphs", "graph breaks"], rows)}
+        "eager warm-up s", "compiled warm-up s", "warm-up frames", "graphs (warm-up)",
+        "recompiles (measured frames)", "graph breaks"], rows)}
 
-Reading it: on today's cache code the compiled step is slower than eager, because dynamo recompiles on
-every frame (cache bookkeeping kept in Python lists changes each frame, and every graph break is a
-separate graph) until the recompile limit (32 per code object) sends that code back to eager. The
-numbers are the cost of capture on this code, not of the generated kernels; they should turn around
-once the cache is graph-break-free with static buffers (engineer `cache`), with one compile per bucket.
+Reading it: the warm-up (`steady_state_frames`: until every global and camera-trunk layer is at L_max and
+has pruned twice) compiles a handful of graphs per bucket; the measured frames then run those graphs
+without recompiling and without graph breaks (the whole step is one graph). Latency on this shared 2-core
+CPU is noisy; on a GPU the point of the compiled step is the launch count (one CUDA graph replay per frame
+instead of thousands of eager ops, bench/results/step_ops.md).
 """)
 
 

@@ -282,8 +282,11 @@ def test_compile_step_is_one_per_model_and_picks_the_device_mode(model):
     with pytest.raises(ValueError, match="already compiled with mode 'default'"):
         compile_step(fresh, mode="max-autotune")
     assert compiled_step_of(model) is None  # other models are not affected
-    # frames until a bounded cache is full, plus two steady-state frames (tiny at 28x42: 11 tokens)
-    assert steady_state_frames(fresh.cfg, CacheConfig(max_tokens=64), 28, 42) == 6 + 2
+    # frames until a bounded cache is full, plus two steady-state frames (tiny at 28x42: 11 tokens); the
+    # camera trunk gains 4 tokens a frame and fills last
+    assert steady_state_frames(fresh.cfg, CacheConfig(max_tokens=64), 28, 42, camera=False) == 6 + 2
+    assert steady_state_frames(fresh.cfg, CacheConfig(max_tokens=64), 28, 42) == 16 + 2
+    assert steady_state_frames(fresh.cfg, CacheConfig(max_tokens=16), 518, 518) == 4 + 2
     assert steady_state_frames(fresh.cfg, FULL, 28, 42) == 3
 
 

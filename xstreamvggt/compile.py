@@ -1,15 +1,15 @@
-"""Graph capture of the streaming step: `torch.compile(StreamVGGT.step)`, one graph per bucket.
+"""Graph capture of the streaming step: `torch.compile(StreamVGGT.step)`, one graph per bucket and fill level.
 
 A bucket is (batch size, frame height, frame width): the input's dimensions are marked static, so every
-bucket gets graphs of its own. Other sizes that change from frame to frame (a KV cache that is still
-filling, the camera-head cache that grows 4 tokens per frame) become symbolic after their first change
-(dynamo's automatic dynamic shapes) instead of recompiling every frame; a cache with static buffers
-compiles once per bucket. On CUDA the mode is "reduce-overhead" (inductor kernels replayed as CUDA graphs,
-which removes the per-kernel launch cost); on CPU it is inductor's "default" (fused C++ kernels, no
-graphs). Code that dynamo cannot trace (host syncs and Python bookkeeping in the KV cache) is a graph
-break: it runs eagerly between compiled pieces, so the step is correct with breaks and gets faster as
-they disappear. The first frames of a bucket compile (seconds to minutes); `warm_up` pays that once,
-e.g. at server start, with throw-away sessions.
+bucket gets graphs of its own. The steady-state step of a bounded cache has no graph break (the whole
+step is one graph: tests/test_cache_graph.py), and its buffers are allocated once, at their bound. While
+a bucket's caches fill, a few frames recompile: the first (the buffers are allocated inside it), the
+second (token counts turn from constants into symbols: dynamo's automatic dynamic shapes), and each
+layer kind's first two prunes (global layers fill at `tokens_per_frame` tokens a frame, camera-trunk
+layers at 4); after `steady_state_frames` frames a bucket runs without recompiling
+(tests/test_compile.py). On CUDA the mode is "reduce-overhead" (inductor kernels replayed as CUDA
+graphs, the cache buffers marked as static addresses); on CPU inductor's "default" (fused C++ kernels).
+`warm_up` pays the compiles once, e.g. at server start, with throw-away sessions.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from .cache import CacheConfig
 # Attribute of the model under which its CompiledStep lives (one per model, shared by its sessions).
 _ATTR = "_xsv_compiled_step"
 # Graphs kept per compiled code object (torch's default is 8): every bucket and every cache fill level
-# before the steady state is one entry. Beyond the limit dynamo runs that code eagerly, which is what
-# happens today to cache code whose Python-side state (lists of groups) changes every frame.
+# before the steady state (about 5 per bucket) is one entry. Beyond the limit dynamo runs the step
+# eagerly.
 RECOMPILE_LIMIT = 32
 
 
@@ -68,8 +68,14 @@ class CompiledStep:
         if return_tokens:
             return self.model.step(images, caches, return_tokens=True, dtype=dtype)
         b, _, h, w = images.shape
-        bucket = self.buckets.setdefault((b, h, w), Bucket(b, h, w))
+        bucket = self.buckets.get((b, h, w))
+        if bucket is None:
+            bucket = self.buckets[(b, h, w)] = Bucket(b, h, w)
+        if bucket.frames == 0:
+            self.model.aggregator.prepare(h, w)  # RoPE tables built here, not inside the graph
         bucket.frames += 1
+        if self.mode == "reduce-overhead":
+            mark_cache_buffers_static(caches)
         torch._dynamo.mark_static(images)  # the bucket's shape stays a constant of its graphs
         return self._fn(images, caches, dtype=dtype)
 
@@ -99,12 +105,24 @@ class CompiledStep:
         return done
 
 
-def steady_state_frames(model_cfg: Any, cache_config: CacheConfig, height: int, width: int) -> int:
-    """Frames after which a bounded cache holds L_max tokens per layer, plus two steady-state frames
-    (3 for an unbounded cache, whose shapes change every frame anyway)."""
+def steady_state_frames(model_cfg: Any, cache_config: CacheConfig, height: int, width: int,
+                        camera: bool = True) -> int:
+    """Frames after which every layer of a bounded cache holds L_max tokens and has pruned at least
+    twice, i.e. the frames a compiled step needs before it stops recompiling (3 for an unbounded
+    cache, whose shapes change every frame anyway).
+
+    Two kinds of layer fill at different rates: a global layer gains `tokens_per_frame(H, W)` tokens
+    a frame, a camera-trunk layer one per refinement iteration (4), so at small frames or large L_max
+    the camera cache is the last to fill. A layer's first prune and the frame after it each recompile
+    once (its token count and its prune counter turn from constants into symbols), hence the + 2.
+    camera=False counts the global layers only: while a camera layer fills it reuses one graph (its
+    length is a symbol from its second frame), so a benchmark may measure before it is full."""
     if not cache_config.bounded:
         return 3
-    return math.ceil(cache_config.max_tokens / model_cfg.tokens_per_frame(height, width)) + 2
+    per_frame = [model_cfg.tokens_per_frame(height, width)]
+    if camera and model_cfg.camera_head is not None:
+        per_frame.append(model_cfg.camera_head.num_iterations)
+    return max(math.ceil(cache_config.max_tokens / n) for n in per_frame) + 2
 
 
 def compile_step(model: Any, mode: str | None = None, backend: str = "inductor") -> CompiledStep:
@@ -124,6 +142,44 @@ def compile_step(model: Any, mode: str | None = None, backend: str = "inductor")
 def compiled_step_of(model: Any) -> CompiledStep | None:
     """The model's `CompiledStep`, or None if `compile_step` was never called for it."""
     return getattr(model, _ATTR, None)
+
+
+def cache_buffers(caches: Sequence[Any]) -> list[torch.Tensor]:
+    """Every tensor the stream caches hold (K/V and code arenas, scales, bookkeeping, workspaces,
+    cached index ranges), found by walking their storages, policies and workspaces."""
+    found: dict[int, torch.Tensor] = {}
+
+    def visit(obj: Any) -> None:
+        for value in vars(obj).values():
+            if isinstance(value, dict):
+                value = list(value.values())
+            for t in value if isinstance(value, (list, tuple)) else (value,):
+                if isinstance(t, torch.Tensor):
+                    found.setdefault(id(t), t)
+
+    for cache in caches:
+        for layer in [*cache.global_layers, *cache.camera_layers]:
+            visit(layer.storage)
+            visit(layer.policy)
+            ws = getattr(layer.storage, "ws", None)
+            if ws is not None:
+                visit(ws)
+    return list(found.values())
+
+
+def mark_cache_buffers_static(caches: Sequence[Any]) -> int:
+    """`torch._dynamo.mark_static_address` on the caches' tensors not yet marked (returns how many).
+
+    CUDA graphs (mode 'reduce-overhead') replay fixed addresses: a graph input that is not static is
+    copied into the graph's own buffer at every replay, and one the graph mutates in place (every
+    cache buffer) makes cudagraph trees skip the graph altogether. A bounded cache allocates its
+    buffers once, so from its first frames on they can be marked static like parameters."""
+    n = 0
+    for t in cache_buffers(caches):
+        if getattr(t, "_dynamo_static_input_type", None) is None:
+            torch._dynamo.mark_static_address(t, guard=False)
+            n += 1
+    return n
 
 
 def _raise_recompile_limit(limit: int) -> None:

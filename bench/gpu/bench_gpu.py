@@ -52,10 +52,14 @@ class Plan:
     frames: int  # measured frames per session after the cache reached its steady state
     budget_s: float
     out: str
+    # warm up until the camera-trunk caches are full too (4 tokens a frame: 514 frames at L_max 2048; while
+    # they fill the compiled step reuses one graph, so the full run measures before they are full)
+    camera_warmup: bool = True
 
 
 FULL_PLAN = Plan("streamvggt-1b", "bfloat16", 392, 518, CacheConfig(policy="xstream", max_tokens=2048, kv_bits=4),
-                 sessions=(1, 8, 32), grpc_sessions=8, frames=16, budget_s=450.0, out="gpu")
+                 sessions=(1, 8, 32), grpc_sessions=8, frames=16, budget_s=450.0, out="gpu",
+                 camera_warmup=False)
 SMOKE_PLAN = Plan("tiny", "bfloat16", 28, 42, CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16,
                                                           pool_size=4),
                   sessions=(1, 2), grpc_sessions=2, frames=2, budget_s=1500.0, out="gpu_smoke")
@@ -100,10 +104,15 @@ def budget_bytes(model_cfg: ModelConfig, plan: Plan, frames: int) -> int:
     return cache_budget(model_cfg, plan.cache, tpf, dtype_bytes=dtype_bytes, max_frames=frames).total_bytes
 
 
-def run_in_process(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
-    """n sessions in lockstep through step_sessions: warm-up to the steady state, then plan.frames steps."""
+def warmup_frames(model, plan: Plan) -> int:
+    return steady_state_frames(model.cfg, plan.cache, plan.height, plan.width, camera=plan.camera_warmup)
+
+
+def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline: float) -> Row:
+    """n sessions in lockstep through step_sessions: warm-up to the steady state, then plan.frames steps.
+    Past `deadline` (perf_counter seconds) the row stops between frames and says so in its note."""
     device = model.device
-    warm = steady_state_frames(model.cfg, plan.cache, plan.height, plan.width)
+    warm = warmup_frames(model, plan)
     total = warm + plan.frames
     sessions = [StreamingSession(model, plan.cache) for _ in range(n)]
     gen = torch.Generator().manual_seed(n)
@@ -112,6 +121,9 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
     try:
         t0 = time.perf_counter()
         for i in range(warm):  # in compile mode this compiles the bucket
+            if time.perf_counter() > deadline:
+                row.note = f"row time limit hit in the warm-up (frame {i} of {warm})"
+                return row
             step_sessions(model, sessions, list(frames[i]))
         sync(device)
         row.warmup_s = time.perf_counter() - t0
@@ -125,9 +137,13 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
         reset_peak(device)
         t_start = time.perf_counter()
         for i in range(warm, total):
+            if time.perf_counter() > deadline:
+                row.note = f"row time limit: {i - warm} of {plan.frames} frames measured"
+                break
             t0 = time.perf_counter()
             step_sessions(model, sessions, list(frames[i]))  # returns numpy results: synchronised
             row.latencies.append(time.perf_counter() - t0)
+        row.frames_per_session = len(row.latencies)
         row.wall_s = time.perf_counter() - t_start
         row.peak = peak(device)
         if row.workspace is not None:
@@ -138,8 +154,9 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
     return row
 
 
-def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
-    """n clients, one thread each, lockstep (next frame after the previous result) through XsvServer."""
+def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float) -> Row:
+    """n clients, one thread each, lockstep (next frame after the previous result) through XsvServer;
+    the clients stop sending at `deadline` (perf_counter seconds)."""
     import grpc
     from xstreamvggt_server.codec import raw_frame
     from xstreamvggt_server.config import ServerConfig
@@ -149,7 +166,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
     from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 
     device = model.device
-    warm = steady_state_frames(model.cfg, plan.cache, plan.height, plan.width)
+    warm = warmup_frames(model, plan)
     total = warm + plan.frames
     cfg = ServerConfig(model=ModelSource(random_preset=plan.preset), device=str(device), dtype=plan.dtype,
                        host="127.0.0.1", port=0, metrics_port=None, max_sessions=max(16, n),
@@ -164,6 +181,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
     errors: list[str] = []
     starts: list[float] = []
     ends: list[float] = []
+    cut: list[int] = []  # frames sent by clients that hit the row time limit
 
     def client() -> None:
         options = [("grpc.max_receive_message_length", 256 << 20), ("grpc.max_send_message_length", 256 << 20)]
@@ -177,6 +195,10 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
                 yield pb.ClientMessage(open=pb.SessionOpen(frame_width=plan.width, frame_height=plan.height,
                                                            resize_mode=pb.RESIZE_MODE_NONE))
                 for i in range(total):
+                    if time.perf_counter() > deadline:
+                        with lock:
+                            cut.append(i)
+                        break
                     sent.append(time.perf_counter())
                     yield pb.ClientMessage(frame=raw_frame(clip[i], i))
                     got.acquire()
@@ -206,11 +228,13 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
         for t in threads:
             t.start()
         for t in threads:
-            t.join(timeout=plan.budget_s)
+            t.join(timeout=max(1.0, deadline - time.perf_counter()) + 60.0)
     finally:
         server.stop()
     if errors:
         row.note = f"{len(errors)} client(s) failed: {errors[0]}"
+    elif cut:
+        row.note = f"row time limit: {len(cut)} client(s) stopped after {min(cut)} of {total} frames (incl. warm-up)"
     if starts:
         row.wall_s = max(ends) - min(starts)
     row.peak = peak(device)
@@ -267,14 +291,19 @@ def main(argv: list[str] | None = None) -> int:
         if mode == "compile":
             compile_step(model, mode=args.compile_mode, backend=backend)
         runs = [("in-process", n) for n in plan.sessions] + [("gRPC", plan.grpc_sessions)]
-        for path, n in runs:
-            if time.perf_counter() - t_begin > budget:
+        for j, (path, n) in enumerate(runs):
+            left = budget - (time.perf_counter() - t_begin)
+            if left <= 0:
                 rows.append(Row(mode, path, n, note=f"skipped: {budget:.0f} s time budget spent"))
                 continue
+            # each row gets an equal share of what is left (rows of later modes included), so one slow
+            # row (a long compile, a big batch) cannot eat the budget of the others
+            rows_left = len(runs) - j + len(runs) * (len(modes) - 1 - modes.index(mode))
+            deadline = time.perf_counter() + left / rows_left
             t0 = time.perf_counter()
             fn = run_in_process if path == "in-process" else run_grpc
             try:
-                rows.append(fn(model, plan, mode, n, weights))
+                rows.append(fn(model, plan, mode, n, weights, deadline))
             except torch.OutOfMemoryError:
                 torch.cuda.empty_cache()
                 rows.append(Row(mode, path, n, note="out of GPU memory"))

@@ -86,6 +86,15 @@ class Aggregator(nn.Module):
             reg = torch.cat([self.register_token[:, v] for v in variants])
         return torch.cat([cam, reg], dim=1).to(dtype)
 
+    def prepare(self, height: int, width: int) -> None:
+        """Build the per-frame-size constants (RoPE tables) of `height` x `width` frames ahead of the
+        first step, so that a compiled step finds them instead of creating them (one recompile less)."""
+        if self.rope is None:
+            return
+        head_dim = self.frame_blocks[0].attn.head_dim
+        grid = GridPositions(height // self.patch_size, width // self.patch_size, self.patch_start_idx)
+        self.rope.prepare(grid, head_dim, self.camera_token.device, self.camera_token.dtype)
+
     def forward_step(self, images: Tensor, caches: Sequence[StreamCache],
                      return_patch_tokens: bool = False):
         """One new frame for each of B streams.

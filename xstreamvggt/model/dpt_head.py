@@ -180,6 +180,9 @@ class DPTHead(nn.Module):
         if not self.cfg.pos_embed:
             return x
         _, c, h, w = x.shape
+        if torch.compiler.is_compiling():
+            # inside a graph: a constant of the graph (filling the dict would recompile the step once)
+            return x + uv_position_embedding(c, h, w, image_hw[1] / image_hw[0], x.dtype, x.device).to(x.dtype)[None]
         key = (c, h, w, image_hw, x.dtype, x.device)
         emb = self._pos_cache.get(key)
         if emb is None:

@@ -91,6 +91,12 @@ class RotaryPositionEmbedding2D(nn.Module):
             self._tables[key] = tables
         return tables
 
+    def prepare(self, grid: GridPositions, head_dim: int, device: torch.device, dtype: torch.dtype) -> None:
+        """Build the tables of `grid` now (outside a compiled step: a step that filled the table cache
+        itself would be recompiled on its next call, whose guard then finds the entry)."""
+        work = torch.float64 if dtype == torch.float64 else torch.float32
+        self._grid_tables(grid, head_dim, torch.device(device), work)
+
     def forward(self, x: Tensor, pos: Tensor | GridPositions) -> Tensor:
         """Rotate `x` `[B, heads, N, D]` by positions `pos` `[B, N, 2]` (row, col), or by the
         positions of a `GridPositions` (the same for every batch element; tables cached).
