@@ -30,6 +30,8 @@ _ATTR = "_xsv_compiled_step"
 # before the steady state (about 5 per bucket) is one entry. Beyond the limit dynamo runs the step
 # eagerly.
 RECOMPILE_LIMIT = 32
+# Frames of a stream during which `mark_cache_buffers_static` looks for new cache buffers (CUDA graphs).
+MARK_STATIC_FRAMES = 16
 
 
 def default_mode(device: torch.device) -> str:
@@ -75,7 +77,8 @@ class CompiledStep:
             self.model.aggregator.prepare(h, w)  # RoPE tables built here, not inside the graph
         bucket.frames += 1
         if self.mode == "reduce-overhead":
-            mark_cache_buffers_static(caches)
+            # buffers are allocated in a stream's first frames (at their bound); later frames skip the walk
+            mark_cache_buffers_static([c for c in caches if c.frames_seen < MARK_STATIC_FRAMES])
         torch._dynamo.mark_static(images)  # the bucket's shape stays a constant of its graphs
         return self._fn(images, caches, dtype=dtype)
 

@@ -9,8 +9,9 @@ one frame's send-to-result time over gRPC), and memory: the peak allocated durin
 against the prediction weights + sum of the sessions' cache budgets (closed form) + the activation
 workspace measured for that batch size (peak minus allocated, around one steady-state step).
 
-A time budget (default 450 s, for the 8-minute limit on one H100) skips what is left, saying so in the
-table. `--smoke` runs the same code on the tiny preset at a small size (CPU when there is no GPU) and
+A time budget (default 450 s, for the 8-minute limit on one H100) is shared out: each row gets an equal
+share of what is left when it starts and stops between frames when that runs out (a long compile or a
+slow batch cannot eat the other rows' time); the table says which rows were cut or skipped. `--smoke` runs the same code on the tiny preset at a small size (CPU when there is no GPU) and
 writes bench/results/gpu_smoke.md instead of bench/results/gpu.md.
 """
 
@@ -328,8 +329,9 @@ Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)}
 `step_sessions` call per frame for all sessions; gRPC: `XsvServer` on 127.0.0.1 with the batching worker.
 Predicted memory = weights + sessions x cache budget (closed form) + the workspace measured around one
 steady-state step at that batch size (GPU only; peak is since the run's start, gRPC included). Warm-up =
-the frames until the caches' steady state, unmeasured; in compile mode it includes compiling the bucket
-(batch size, H, W). The gRPC compile run reuses the model's compiled step (buckets 1 and 8 at this size are
+{warmup_frames(model, plan)} frames, unmeasured: until the global caches are at L_max and have pruned twice{
+'' if plan.camera_warmup else ' (the camera-trunk caches, 4 tokens a frame, are still filling: they reuse one graph meanwhile)'};
+in compile mode it includes compiling the bucket (batch size, H, W) and its cache fill levels. The gRPC compile run reuses the model's compiled step (buckets 1 and 8 at this size are
 compiled by the in-process runs; batch sizes the worker forms in between compile on first use, inside the
 measured frames); only the smoke run goes through the server's own `--compile` warm-up (at its default
 frame size).
