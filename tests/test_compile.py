@@ -53,10 +53,12 @@ def test_compiled_step_does_not_recompile_in_the_steady_state(bits, batch):
         assert sum(counters["graph_break"].values()) == 0, dict(counters["graph_break"])
         # the warm-up compiled at most one graph per frame (fill levels), nothing outside the step
         assert 1 <= warm_graphs <= warm
-        # and the frames checked were the steady state: every layer of every cache at L_max
+        # and the frames checked were the steady state: every layer of every cache at its bound,
+        # max(L_max, 2 x tokens of one update): 22 for a global layer (11 a frame), 16 for the camera trunk
         for c in caches:
-            assert c.global_lengths() == [16] * model.cfg.aggregator.depth
+            assert c.global_lengths() == [22] * model.cfg.aggregator.depth
             assert [layer.num_tokens for layer in c.camera_layers] == [16]
+            assert all(layer.prune_count >= 2 for layer in (*c.global_layers, *c.camera_layers))
         assert step.buckets[(batch, H, W)].frames == warm + STEADY
     finally:
         torch._dynamo.reset()
