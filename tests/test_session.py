@@ -294,8 +294,9 @@ def test_compile_step_is_one_per_model_and_picks_the_device_mode(model):
 @pytest.mark.parametrize("backend", [
     "aot_eager",
     pytest.param("inductor", marks=pytest.mark.xfail(
-        reason="CPU inductor: depth/points match to 1e-7 but pose_enc drifts up to 1.6e-2 from eager over 5 "
-               "frames (aot_eager: exact), suspected mis-ordered cache mutation; open", strict=False)),
+        reason="CPU inductor: on the old cache code pose_enc drifted up to 1.6e-2 from eager over 5 frames while "
+               "depth/points matched to 1e-7 (aot_eager: exact); on the graph-break-free cache frames 0-2 match to "
+               "1.4e-6 (16-bit), the camera-trunk prune frames are unchecked under inductor; open", strict=False)),
 ])
 def test_compiled_step_matches_eager_on_cpu(backend):
     """torch.compile of the step of a bounded INT4 cache on CPU: one bucket (1 session, 28x42), frames
