@@ -11,7 +11,8 @@ workspace measured for that batch size (peak minus allocated, around one steady-
 
 A time budget (default 450 s, for the 8-minute limit on one H100) is shared out: each row gets an equal
 share of what is left when it starts and stops between frames when that runs out (a long compile or a
-slow batch cannot eat the other rows' time); the table says which rows were cut or skipped. `--smoke` runs the same code on the tiny preset at a small size (CPU when there is no GPU) and
+slow batch cannot eat the other rows' time); the table says which rows were cut or skipped.
+`--smoke` runs the same code on the tiny preset at a small size (CPU when there is no GPU) and
 writes bench/results/gpu_smoke.md instead of bench/results/gpu.md.
 """
 
@@ -244,7 +245,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
 
 def fmt_row(r: Row) -> list:
     if not r.latencies:
-        return [r.mode, r.path, r.sessions, "-", "-", "-", "-", "-", "-", "-", "-", r.note or "not run"]
+        return [r.mode, r.path, r.sessions, *["-"] * 9, r.note or "not run"]
     lat = sorted(r.latencies)
     p50 = statistics.median(lat) * 1e3
     p99 = lat[min(len(lat) - 1, int(round(0.99 * (len(lat) - 1))))] * 1e3
@@ -316,6 +317,8 @@ def main(argv: list[str] | None = None) -> int:
               "peak MiB", "predicted MiB", "peak vs predicted", "workspace MiB", "warm-up s", "note"]
     tpf = model.cfg.tokens_per_frame(plan.height, plan.width)
     mode_note = f" (mode {compile_step(model).mode})" if "compile" in modes else ""
+    camera_note = "" if plan.camera_warmup else (
+        " (the camera-trunk caches, 4 tokens a frame, are still filling: they reuse one graph meanwhile)")
     text = f"""# GPU benchmark{' (smoke run: tiny preset, NOT the GPU numbers)' if args.smoke else ''}
 
 Machine: {machine() if device.type != 'cuda' else torch.cuda.get_device_name(device)}; device {device};
@@ -329,9 +332,9 @@ Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)}
 `step_sessions` call per frame for all sessions; gRPC: `XsvServer` on 127.0.0.1 with the batching worker.
 Predicted memory = weights + sessions x cache budget (closed form) + the workspace measured around one
 steady-state step at that batch size (GPU only; peak is since the run's start, gRPC included). Warm-up =
-{warmup_frames(model, plan)} frames, unmeasured: until the global caches are at L_max and have pruned twice{
-'' if plan.camera_warmup else ' (the camera-trunk caches, 4 tokens a frame, are still filling: they reuse one graph meanwhile)'};
-in compile mode it includes compiling the bucket (batch size, H, W) and its cache fill levels. The gRPC compile run reuses the model's compiled step (buckets 1 and 8 at this size are
+{warmup_frames(model, plan)} frames, unmeasured: until the global caches are at L_max and have pruned
+twice{camera_note}; in compile mode it includes compiling the bucket (batch size, H, W) and its cache
+fill levels. The gRPC compile run reuses the model's compiled step (buckets 1 and 8 at this size are
 compiled by the in-process runs; batch sizes the worker forms in between compile on first use, inside the
 measured frames); only the smoke run goes through the server's own `--compile` warm-up (at its default
 frame size).
