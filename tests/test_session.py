@@ -282,8 +282,11 @@ def test_compile_step_is_one_per_model_and_picks_the_device_mode(model):
     with pytest.raises(ValueError, match="already compiled with mode 'default'"):
         compile_step(fresh, mode="max-autotune")
     assert compiled_step_of(model) is None  # other models are not affected
-    # frames until a bounded cache is full, plus two steady-state frames (tiny at 28x42: 11 tokens)
-    assert steady_state_frames(fresh.cfg, CacheConfig(max_tokens=64), 28, 42) == 6 + 2
+    # frames until a bounded cache is full, plus two steady-state frames (tiny at 28x42: 11 tokens); the
+    # camera trunk gains 4 tokens a frame and fills last
+    assert steady_state_frames(fresh.cfg, CacheConfig(max_tokens=64), 28, 42, camera=False) == 6 + 2
+    assert steady_state_frames(fresh.cfg, CacheConfig(max_tokens=64), 28, 42) == 16 + 2
+    assert steady_state_frames(fresh.cfg, CacheConfig(max_tokens=16), 518, 518) == 4 + 2
     assert steady_state_frames(fresh.cfg, FULL, 28, 42) == 3
 
 
@@ -291,8 +294,9 @@ def test_compile_step_is_one_per_model_and_picks_the_device_mode(model):
 @pytest.mark.parametrize("backend", [
     "aot_eager",
     pytest.param("inductor", marks=pytest.mark.xfail(
-        reason="CPU inductor: depth/points match to 1e-7 but pose_enc drifts up to 1.6e-2 from eager over 5 "
-               "frames (aot_eager: exact), suspected mis-ordered cache mutation; open", strict=False)),
+        reason="CPU inductor: on the old cache code pose_enc drifted up to 1.6e-2 from eager over 5 frames while "
+               "depth/points matched to 1e-7 (aot_eager: exact); on the graph-break-free cache frames 0-2 match to "
+               "1.4e-6 (16-bit), the camera-trunk prune frames are unchecked under inductor; open", strict=False)),
 ])
 def test_compiled_step_matches_eager_on_cpu(backend):
     """torch.compile of the step of a bounded INT4 cache on CPU: one bucket (1 session, 28x42), frames

@@ -9,8 +9,10 @@ one frame's send-to-result time over gRPC), and memory: the peak allocated durin
 against the prediction weights + sum of the sessions' cache budgets (closed form) + the activation
 workspace measured for that batch size (peak minus allocated, around one steady-state step).
 
-A time budget (default 450 s, for the 8-minute limit on one H100) skips what is left, saying so in the
-table. `--smoke` runs the same code on the tiny preset at a small size (CPU when there is no GPU) and
+A time budget (default 450 s, for the 8-minute limit on one H100) is shared out: each row gets an equal
+share of what is left when it starts and stops between frames when that runs out (a long compile or a
+slow batch cannot eat the other rows' time); the table says which rows were cut or skipped.
+`--smoke` runs the same code on the tiny preset at a small size (CPU when there is no GPU) and
 writes bench/results/gpu_smoke.md instead of bench/results/gpu.md.
 """
 
@@ -52,10 +54,14 @@ class Plan:
     frames: int  # measured frames per session after the cache reached its steady state
     budget_s: float
     out: str
+    # warm up until the camera-trunk caches are full too (4 tokens a frame: 514 frames at L_max 2048; while
+    # they fill the compiled step reuses one graph, so the full run measures before they are full)
+    camera_warmup: bool = True
 
 
 FULL_PLAN = Plan("streamvggt-1b", "bfloat16", 392, 518, CacheConfig(policy="xstream", max_tokens=2048, kv_bits=4),
-                 sessions=(1, 8, 32), grpc_sessions=8, frames=16, budget_s=450.0, out="gpu")
+                 sessions=(1, 8, 32), grpc_sessions=8, frames=16, budget_s=450.0, out="gpu",
+                 camera_warmup=False)
 SMOKE_PLAN = Plan("tiny", "bfloat16", 28, 42, CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16,
                                                           pool_size=4),
                   sessions=(1, 2), grpc_sessions=2, frames=2, budget_s=1500.0, out="gpu_smoke")
@@ -100,10 +106,15 @@ def budget_bytes(model_cfg: ModelConfig, plan: Plan, frames: int) -> int:
     return cache_budget(model_cfg, plan.cache, tpf, dtype_bytes=dtype_bytes, max_frames=frames).total_bytes
 
 
-def run_in_process(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
-    """n sessions in lockstep through step_sessions: warm-up to the steady state, then plan.frames steps."""
+def warmup_frames(model, plan: Plan) -> int:
+    return steady_state_frames(model.cfg, plan.cache, plan.height, plan.width, camera=plan.camera_warmup)
+
+
+def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline: float) -> Row:
+    """n sessions in lockstep through step_sessions: warm-up to the steady state, then plan.frames steps.
+    Past `deadline` (perf_counter seconds) the row stops between frames and says so in its note."""
     device = model.device
-    warm = steady_state_frames(model.cfg, plan.cache, plan.height, plan.width)
+    warm = warmup_frames(model, plan)
     total = warm + plan.frames
     sessions = [StreamingSession(model, plan.cache) for _ in range(n)]
     gen = torch.Generator().manual_seed(n)
@@ -112,6 +123,9 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
     try:
         t0 = time.perf_counter()
         for i in range(warm):  # in compile mode this compiles the bucket
+            if time.perf_counter() > deadline:
+                row.note = f"row time limit hit in the warm-up (frame {i} of {warm})"
+                return row
             step_sessions(model, sessions, list(frames[i]))
         sync(device)
         row.warmup_s = time.perf_counter() - t0
@@ -125,9 +139,13 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
         reset_peak(device)
         t_start = time.perf_counter()
         for i in range(warm, total):
+            if time.perf_counter() > deadline:
+                row.note = f"row time limit: {i - warm} of {plan.frames} frames measured"
+                break
             t0 = time.perf_counter()
             step_sessions(model, sessions, list(frames[i]))  # returns numpy results: synchronised
             row.latencies.append(time.perf_counter() - t0)
+        row.frames_per_session = len(row.latencies)
         row.wall_s = time.perf_counter() - t_start
         row.peak = peak(device)
         if row.workspace is not None:
@@ -138,8 +156,9 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
     return row
 
 
-def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
-    """n clients, one thread each, lockstep (next frame after the previous result) through XsvServer."""
+def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float) -> Row:
+    """n clients, one thread each, lockstep (next frame after the previous result) through XsvServer;
+    the clients stop sending at `deadline` (perf_counter seconds)."""
     import grpc
 
     from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
@@ -148,7 +167,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
     from xstreamvggt_server.main import XsvServer
 
     device = model.device
-    warm = steady_state_frames(model.cfg, plan.cache, plan.height, plan.width)
+    warm = warmup_frames(model, plan)
     total = warm + plan.frames
     cfg = ServerConfig(model=ModelSource(random_preset=plan.preset), device=str(device), dtype=plan.dtype,
                        host="127.0.0.1", port=0, metrics_port=None, max_sessions=max(16, n),
@@ -163,6 +182,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
     errors: list[str] = []
     starts: list[float] = []
     ends: list[float] = []
+    cut: list[int] = []  # frames sent by clients that hit the row time limit
 
     def client() -> None:
         options = [("grpc.max_receive_message_length", 256 << 20), ("grpc.max_send_message_length", 256 << 20)]
@@ -176,6 +196,10 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
                 yield pb.ClientMessage(open=pb.SessionOpen(frame_width=plan.width, frame_height=plan.height,
                                                            resize_mode=pb.RESIZE_MODE_NONE))
                 for i in range(total):
+                    if time.perf_counter() > deadline:
+                        with lock:
+                            cut.append(i)
+                        break
                     sent.append(time.perf_counter())
                     yield pb.ClientMessage(frame=raw_frame(clip[i], i))
                     got.acquire()
@@ -205,11 +229,13 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
         for t in threads:
             t.start()
         for t in threads:
-            t.join(timeout=plan.budget_s)
+            t.join(timeout=max(1.0, deadline - time.perf_counter()) + 60.0)
     finally:
         server.stop()
     if errors:
         row.note = f"{len(errors)} client(s) failed: {errors[0]}"
+    elif cut:
+        row.note = f"row time limit: {len(cut)} client(s) stopped after {min(cut)} of {total} frames (incl. warm-up)"
     if starts:
         row.wall_s = max(ends) - min(starts)
     row.peak = peak(device)
@@ -218,7 +244,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int) -> Row:
 
 def fmt_row(r: Row) -> list:
     if not r.latencies:
-        return [r.mode, r.path, r.sessions, "-", "-", "-", "-", "-", "-", "-", "-", r.note or "not run"]
+        return [r.mode, r.path, r.sessions, *["-"] * 9, r.note or "not run"]
     lat = sorted(r.latencies)
     p50 = statistics.median(lat) * 1e3
     p99 = lat[min(len(lat) - 1, int(round(0.99 * (len(lat) - 1))))] * 1e3
@@ -266,14 +292,19 @@ def main(argv: list[str] | None = None) -> int:
         if mode == "compile":
             compile_step(model, mode=args.compile_mode, backend=backend)
         runs = [("in-process", n) for n in plan.sessions] + [("gRPC", plan.grpc_sessions)]
-        for path, n in runs:
-            if time.perf_counter() - t_begin > budget:
+        for j, (path, n) in enumerate(runs):
+            left = budget - (time.perf_counter() - t_begin)
+            if left <= 0:
                 rows.append(Row(mode, path, n, note=f"skipped: {budget:.0f} s time budget spent"))
                 continue
+            # each row gets an equal share of what is left (rows of later modes included), so one slow
+            # row (a long compile, a big batch) cannot eat the budget of the others
+            rows_left = len(runs) - j + len(runs) * (len(modes) - 1 - modes.index(mode))
+            deadline = time.perf_counter() + left / rows_left
             t0 = time.perf_counter()
             fn = run_in_process if path == "in-process" else run_grpc
             try:
-                rows.append(fn(model, plan, mode, n, weights))
+                rows.append(fn(model, plan, mode, n, weights, deadline))
             except torch.OutOfMemoryError:
                 torch.cuda.empty_cache()
                 rows.append(Row(mode, path, n, note="out of GPU memory"))
@@ -285,6 +316,8 @@ def main(argv: list[str] | None = None) -> int:
               "peak MiB", "predicted MiB", "peak vs predicted", "workspace MiB", "warm-up s", "note"]
     tpf = model.cfg.tokens_per_frame(plan.height, plan.width)
     mode_note = f" (mode {compile_step(model).mode})" if "compile" in modes else ""
+    camera_note = "" if plan.camera_warmup else (
+        " (the camera-trunk caches, 4 tokens a frame, are still filling: they reuse one graph meanwhile)")
     text = f"""# GPU benchmark{' (smoke run: tiny preset, NOT the GPU numbers)' if args.smoke else ''}
 
 Machine: {machine() if device.type != 'cuda' else torch.cuda.get_device_name(device)}; device {device};
@@ -298,8 +331,9 @@ Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)}
 `step_sessions` call per frame for all sessions; gRPC: `XsvServer` on 127.0.0.1 with the batching worker.
 Predicted memory = weights + sessions x cache budget (closed form) + the workspace measured around one
 steady-state step at that batch size (GPU only; peak is since the run's start, gRPC included). Warm-up =
-the frames until the caches' steady state, unmeasured; in compile mode it includes compiling the bucket
-(batch size, H, W). The gRPC compile run reuses the model's compiled step (buckets 1 and 8 at this size are
+{warmup_frames(model, plan)} frames, unmeasured: until the global caches are at L_max and have pruned
+twice{camera_note}; in compile mode it includes compiling the bucket (batch size, H, W) and its cache
+fill levels. The gRPC compile run reuses the model's compiled step (buckets 1 and 8 at this size are
 compiled by the in-process runs; batch sizes the worker forms in between compile on first use, inside the
 measured frames); only the smoke run goes through the server's own `--compile` warm-up (at its default
 frame size).
