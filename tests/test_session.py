@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -293,10 +294,12 @@ def test_compile_step_is_one_per_model_and_picks_the_device_mode(model):
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", [
     "aot_eager",
-    pytest.param("inductor", marks=pytest.mark.xfail(
+    pytest.param("inductor", marks=[pytest.mark.skipif(
+        not os.environ.get("XSV_TEST_INDUCTOR"),
+        reason="a CPU inductor compile takes 10+ minutes on 2 cores: XSV_TEST_INDUCTOR=1 runs it"), pytest.mark.xfail(
         reason="CPU inductor: on the old cache code pose_enc drifted up to 1.6e-2 from eager over 5 frames while "
                "depth/points matched to 1e-7 (aot_eager: exact); on the graph-break-free cache frames 0-2 match to "
-               "1.4e-6 (16-bit), the camera-trunk prune frames are unchecked under inductor; open", strict=False)),
+               "1.4e-6 (16-bit), the camera-trunk prune frames are unchecked under inductor; open", strict=False)]),
 ])
 def test_compiled_step_matches_eager_on_cpu(backend):
     """torch.compile of the step of a bounded INT4 cache on CPU: one bucket (1 session, 28x42), frames
