@@ -10,7 +10,7 @@ Loopback servers in this process (tiny reference model, CPU, float32, xstream ca
    set to one 4-bit session), invalid (a SessionOpen without a frame size),
    grpc_concurrency (`--silent` streams that never send a SessionOpen).
 2. Health under `--silent` silent streams: every Check's latency on the probe-only --health-port
-   and on the main port, while all stream slots are held; then a real session is admitted.
+   and on the main port, while the silent streams hold what they can; then a real session is admitted.
 3. Frame latency with `--sessions` sessions x --max-batch-size 8: every session streams
    `--frames` frames in lock step (the next frame after the previous result); latency = result
    received - frame sent, client side. Then the fair-rounds figure at steady load: every session
@@ -235,7 +235,10 @@ def main(argv=None) -> int:
     from xstreamvggt_server.status import retry_after_seconds
 
     codes = Counter(c.code().name + (" +RetryInfo" if retry_after_seconds(c) is not None else "") for c in refused)
-    n_concurrency = int(server.metrics.admission_rejections.labels(reason="grpc_concurrency")._value.get())
+    # the unopened-stream cap (--max-unopened-streams) usually bites before the stream slots do
+    by_reason = {r: int(server.metrics.admission_rejections.labels(reason=r)._value.get())
+                 for r in ("unopened", "grpc_concurrency")}
+    silent_held = args.silent - len(refused)
     for h, c in zip(holds, calls, strict=True):
         h.release.set()
         c.cancel()
@@ -246,8 +249,8 @@ def main(argv=None) -> int:
     hold.release.set()
     if _call is not None:
         _call.cancel()
-    rows.append([f"grpc_concurrency: {args.silent} silent streams ({slots} slots)", args.silent,
-                 args.silent - len(refused), f"grpc_concurrency {n_concurrency}",
+    rows.append([f"silent streams: {args.silent} ({slots} stream slots, unopened cap {server.cfg.unopened_limit})",
+                 args.silent, silent_held, ", ".join(f"{r} {n}" for r, n in by_reason.items()),
                  ", ".join(f"{c} x{n}" for c, n in codes.items())])
     probes["health port"].close()
     channel.close()
@@ -381,7 +384,7 @@ def main(argv=None) -> int:
         "",
         f"After the silent streams were cancelled a real session was: {after}.",
         "",
-        f"## Health latency (ms) under {args.silent} silent streams (all {slots} stream slots held)",
+        f"## Health latency (ms) under {args.silent} silent streams ({silent_held} held open at once)",
         "",
         table(["probe target", "checks", "p50", "p99", "max"],
               [lat_row(name, xs) for name, xs in latencies.items()]),
