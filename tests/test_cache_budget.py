@@ -41,12 +41,33 @@ def test_int4_by_hand():
     assert b.parts["global.key_scales"] == L * 2 * H * groups * D * 2
     assert b.parts["global.value_scales"] == L * 2 * H * S * 1 * 2
     assert b.parts["global.key_residual"] == L * H * 63 * D * 2
+    assert b.parts["global.value_residual"] == L * H * 63 * D * 2  # the residual tokens' values
     assert b.parts["workspace"] == 2 * H * (S + 1041) * D * 2
     assert sum(b.parts.values()) == b.total_bytes
     fp16 = cache_budget(BIG, CacheConfig("xstream", 2048, kv_bits=16), TPF)
     glob16 = fp16.parts["global.kv"]
     glob4 = sum(v for k, v in b.parts.items() if k.startswith("global.")) + b.parts["workspace"]
     assert 3.5 < glob16 / glob4 < 4.5
+
+
+def test_exact_special_tokens_by_hand():
+    """5 special tokens (camera + 4 registers) per frame, one frame's worth per 1041 arena tokens:
+    ceil(S / 1041) frames, K and V in fp16, plus a one-byte flag per arena slot."""
+    on = CacheConfig("xstream", 2048, kv_bits=4, group_size=64, full_precision_special=True)
+    b = cache_budget(BIG, on, TPF)
+    S, H, D, L = 2082, 16, 64, 24
+    assert BIG.num_special_tokens == 5
+    assert b.parts["global.special_kv"] == L * 2 * H * (5 * 2) * D * 2
+    assert b.parts["global.special_index"] == L * S
+    off = cache_budget(BIG, CacheConfig("xstream", 2048, kv_bits=4, group_size=64, full_precision_special=False), TPF)
+    assert "global.special_kv" not in off.parts
+    assert b.total_bytes - off.total_bytes == b.parts["global.special_kv"] + b.parts["global.special_index"]
+    big = cache_budget(BIG, CacheConfig("xstream", 8192, kv_bits=4, full_precision_special=True), TPF)
+    assert big.parts["global.special_kv"] == L * 2 * H * (5 * 8) * D * 2  # ceil(8192 / 1041) = 8 frames
+    # the camera trunk has no special tokens, even quantized
+    cam = cache_budget(BIG, CacheConfig("xstream", 2048, kv_bits=4, quantize_camera=True,
+                                        full_precision_special=True), TPF)
+    assert "camera.special_kv" not in cam.parts and "camera.key_codes" in cam.parts
 
 
 def test_full_needs_max_frames_and_grows_linearly():

@@ -20,9 +20,9 @@ def kv(n, seed):
     return torch.randn(1, H, n, D, generator=g), torch.randn(1, H, n, D, generator=g)
 
 
-def packed(bits=4, group=16, policy=None):
+def packed(bits=4, group=16, policy=None, **kw):
     ws = Workspace("cpu", torch.float32)
-    return PolicyCache(policy or FullPolicy(), PackedStorage("cpu", torch.float32, bits, group, ws)), ws
+    return PolicyCache(policy or FullPolicy(), PackedStorage("cpu", torch.float32, bits, group, ws, **kw)), ws
 
 
 def test_dense_window_and_prune():
@@ -44,8 +44,9 @@ def test_dense_window_and_prune():
     assert torch.equal(K[:, :, :4], k0) and torch.equal(K[:, :, 4:8], k2)
 
 
-def test_packed_window_matches_independent_quantization():
-    c, _ = packed(bits=4, group=16)
+@pytest.mark.parametrize("value_residual", [False, True])
+def test_packed_window_matches_independent_quantization(value_residual):
+    c, _ = packed(bits=4, group=16, value_residual=value_residual)
     k0, v0 = kv(40, 0)  # 2 full key groups + 8 residual tokens
     K, V = c.update(k0, v0)
     assert torch.equal(K, k0) and torch.equal(V, v0)  # the current frame at full precision
@@ -58,7 +59,11 @@ def test_packed_window_matches_independent_quantization():
         assert torch.equal(K[0, :, 16 * g:16 * g + 16], quant.dequantize(codes, s, z, torch.float32))
     assert torch.equal(K[0, :, 32:40], k0[0, :, 32:40])  # residual: full precision
     codes, s, z = quant.quantize(v0[0].reshape(H, 40, 4, 16), 4, dim=-1)
-    assert torch.equal(V[0, :, :40], quant.dequantize(codes, s, z, torch.float32).reshape(H, 40, D))
+    deq = quant.dequantize(codes, s, z, torch.float32).reshape(H, 40, D)
+    if value_residual:  # the residual tokens' values stay exact too (KIVI); the others are quantized
+        assert torch.equal(V[0, :, :32], deq[:, :32]) and torch.equal(V[0, :, 32:40], v0[0, :, 32:40])
+    else:
+        assert torch.equal(V[0, :, :40], deq)
     assert torch.equal(K[:, :, 40:], k1) and torch.equal(V[:, :, 40:], v1)
     c.after_attention(k1)
     st = c.storage
@@ -156,8 +161,9 @@ def test_nbytes_is_the_tensors_and_matches_sizing():
         c.update(k, v)
         c.after_attention(k)
     st = c.storage
-    parts = packed_parts(H, D, st.cap, 4, 16, 4)
+    parts = packed_parts(H, D, st.cap, 4, 16, 4, value_residual=True)
     assert c.nbytes() == sum(parts.values())
+    assert parts["value_residual"] == parts["key_residual"] == H * 15 * D * 4
     assert parts["key_codes"] == H * 120 * D // 2
     assert ws.nbytes() == 2 * H * 120 * D * 4  # last window: 80 stored + 40 new
 
@@ -217,3 +223,60 @@ def test_config_validation():
         CacheConfig(kv_bits=16, fake_quant=True)
     with pytest.raises(ValueError):
         build_stream_cache(ModelConfig.preset("tiny"), CacheConfig(kv_bits=4, group_size=48))
+
+
+def test_special_tokens_are_stored_exactly_and_counted():
+    """The first `num_special` tokens of each update (a frame's camera + registers) read back
+    bit-identical to the unquantized K/V frame after frame, through pruning and key-group merges;
+    frame 0's and the newest frame's always have a slot; the bytes are the sizing formula's."""
+    n, ns, G = 11, 5, 8  # frames smaller than two groups: merges happen
+    c, ws = packed(bits=4, group=G, policy=RandomPolicy(40, seed=1), num_special=ns)
+    st = c.storage
+    orig: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    ids: list[int] = []
+    checked, overflowed = 0, False
+    for f in range(40):
+        k, v = kv(n, 100 + f)
+        K, V = c.update(k, v)
+        if ids:
+            flags = st.spflag[:len(ids)].tolist()
+            specials = [i for i, tok in enumerate(ids) if tok % n < ns]
+            assert all(ids[i] % n < ns for i, fl in enumerate(flags) if fl), "a flagged slot is not a special"
+            overflowed |= len(specials) > st.spcap
+            assert all(flags[i] for i in specials[:ns]) and all(flags[i] for i in specials[-ns:])
+            if not overflowed:
+                assert all(flags[i] for i in specials)
+            for i, fl in enumerate(flags):
+                if fl:
+                    ko, vo = orig[ids[i]]
+                    assert torch.equal(K[0, :, i], ko) and torch.equal(V[0, :, i], vo), f"token {ids[i]} frame {f}"
+                    checked += 1
+        for j in range(n):
+            orig[f * n + j] = (k[0, :, j].clone(), v[0, :, j].clone())
+        window = ids + list(range(f * n, f * n + n))
+        before = c.prune_count
+        c.after_attention(k)
+        ids = [window[i] for i in c.last_prune.kept.tolist()] if c.prune_count > before else window
+    assert checked > 400 and st.requant_events > 0  # merges happened beside the exact specials
+    assert st.spcap == ns * 4  # ceil(40 / 11) frames' worth
+    parts = packed_parts(H, D, st.cap, 4, G, 4, tokens_per_update=n, num_special=ns, value_residual=True)
+    assert parts["special_kv"] == 2 * H * st.spcap * D * 4 and parts["special_index"] == st.cap
+    assert c.nbytes() == sum(parts.values())
+
+
+def test_special_tokens_stay_out_of_their_key_group_range():
+    """An outlier special token does not widen the quantization range of the patch keys beside it."""
+    n, ns = 16, 5
+    k, v = kv(n, 7)
+    k[0, :, :ns] = 1000.0  # outlier camera/register keys
+    errs = {}
+    for exact in (0, ns):
+        c, _ = packed(bits=4, group=16, num_special=exact)
+        c.update(k, v)
+        c.after_attention(k)  # one full key group of 16: quantized now
+        K, V = c.update(*kv(n, 8))
+        errs[exact] = float((K[0, :, ns:n] - k[0, :, ns:n]).abs().max())
+        if exact:
+            assert torch.equal(K[0, :, :ns], k[0, :, :ns]) and torch.equal(V[0, :, :ns], v[0, :, :ns])
+        c.after_attention(K[:, :, -n:])
+    assert errs[ns] < 0.5 and errs[0] > 2  # without: a step of ~67, the patch keys all decode to ~0

@@ -12,7 +12,8 @@ tokens and a window of S + n rows once, at the first update; `full` grows both g
 
 - dense (16-bit): K and V of the window: 2 H rows D dtype_bytes;
 - packed (b bits, group G): `sizing.packed_parts(H, D, S, b, G, dtype_bytes)` (codes, float16
-  scales/zeros for max_key_groups(S, G) key groups, the key residual, the group index); plus one
+  scales/zeros for max_key_groups(S, G) key groups, the key residual, the group index; global
+  layers also their full-precision special tokens, `sizing.special_capacity`); plus one
   dequantization workspace per stream, 2 H rows D dtype_bytes for its largest packed layer.
 
 With `max_frames=None` (bounded policies only) the bound holds for a stream of any length; with
@@ -66,7 +67,8 @@ def cache_budget(model_cfg: ModelConfig, cache_cfg: CacheConfig, tokens_per_fram
     workspace = 0
     policy = policy_spec(cache_cfg.policy)
 
-    def add(kind: str, layers: int, heads: int, head_dim: int, n: int, per_frame: int, quantized: bool) -> None:
+    def add(kind: str, layers: int, heads: int, head_dim: int, n: int, per_frame: int, quantized: bool,
+            num_special: int = 0) -> None:
         nonlocal workspace
         if layers == 0:
             return
@@ -74,13 +76,13 @@ def cache_budget(model_cfg: ModelConfig, cache_cfg: CacheConfig, tokens_per_fram
         cap = layer_capacity(cache_cfg.policy, cache_cfg.max_tokens, n, u)
         bound = policy.max_stored(cache_cfg.max_tokens, n)
         tokens[kind] = bound if u is None else policy.stored_after(cache_cfg.max_tokens, n, u)  # type: ignore[assignment]
-        spec = storage_spec(cache_cfg, quantized)
+        spec = storage_spec(cache_cfg, quantized, num_special)
         for name, b in spec.parts(heads, head_dim, cap, dtype_bytes).items():
             parts[f"{kind}.{name}"] = layers * b
         workspace = max(workspace, spec.workspace_bytes(heads, head_dim, cap, dtype_bytes))
 
     agg = model_cfg.aggregator
-    add("global", agg.depth, agg.num_heads, agg.head_dim, tokens_per_frame, 1, True)
+    add("global", agg.depth, agg.num_heads, agg.head_dim, tokens_per_frame, 1, True, model_cfg.num_special_tokens)
     cam = model_cfg.camera_head
     if cam is not None:
         add("camera", cam.trunk_depth, cam.num_heads, cam.head_dim, 1, cam.num_iterations,

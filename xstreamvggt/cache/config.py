@@ -21,6 +21,12 @@ class CacheConfig:
         values: G consecutive channels per token).
     quantize_camera: also quantize the camera-head trunk caches (off by default).
     seed: RNG seed of the `random` policy.
+    value_residual: packed storage keeps the values of the newest (< G) tokens, whose keys wait
+        in the full-precision key residual, at full precision too (KIVI's residual); counted
+        in the budget.
+    full_precision_special: packed storage keeps each frame's special tokens (camera +
+        registers) in the model dtype instead of quantizing them (and leaves them out of
+        their key group's min/max); counted in the budget.
     fake_quant: test-only; instead of storing codes, quantize-and-dequantize the whole
         cache every frame exactly like the official code (no memory saved).
     """
@@ -33,6 +39,8 @@ class CacheConfig:
     quantize_camera: bool = False
     seed: int = 0
     fake_quant: bool = False
+    value_residual: bool = True
+    full_precision_special: bool = True
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:

@@ -11,7 +11,7 @@ from .base import StreamCache
 from .config import CacheConfig
 from .layer import PolicyCache
 from .policy import make_policy
-from .specs import storage_kind
+from .specs import special_tokens_kept, storage_kind
 from .storage import STORAGES, Storage, Workspace
 
 
@@ -32,9 +32,10 @@ class CompressedStreamCache(StreamCache):
             self.workspace.reset()
 
 
-def _storage(cache_cfg: CacheConfig, quantized: bool, ws: Workspace, device, dtype) -> Storage:
+def _storage(cache_cfg: CacheConfig, quantized: bool, ws: Workspace, device, dtype, num_special: int = 0) -> Storage:
     """The layer's storage, of the kind `specs.storage_kind` gives (the budget asks the same rule)."""
-    return STORAGES[storage_kind(cache_cfg, quantized)].build(cache_cfg, device, dtype, ws)
+    return STORAGES[storage_kind(cache_cfg, quantized)].build(cache_cfg, device, dtype, ws,
+                                                              special_tokens_kept(cache_cfg, num_special))
 
 
 def build_stream_cache(model_cfg: ModelConfig, cache_cfg: CacheConfig,
@@ -60,14 +61,14 @@ def build_stream_cache(model_cfg: ModelConfig, cache_cfg: CacheConfig,
                 raise ValueError(f"fake_quant needs head_dim {d} to be a multiple of group_size {cache_cfg.group_size}")
     ws = Workspace(device, dtype)
 
-    def layer(quantized: bool, index: int) -> PolicyCache:
+    def layer(quantized: bool, index: int, num_special: int = 0) -> PolicyCache:
         policy = make_policy(cache_cfg.policy, cache_cfg.max_tokens, cache_cfg.pool_size,
                              model_cfg.num_special_tokens, cache_cfg.seed + index)
-        return PolicyCache(policy, _storage(cache_cfg, quantized, ws, device, dtype))
+        return PolicyCache(policy, _storage(cache_cfg, quantized, ws, device, dtype, num_special))
 
     n_cam = model_cfg.camera_head.trunk_depth if model_cfg.camera_head else 0
     return CompressedStreamCache(
-        global_layers=[layer(True, i) for i in range(agg.depth)],
+        global_layers=[layer(True, i, model_cfg.num_special_tokens) for i in range(agg.depth)],
         camera_layers=[layer(cache_cfg.quantize_camera, agg.depth + i) for i in range(n_cam)],
         workspace=ws,
     )

@@ -98,10 +98,11 @@ def policy_spec(name: str) -> PolicySpec:
 @dataclass(frozen=True)
 class LayerCapacity:
     """What one layer's storage is sized for: `tokens` of arena (stored tokens) and `rows` of
-    attention window (stored + current update)."""
+    attention window (stored + current update); `update`: tokens per update (n)."""
 
     tokens: int
     rows: int
+    update: int = 0
 
 
 class StorageSpec:
@@ -137,14 +138,19 @@ class SimulatedQuantSpec(DenseSpec):
 
 @dataclass(frozen=True)
 class PackedSpec(StorageSpec):
-    """Bit-packed codes + float16 scales (`sizing.packed_parts`) and a dense window workspace."""
+    """Bit-packed codes + float16 scales (`sizing.packed_parts`) and a dense window workspace.
+    `num_special`: the first tokens of each update kept at full precision (global layers: camera +
+    registers; 0: none); `value_residual`: the key residual's tokens keep their values exact too."""
 
     bits: int = 4
     group_size: int = 64
+    num_special: int = 0
+    value_residual: bool = True
     kind: str = "packed"
 
     def parts(self, heads, head_dim, cap, dtype_bytes):
-        return packed_parts(heads, head_dim, cap.tokens, self.bits, self.group_size, dtype_bytes)
+        return packed_parts(heads, head_dim, cap.tokens, self.bits, self.group_size, dtype_bytes,
+                            cap.update, self.num_special, self.value_residual)
 
     def workspace_bytes(self, heads, head_dim, cap, dtype_bytes):
         return dense_bytes(heads, head_dim, cap.rows, dtype_bytes)
@@ -163,10 +169,21 @@ def storage_kind(cache_cfg: CacheConfig, quantized: bool) -> str:
     return "simulated" if cache_cfg.fake_quant else "packed"
 
 
-def storage_spec(cache_cfg: CacheConfig, quantized: bool) -> StorageSpec:
+def special_tokens_kept(cache_cfg: CacheConfig, num_special: int) -> int:
+    """Special tokens per update a packed layer keeps at full precision: the model's
+    `num_special` (camera + registers) for a global layer when `cache_cfg.full_precision_special`,
+    else 0. The camera trunk has none (pass 0)."""
+    return num_special if cache_cfg.full_precision_special else 0
+
+
+def storage_spec(cache_cfg: CacheConfig, quantized: bool, num_special: int = 0) -> StorageSpec:
+    """The layer's storage spec; `num_special`: the layer's special tokens per update (global: the
+    model's camera + register count, camera trunk: 0)."""
     kind = storage_kind(cache_cfg, quantized)
     if kind == "packed":
-        return PackedSpec(bits=cache_cfg.kv_bits, group_size=cache_cfg.group_size)
+        return PackedSpec(bits=cache_cfg.kv_bits, group_size=cache_cfg.group_size,
+                          num_special=special_tokens_kept(cache_cfg, num_special),
+                          value_residual=cache_cfg.value_residual)
     return STORAGE_SPECS[kind]()
 
 
@@ -175,11 +192,11 @@ def layer_capacity(policy: str, max_tokens: int, n_new: int, updates: int | None
     length, bounded policies only): a bounded layer holds its final size from the first update on."""
     spec = policy_spec(policy)
     if updates == 0:
-        return LayerCapacity(0, 0)
+        return LayerCapacity(0, 0, n_new)
     s = spec.max_stored(max_tokens, n_new)
     if s is not None:
-        return LayerCapacity(s, s + n_new)
+        return LayerCapacity(s, s + n_new, n_new)
     if updates is None:
         raise ValueError("the full cache grows without bound: give max_frames")
     cap = unbounded_capacity(n_new, updates)
-    return LayerCapacity(cap, cap)
+    return LayerCapacity(cap, cap, n_new)

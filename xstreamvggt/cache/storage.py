@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from . import quant
-from .sizing import check_packable, max_key_groups, value_group
+from .sizing import check_packable, max_key_groups, special_capacity, value_group
 from .specs import grown_capacity
 
 if TYPE_CHECKING:
@@ -82,8 +82,9 @@ class Storage:
 
     @classmethod
     def build(cls, cache_cfg: CacheConfig, device: torch.device | str, dtype: torch.dtype,
-              workspace: Workspace) -> Storage:
-        """The storage from the cache settings (each kind takes the ones it uses)."""
+              workspace: Workspace, num_special: int = 0) -> Storage:
+        """The storage from the cache settings (each kind takes the ones it uses). `num_special`:
+        full-precision special tokens at the start of each update (`specs.special_tokens_kept`)."""
         raise NotImplementedError
 
     def window(self, k: Tensor, v: Tensor, bound: int | None = None) -> tuple[Tensor, Tensor]:
@@ -130,7 +131,7 @@ class DenseStorage(Storage):
         self.reset()
 
     @classmethod
-    def build(cls, cache_cfg, device, dtype, workspace):
+    def build(cls, cache_cfg, device, dtype, workspace, num_special=0):
         return cls(device, dtype)
 
     def reset(self) -> None:
@@ -191,7 +192,7 @@ class SimulatedQuantStorage(DenseStorage):
         self._fq: tuple[Tensor, Tensor] | None = None
 
     @classmethod
-    def build(cls, cache_cfg, device, dtype, workspace):
+    def build(cls, cache_cfg, device, dtype, workspace, num_special=0):
         return cls(device, dtype, cache_cfg.kv_bits, cache_cfg.group_size)
 
     def _fake(self) -> tuple[Tensor, Tensor]:
@@ -221,7 +222,9 @@ class PackedStorage(Storage):
     for at most M = max_key_groups(S, G) groups). New keys wait in a full-precision residual
     (< G tokens, the newest ones) until G of them fill a group, so no group's min/max ever sees
     padding. Values: per token over groups of Gv = min(G, D) channels, quantized as soon as
-    they are stored.
+    they are stored; with `value_residual` (default) the residual tokens' values also stay at full
+    precision (`vres`, beside `kres`), as in KIVI, so a token is read back exactly until its key group
+    fills (the codes are written anyway and read once it leaves the residual).
 
     Each token is quantized once, from full precision, when stored. Pruning removes code rows
     but leaves the survivors' codes and their group's scale/zero untouched: a group may end up
@@ -242,19 +245,33 @@ class PackedStorage(Storage):
     and masks; the merge loop runs a fixed (G - 1 + N) // G times per update, each pass a no-op
     when no merge is needed. `requant_events`, `tokens_stored`, `max_generation`, `groups`,
     `nres` and `num_quantized` report the state (reading them syncs; they are for tests).
+
+    Special tokens (`num_special` > 0, global layers): the first `num_special` tokens of each
+    update (a frame's camera + register tokens, which the camera head reads and every query
+    attends to) are kept bit-exact in the model dtype, `spk`/`spv` `[H, C, D]` in token order,
+    for C = `sizing.special_capacity` of them; `spflag[s]` marks an arena slot whose K/V are
+    read from there. Their codes are still written (values as usual, keys with their group's
+    scale) but never read, and they are left out of their key group's min/max (and of a merge's),
+    so an outlier special token does not widen the range of the patch tokens beside it. A special
+    token stored while all C slots are taken (possible only when pruning keeps more than a
+    frame's worth of specials per frame's worth of arena) is quantized like any other token.
     """
 
-    def __init__(self, device, dtype, bits: int, group_size: int, workspace: Workspace) -> None:
+    def __init__(self, device, dtype, bits: int, group_size: int, workspace: Workspace,
+                 num_special: int = 0, value_residual: bool = True) -> None:
         if bits not in (2, 4, 8):
             raise ValueError(f"packed storage supports 2, 4 or 8 bits, got {bits}")
         self.device, self.dtype = torch.device(device), dtype
         self.bits, self.G = bits, group_size
+        self.num_special = num_special
+        self.value_residual = value_residual
         self.ws = workspace
         self.reset()
 
     @classmethod
-    def build(cls, cache_cfg, device, dtype, workspace):
-        return cls(device, dtype, cache_cfg.kv_bits, cache_cfg.group_size, workspace)
+    def build(cls, cache_cfg, device, dtype, workspace, num_special=0):
+        return cls(device, dtype, cache_cfg.kv_bits, cache_cfg.group_size, workspace, num_special,
+                   cache_cfg.value_residual)
 
     # ---- state
     def reset(self) -> None:
@@ -262,12 +279,17 @@ class PackedStorage(Storage):
         self.kscale: Tensor | None = None
         self.kzero: Tensor | None = None
         self.kres: Tensor | None = None
+        self.vres: Tensor | None = None  # [H, R, D] model dtype: values of the key residual's tokens
         self.vcodes: Tensor | None = None
         self.vscale: Tensor | None = None
         self.vzero: Tensor | None = None
         self.gid: Tensor | None = None   # [S] int64 key group of each arena slot
         self.gtab: Tensor | None = None  # [2, M] int64 size, generation of each key group
         self.ctr: Tensor | None = None   # [4] int64 quantized tokens, groups, re-quantized tokens, max gen
+        self.spk: Tensor | None = None   # [H, C, D] model dtype: full-precision special keys, token order
+        self.spv: Tensor | None = None   # [H, C, D] model dtype: their values
+        self.spflag: Tensor | None = None  # [S] bool: the slot's K/V are in spk/spv (False past num_tokens)
+        self.spcap = 0                   # C, special-token slots
         self.cap = 0                     # token capacity of the arenas
         self._wcap = 0                   # window rows the workspace is sized for
         self.num_tokens = 0              # stored tokens (quantized keys + residual)
@@ -286,7 +308,7 @@ class PackedStorage(Storage):
 
     def _tensors(self) -> tuple[Tensor | None, ...]:
         return (self.kcodes, self.kscale, self.kzero, self.kres, self.gid, self.gtab, self.ctr,
-                self.vcodes, self.vscale, self.vzero)
+                self.vcodes, self.vscale, self.vzero, self.vres, self.spk, self.spv, self.spflag)
 
     def nbytes(self):
         return sum(t.numel() * t.element_size() for t in self._tensors() if t is not None)
@@ -311,6 +333,11 @@ class PackedStorage(Storage):
         return self.gtab[0, :self._counter(1)].tolist()
 
     @property
+    def num_special_stored(self) -> int:
+        """Stored tokens held at full precision in `spk`/`spv`."""
+        return 0 if self.spflag is None else int(self.spflag[:self.num_tokens].sum())
+
+    @property
     def requant_events(self) -> int:
         return self._counter(2)
 
@@ -328,8 +355,9 @@ class PackedStorage(Storage):
                              self.vzero[:, :t, :, None], torch.float32)
         return x.view(h, t, d)
 
-    def _ensure_capacity(self, tokens: int, bound: int | None) -> None:
-        """Arenas for `tokens` tokens: a bounded layer allocates `bound` once, `full` grows x1.5."""
+    def _ensure_capacity(self, tokens: int, bound: int | None, n: int) -> None:
+        """Arenas for `tokens` tokens (`n` per update): a bounded layer allocates `bound` once,
+        `full` grows x1.5."""
         if tokens <= self.cap:
             return
         cap = _capacity(self.cap, tokens, bound, 0)
@@ -344,10 +372,18 @@ class PackedStorage(Storage):
         self.kscale = _resized(self.kscale, m, 1, lambda r: (h, r, d), dev, f16)
         self.kzero = _resized(self.kzero, m, 1, lambda r: (h, r, d), dev, f16)
         self.kres = _resized(self.kres, min(G - 1, cap), 1, lambda r: (h, r, d), dev, self.dtype)
+        if self.value_residual:
+            self.vres = _resized(self.vres, min(G - 1, cap), 1, lambda r: (h, r, d), dev, self.dtype)
         self.gid = _resized(self.gid, cap, 0, lambda r: (r,), dev, i64)
         self.gtab = _resized(self.gtab, m, 1, lambda r: (2, r), dev, i64)
         if self.ctr is None:
             self.ctr = torch.zeros(4, device=dev, dtype=i64)
+        if self.num_special:
+            c = special_capacity(cap, n, self.num_special)
+            self.spk = _resized(self.spk, c, 1, lambda r: (h, r, d), dev, self.dtype)
+            self.spv = _resized(self.spv, c, 1, lambda r: (h, r, d), dev, self.dtype)
+            self.spflag = _resized(self.spflag, cap, 0, lambda r: (r,), dev, torch.bool)
+            self.spcap = c
         self.cap = cap
 
     # ---- the three steps
@@ -358,7 +394,7 @@ class PackedStorage(Storage):
             value_group(d, self.G)
             self._h, self._d = h, d
         t = self.num_tokens
-        self._ensure_capacity(t + n if bound is None else min(t + n, bound), bound)
+        self._ensure_capacity(t + n if bound is None else min(t + n, bound), bound, n)
         self._wcap = _capacity(self._wcap, t + n, bound, n)
         K, V = self.ws.acquire(self, h, t + n, d, self._wcap)
         if t:
@@ -369,14 +405,29 @@ class PackedStorage(Storage):
             keys = quant.dequantize(quant.unpack(self.kcodes[:, :t], self.bits), self.kscale.index_select(1, gid),
                                     self.kzero.index_select(1, gid), torch.float32)
             slots = self._range(t)
-            residual = self.kres.index_select(1, (slots - nq).clamp(0, self.kres.shape[1] - 1))
-            K[0, :, :t] = torch.where((slots < nq)[None, :, None], keys, residual)
-            V[0, :, :t] = self._dequant_values(t)
+            rslot = (slots - nq).clamp(0, self.kres.shape[1] - 1)
+            quantized = (slots < nq)[None, :, None]
+            K[0, :, :t] = torch.where(quantized, keys, self.kres.index_select(1, rslot))
+            values = self._dequant_values(t)
+            if self.vres is not None:
+                values = torch.where(quantized, values, self.vres.index_select(1, rslot))
+            V[0, :, :t] = values
+            if self.spcap:
+                self._read_special(K, V, t)
         K[0, :, t:] = k[0]
         V[0, :, t:] = v[0]
         self._n = n
         self._win = (K, V)
         return K, V
+
+    def _read_special(self, K: Tensor, V: Tensor, t: int) -> None:
+        """Overwrite the window rows of the full-precision special tokens with their exact K/V."""
+        assert self.spflag is not None and self.spk is not None and self.spv is not None
+        flag = self.spflag[:t]
+        idx = (torch.cumsum(flag, 0) - 1).clamp(0, self.spcap - 1)  # slot -> its row of spk/spv
+        m = flag[None, :, None]
+        K[0, :, :t] = torch.where(m, self.spk.index_select(1, idx), K[0, :, :t])
+        V[0, :, :t] = torch.where(m, self.spv.index_select(1, idx), V[0, :, :t])
 
     def policy_keys(self):
         assert self._win is not None
@@ -410,14 +461,21 @@ class PackedStorage(Storage):
         if m == 0:
             self.gtab.zero_()
             self._c[0], self._c[1] = self._c[0] * 0, self._c[1] * 0
+            if self.spflag is not None:
+                self.spflag.zero_()
             self.num_tokens = 0
             return
+        if self.spcap:
+            self._evict_special(old)
         nq = self._c[0]
         is_q = old < nq  # sorted: the quantized survivors come first, then the residual ones
         nq2 = is_q.sum()
         # the residual survivors, old[nq2:], keep their order at the front of the residual
         src = old.index_select(0, (nq2 + self._range(R)).clamp(max=m - 1))
-        self.kres.copy_(self.kres.index_select(1, (src - nq).clamp(0, R - 1)))
+        rsrc = (src - nq).clamp(0, R - 1)
+        self.kres.copy_(self.kres.index_select(1, rsrc))
+        if self.vres is not None:
+            self.vres.copy_(self.vres.index_select(1, rsrc))
         self.kcodes[:, :m] = self.kcodes.index_select(1, old)
         g_old = self.gid.index_select(0, old)
         # groups that lost every member leave the table; the others keep their order
@@ -437,6 +495,35 @@ class PackedStorage(Storage):
         self._c[0], self._c[1] = nq2, ng2
         self.num_tokens = m
 
+    def _evict_special(self, old: Tensor) -> None:
+        """Compact `spk`/`spv` to the surviving special tokens (token order) and move the flags
+        with their slots."""
+        assert self.spflag is not None and self.spk is not None and self.spv is not None
+        m, C = old.numel(), self.spcap
+        idx = torch.cumsum(self.spflag, 0) - 1  # slot -> its row of spk/spv (where flagged)
+        kept = self.spflag.index_select(0, old)  # [m]
+        # the survivors' positions in `old`, flagged ones first (in order), padded to C rows
+        first = torch.sort(kept.logical_not().to(torch.int32), stable=True).indices
+        src = idx.index_select(0, old.index_select(0, first.index_select(0, self._range(C).clamp(max=m - 1))))
+        src = src.clamp(0, C - 1)  # rows past the survivors hold garbage, never read
+        self.spk.copy_(self.spk.index_select(1, src))
+        self.spv.copy_(self.spv.index_select(1, src))
+        self.spflag[:m] = kept
+        self.spflag[m:] = False
+
+    def _append_special(self, k: Tensor, v: Tensor, t: int) -> None:
+        """Give the update's special tokens (its first `num_special`) free full-precision slots,
+        in order, while there are any; flag their arena slots t, t + 1, ..."""
+        assert self.spflag is not None and self.spk is not None and self.spv is not None
+        ns, C = min(self.num_special, k.shape[1]), self.spcap
+        used = self.spflag[:t].sum()
+        rel = self._range(C) - used
+        put = ((rel >= 0) & (rel < ns))[None, :, None]
+        rel = rel.clamp(0, ns - 1)
+        self.spk.copy_(torch.where(put, k[:, :ns].to(self.dtype).index_select(1, rel), self.spk))
+        self.spv.copy_(torch.where(put, v[:, :ns].to(self.dtype).index_select(1, rel), self.spv))
+        self.spflag[t:t + ns] = self._range(ns) < C - used
+
     # ---- append: values now, keys in whole groups of G (the rest waits in the residual)
     def _append(self, k: Tensor, v: Tensor) -> None:
         assert self.kcodes is not None and self.kscale is not None and self.kzero is not None
@@ -450,6 +537,8 @@ class PackedStorage(Storage):
         self.vcodes[:, t:t + n] = quant.pack(codes.view(h, n, d), bits)
         self.vscale[:, t:t + n] = scale[..., 0]
         self.vzero[:, t:t + n] = zero[..., 0]
+        if self.spcap:
+            self._append_special(k, v, t)
 
         # pending keys: the residual's nres valid rows, then the new ones, moved to the front
         R = self.kres.shape[1]
@@ -457,8 +546,9 @@ class PackedStorage(Storage):
         nres = t - nq
         P = R + n
         j = self._range(P)
-        pending = torch.cat([self.kres, k.to(self.dtype)], dim=1)
-        pending = pending.index_select(1, torch.where(j < nres, j, j - nres + R).clamp(max=P - 1))
+        order = torch.where(j < nres, j, j - nres + R).clamp(max=P - 1)
+        pending = torch.cat([self.kres, k.to(self.dtype)], dim=1).index_select(1, order)
+        pending_v = None if self.vres is None else torch.cat([self.vres, v.to(self.dtype)], dim=1).index_select(1, order)
         f = (nres + n) // G  # whole groups to quantize now (device); at most P // G
         fmax = P // G
         first: Tensor | int = 0  # pending rows quantized now
@@ -468,6 +558,10 @@ class PackedStorage(Storage):
                 self._merge_one(self._c[1] + f > M)
             ng = self._c[1]
             blocks = pending[:, :fmax * G].reshape(h, fmax, G, d)
+            if self.spcap:
+                assert self.spflag is not None
+                exact = self.spflag.index_select(0, (nq + self._range(fmax * G)).clamp(max=self.cap - 1))
+                blocks = _fill_non_members(blocks, exact.logical_not().view(1, fmax, G, 1), dim=2)
             codes, scale, zero = quant.quantize(blocks, bits, dim=2)
             packed = quant.pack(codes.reshape(h, fmax * G, d), bits)
             rel = self._range(self.cap) - nq
@@ -483,7 +577,10 @@ class PackedStorage(Storage):
             self.gtab = torch.stack([torch.where(new, G, self.gtab[0]), torch.where(new, 0, self.gtab[1])])
             first = f * G
             nq, ng = nq + first, ng + f
-        self.kres.copy_(pending.index_select(1, (first + self._range(R)).clamp(max=P - 1)))
+        rest = (first + self._range(R)).clamp(max=P - 1)
+        self.kres.copy_(pending.index_select(1, rest))
+        if self.vres is not None and pending_v is not None:
+            self.vres.copy_(pending_v.index_select(1, rest))
         self._c[0], self._c[1] = nq, ng
         self.num_tokens = t + n
         self.tokens_stored += n
@@ -517,9 +614,14 @@ class PackedStorage(Storage):
         old_codes = self.kcodes.index_select(1, rows)
         x = quant.dequantize(quant.unpack(old_codes, self.bits), self.kscale.index_select(1, gid),
                              self.kzero.index_select(1, gid), torch.float32)
-        x = torch.where(member[None, :, None], x, x[:, :1])  # non-members repeat a member: same min/max
-        codes, scale, zero = quant.quantize(x, self.bits, dim=1)
         write = (member & do)[None, :, None]
+        if self.spcap:
+            assert self.spflag is not None
+            member = member & self.spflag.index_select(0, rows).logical_not()  # exact specials: no say
+            x = _fill_non_members(x, member[None, :, None], dim=1)
+        else:
+            x = torch.where(member[None, :, None], x, x[:, :1])  # non-members repeat a member: same min/max
+        codes, scale, zero = quant.quantize(x, self.bits, dim=1)
         self.kcodes.index_copy_(1, rows, torch.where(write, quant.pack(codes, self.bits), old_codes))
         # the table: entry `best` becomes the merged group, the ones after it move down by one
         src = (a + (a > best).long()).clamp(max=M - 1)
@@ -533,6 +635,14 @@ class PackedStorage(Storage):
         self._c[1] = ng - do.long()
         self._c[2] = self._c[2] + torch.where(do, size, 0)
         self._c[3] = torch.where(do, torch.maximum(self._c[3], g_new), self._c[3])
+
+
+def _fill_non_members(x: Tensor, member: Tensor, dim: int) -> Tensor:
+    """`x` with non-members replaced by the members' minimum along `dim` (0 where a group has no
+    member), so a min/max quantizer over `dim` sees exactly the members' range."""
+    lo = torch.where(member, x, torch.inf).amin(dim=dim, keepdim=True)
+    lo = torch.where(torch.isfinite(lo), lo, 0)
+    return torch.where(member, x, lo)
 
 
 # The storage registry: kind (specs.storage_kind) -> class.
