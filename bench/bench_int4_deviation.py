@@ -4,9 +4,12 @@ For each group size G (16, 32, 64) streams the frames through the `xstream` poli
 compares each output with the unquantized (16-bit storage) pruned run of the same frames: the relative
 L2 ||x - x_prune|| / ||x_prune|| over all frames, for
 
-- `packed, all quantized`: `PackedStorage` with `full_precision_special=False` (before the change);
-- `packed, exact specials`: `PackedStorage` as shipped (each frame's camera + register tokens kept
-  bit-exact in the model dtype and left out of their key group's min/max);
+- `packed, before`: `PackedStorage` before this change (`value_residual=False`);
+- `packed, + value residual (default)`: the values of the key residual's tokens (the newest < G)
+  kept exact too, as KIVI does;
+- `packed, + exact specials`: each frame's camera + register tokens kept bit-exact in the model dtype
+  and left out of their key group's min/max (`full_precision_special=True`), without the value
+  residual; `packed, + both`: both;
 - `official sim.`: `SimulatedQuantStorage` (the official code's fake quantization, re-applied to the
   whole cache every frame).
 
@@ -46,9 +49,9 @@ OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc
 GROUPS = (16, 32, 64)
 VARIANTS = {  # label -> CacheConfig overrides
     "packed, before": {"full_precision_special": False, "value_residual": False},
-    "packed, + value residual": {"full_precision_special": False},
-    "packed, + exact specials": {"value_residual": False},
-    "packed, both (default)": {},
+    "packed, + value residual (default)": {"full_precision_special": False, "value_residual": True},
+    "packed, + exact specials": {"full_precision_special": True, "value_residual": False},
+    "packed, + both": {"full_precision_special": True, "value_residual": True},
     "official sim.": {"fake_quant": True},
 }
 OURS = [v for v in VARIANTS if v != "official sim."]
@@ -116,18 +119,27 @@ def main() -> None:
 
     cfg = model.cfg
     m1b = ModelConfig.preset("streamvggt-1b")
-    parts = cache_budget(m1b, CacheConfig(), m1b.tokens_per_frame(392, 518)).parts
-    cost = (f"\nCost of the exact specials for streamvggt-1b at 518x392, L_max 2048, INT4 G = 64 (fp16): "
-            f"global.special_kv {parts['global.special_kv']:,} B + global.special_index "
-            f"{parts['global.special_index']:,} B per session.\n")
+    tpf = m1b.tokens_per_frame(392, 518)
+    parts = cache_budget(m1b, CacheConfig(full_precision_special=True), tpf).parts
+    cost = ("\nByte cost per session for streamvggt-1b at 518x392, L_max 2048, INT4 G = 64, fp16 (`xstreamvggt budget`): "
+            f"value residual `global.value_residual` {parts['global.value_residual']:,} B; exact specials "
+            f"`global.special_kv` {parts['global.special_kv']:,} B + `global.special_index` "
+            f"{parts['global.special_index']:,} B.\n")
     text = "\n".join([
         "# Real INT4 vs the official simulation: deviation of every output",
         "",
-        "Relative L2 of each output vs the unquantized (16-bit storage) `xstream` run of the same frames, over",
-        f"all frames; float32, CPU, tiny reference weights ({cfg.aggregator.depth} global layers). `packed, all "
-        "quantized`: the packed storage before this change; `packed, exact specials`: each frame's camera + "
-        "register tokens kept exact (the default); `official sim.`: the official fake quantization. Last "
-        "column: ours / official per output, in the column order.",
+        "Relative L2 (||x - x_16bit|| / ||x_16bit|| over all frames) of each output vs the unquantized",
+        "(16-bit storage) `xstream` run of the same frames; float32, CPU, tiny reference weights",
+        f"({cfg.aggregator.depth} global layers). Storages:",
+        "",
+        "- `packed, before`: the packed INT4 storage before this change (values quantized as soon as stored);",
+        "- `packed, + value residual (default)`: the values of the newest (< G) tokens, whose keys wait in the",
+        "  full-precision key residual, stay exact too (KIVI's residual);",
+        "- `packed, + exact specials`: each frame's camera + register tokens kept bit-exact and left out of",
+        "  their key group's min/max (`full_precision_special=True`), no value residual; `+ both`: both;",
+        "- `official sim.`: the official fake quantization (`fake_quant=True`), re-applied every frame.",
+        "",
+        "Last column: ours / official per output, in the column order.",
         "",
         table(header, rows),
         "",

@@ -140,3 +140,23 @@ def test_real_int4_no_worse_than_official_simulation(model, images, tiny_dir, gr
     print("\n".join(report))
     st = s.cache.global_layers[0].storage
     assert st.requant_events <= st.tokens_stored
+
+
+def rel_l2(a, ref):
+    a = np.asarray(a).reshape(np.shape(ref))
+    return float(np.linalg.norm(a - ref) / np.linalg.norm(ref))
+
+
+@pytest.mark.slow
+def test_real_int4_pose_below_official_simulation_at_g64(model, images):
+    """Relative L2 vs the unquantized pruned run of the same frames (bench/results/int4_deviation.md):
+    the packed INT4 storage as configured by default (value residual) deviates on every output at most
+    0.8x as much as the official simulation at G = 64 (measured: 0.54 worst, pose_enc 0.42), and on
+    pose_enc at most 0.6x. Deterministic: fixed fixture, weights and settings."""
+    base, *_ = run(model, images, CacheConfig("xstream", 100, 16, kv_bits=16))
+    ours, *_ = run(model, images, CacheConfig("xstream", 100, 16, kv_bits=4, group_size=64))
+    sim, *_ = run(model, images, CacheConfig("xstream", 100, 16, kv_bits=4, group_size=64, fake_quant=True))
+    ratio = {k: rel_l2(ours[k], base[k]) / rel_l2(sim[k], base[k]) for k in OUTPUTS}
+    print({k: round(r, 3) for k, r in ratio.items()})
+    assert ratio["pose_enc"] <= 0.6, ratio
+    assert all(r <= 0.8 for r in ratio.values()), ratio

@@ -26,7 +26,8 @@ class CacheConfig:
         in the budget.
     full_precision_special: packed storage keeps each frame's special tokens (camera +
         registers) in the model dtype instead of quantizing them (and leaves them out of
-        their key group's min/max); counted in the budget.
+        their key group's min/max); counted in the budget. Off by default: no measured gain
+        with the tiny reference weights (bench/results/int4_deviation.md, docs/cache.md).
     fake_quant: test-only; instead of storing codes, quantize-and-dequantize the whole
         cache every frame exactly like the official code (no memory saved).
     """
@@ -40,7 +41,7 @@ class CacheConfig:
     seed: int = 0
     fake_quant: bool = False
     value_residual: bool = True
-    full_precision_special: bool = True
+    full_precision_special: bool = False
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
