@@ -33,8 +33,9 @@ def _steady(model, cfg: CacheConfig, batch: int = 2):
 
 
 CONFIGS = [CacheConfig("xstream", 24, 16, kv_bits=4, group_size=16),
+           CacheConfig("xstream", 24, 16, kv_bits=4, group_size=16, full_precision_special=True),
            CacheConfig("xstream", 24, 16, kv_bits=16)]
-IDS = ["int4-packed", "16-bit"]
+IDS = ["int4-packed", "int4-packed-exact-specials", "16-bit"]
 
 
 @pytest.mark.parametrize("cfg", CONFIGS, ids=IDS)

@@ -37,16 +37,24 @@ CONFIGS = [
     pytest.param(CacheConfig("sliding", 50, kv_bits=2, group_size=32), marks=pytest.mark.slow),
     pytest.param(CacheConfig("xstream", 64, 16, kv_bits=16), marks=pytest.mark.slow),
     pytest.param(CacheConfig("random", 80, kv_bits=8, group_size=16, seed=3), marks=pytest.mark.slow),
+    # exact special tokens (5 per 11-token frame) in the budget, bounded and growing; no value residual
+    pytest.param(CacheConfig("xstream", 64, 16, kv_bits=4, group_size=16, full_precision_special=True),
+                 marks=pytest.mark.slow),
+    pytest.param(CacheConfig("full", kv_bits=4, group_size=16, full_precision_special=True, quantize_camera=True),
+                 marks=pytest.mark.slow),
+    pytest.param(CacheConfig("xstream", 64, 16, kv_bits=4, group_size=16, value_residual=False),
+                 marks=pytest.mark.slow),
 ]
 
 
 @pytest.mark.parametrize("cfg", CONFIGS, ids=lambda c: f"{c.policy}-L{c.max_tokens}-b{c.kv_bits}"
-                         + ("-cam" if c.quantize_camera else ""))
+                         + ("-cam" if c.quantize_camera else "") + ("-sp" if c.full_precision_special else "")
+                         + ("" if c.value_residual else "-novr"))
 def test_bytes_follow_budget_every_frame(model, cfg):
     from xstreamvggt.session import StreamingSession
 
     tpf = model.cfg.tokens_per_frame(H, W)
-    bound = cache_budget(model.cfg, cfg, tpf, dtype_bytes=4).total_bytes
+    bound = cache_budget(model.cfg, cfg, tpf, dtype_bytes=4).total_bytes if cfg.bounded else None
     s = StreamingSession(model, cfg)
     g = torch.Generator().manual_seed(1)
     frames = torch.rand(FRAMES, 3, H, W, generator=g)
@@ -56,7 +64,9 @@ def test_bytes_follow_budget_every_frame(model, cfg):
             exact = cache_budget(model.cfg, cfg, tpf, dtype_bytes=4, max_frames=f + 1).total_bytes
             assert r.cache_bytes == s.cache.nbytes()
             assert r.cache_bytes == exact, f"frame {f}: measured {r.cache_bytes} != formula {exact}"
-            assert r.cache_bytes <= bound
+            assert bound is None or r.cache_bytes <= bound
+    if not cfg.bounded:
+        return  # `full` grows: no bound to reach
     # once full, the session holds exactly what the server reserves
     assert r.cache_bytes == bound
     assert max(r.cache_len_global) <= max(cfg.max_tokens, 2 * tpf)
