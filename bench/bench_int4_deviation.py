@@ -33,14 +33,14 @@ import torch
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-from _report import table, write  # noqa: E402
+from xstreamvggt.cache import CacheConfig, cache_budget
+from xstreamvggt.config import ModelConfig
+from xstreamvggt.preprocess import preprocess_image
+from xstreamvggt.session import StreamingSession
+from xstreamvggt.weights import load_model
 
-from xstreamvggt.cache import CacheConfig, cache_budget  # noqa: E402
-from xstreamvggt.config import ModelConfig  # noqa: E402
-from xstreamvggt.preprocess import preprocess_image  # noqa: E402
-from xstreamvggt.session import StreamingSession  # noqa: E402
-from xstreamvggt.weights import load_model  # noqa: E402
+from _machine import machine
+from _report import table, write
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 TINY = SHARED / "reference" / "tiny"
@@ -121,7 +121,8 @@ def main() -> None:
     m1b = ModelConfig.preset("streamvggt-1b")
     tpf = m1b.tokens_per_frame(392, 518)
     parts = cache_budget(m1b, CacheConfig(full_precision_special=True), tpf).parts
-    cost = ("\nByte cost per session for streamvggt-1b at 518x392, L_max 2048, INT4 G = 64, fp16 (`xstreamvggt budget`): "
+    cost = ("\nByte cost per session for streamvggt-1b at 518x392, L_max 2048, INT4 G = 64, fp16 "
+            "(`xstreamvggt budget`): "
             f"value residual `global.value_residual` {parts['global.value_residual']:,} B; exact specials "
             f"`global.special_kv` {parts['global.special_kv']:,} B + `global.special_index` "
             f"{parts['global.special_index']:,} B.\n")

@@ -548,7 +548,9 @@ class PackedStorage(Storage):
         j = self._range(P)
         order = torch.where(j < nres, j, j - nres + R).clamp(max=P - 1)
         pending = torch.cat([self.kres, k.to(self.dtype)], dim=1).index_select(1, order)
-        pending_v = None if self.vres is None else torch.cat([self.vres, v.to(self.dtype)], dim=1).index_select(1, order)
+        pending_v = None
+        if self.vres is not None:
+            pending_v = torch.cat([self.vres, v.to(self.dtype)], dim=1).index_select(1, order)
         f = (nres + n) // G  # whole groups to quantize now (device); at most P // G
         fmax = P // G
         first: Tensor | int = 0  # pending rows quantized now
