@@ -117,6 +117,25 @@ def test_real_caches_of_the_big_model_match_the_budget():
     assert sc.nbytes() == bound.total_bytes
 
 
+def test_quantized_camera_workspace_is_the_budget_from_frame_one():
+    """With `quantize_camera` the camera trunk's window (2049 rows x 128) is the largest workspace user:
+    the shared workspace takes that size at the first frame, as the budget says."""
+    cfg = CacheConfig("xstream", 2048, 16, kv_bits=4, group_size=64, quantize_camera=True)
+    sc = build_stream_cache(BIG, cfg, "cpu", torch.float16)
+    k = torch.zeros(1, 16, TPF, 64, dtype=torch.float16)
+    for layer in sc.global_layers:
+        layer.update(k, k)
+        layer.after_attention(k)
+    kc = torch.zeros(1, 16, 1, 128, dtype=torch.float16)
+    for layer in sc.camera_layers:
+        for _ in range(4):
+            layer.update(kc, kc)
+            layer.after_attention(kc)
+    b = cache_budget(BIG, cfg, TPF, 2, max_frames=1)
+    assert b.parts["workspace"] == 2 * 16 * 2049 * 128 * 2
+    assert sc.nbytes() == b.total_bytes
+
+
 def test_cli_text_and_json(capsys):
     args = ["budget", "--preset", "streamvggt-1b", "--height", "392", "--width", "518", "--cache", "xstream",
             "--cache-tokens", "2048", "--kv-bits", "4"]

@@ -57,8 +57,9 @@ class Workspace:
                                "before the next layer's update")
         n = heads * rows * head_dim
         cap = heads * max(rows, capacity_rows or 0) * head_dim
-        if self.buf is None or self.buf.numel() < 2 * n:
-            # grow to the owner's capacity; the old contents are not needed
+        if self.buf is None or self.buf.numel() < 2 * cap:
+            # grow to the owner's capacity at once (not only when its rows outgrow the buffer), so the
+            # bytes equal the budget's workspace from the first frame; the old contents are not needed
             self.buf = None
             self.buf = torch.empty(2 * cap, device=self.device, dtype=self.dtype)
         self.owner = owner
