@@ -41,12 +41,33 @@ def test_int4_by_hand():
     assert b.parts["global.key_scales"] == L * 2 * H * groups * D * 2
     assert b.parts["global.value_scales"] == L * 2 * H * S * 1 * 2
     assert b.parts["global.key_residual"] == L * H * 63 * D * 2
+    assert b.parts["global.value_residual"] == L * H * 63 * D * 2  # the residual tokens' values
     assert b.parts["workspace"] == 2 * H * (S + 1041) * D * 2
     assert sum(b.parts.values()) == b.total_bytes
     fp16 = cache_budget(BIG, CacheConfig("xstream", 2048, kv_bits=16), TPF)
     glob16 = fp16.parts["global.kv"]
     glob4 = sum(v for k, v in b.parts.items() if k.startswith("global.")) + b.parts["workspace"]
     assert 3.5 < glob16 / glob4 < 4.5
+
+
+def test_exact_special_tokens_by_hand():
+    """5 special tokens (camera + 4 registers) per frame, one frame's worth per 1041 arena tokens:
+    ceil(S / 1041) frames, K and V in fp16, plus a one-byte flag per arena slot."""
+    on = CacheConfig("xstream", 2048, kv_bits=4, group_size=64, full_precision_special=True)
+    b = cache_budget(BIG, on, TPF)
+    S, H, D, L = 2082, 16, 64, 24
+    assert BIG.num_special_tokens == 5
+    assert b.parts["global.special_kv"] == L * 2 * H * (5 * 2) * D * 2
+    assert b.parts["global.special_index"] == L * S
+    off = cache_budget(BIG, CacheConfig("xstream", 2048, kv_bits=4, group_size=64, full_precision_special=False), TPF)
+    assert "global.special_kv" not in off.parts
+    assert b.total_bytes - off.total_bytes == b.parts["global.special_kv"] + b.parts["global.special_index"]
+    big = cache_budget(BIG, CacheConfig("xstream", 8192, kv_bits=4, full_precision_special=True), TPF)
+    assert big.parts["global.special_kv"] == L * 2 * H * (5 * 8) * D * 2  # ceil(8192 / 1041) = 8 frames
+    # the camera trunk has no special tokens, even quantized
+    cam = cache_budget(BIG, CacheConfig("xstream", 2048, kv_bits=4, quantize_camera=True,
+                                        full_precision_special=True), TPF)
+    assert "camera.special_kv" not in cam.parts and "camera.key_codes" in cam.parts
 
 
 def test_full_needs_max_frames_and_grows_linearly():
@@ -94,6 +115,25 @@ def test_real_caches_of_the_big_model_match_the_budget():
     assert glob == sum(v for k, v in bound.parts.items() if not k.startswith("camera"))  # globals full
     # static shapes: every buffer, the camera trunk's too, has its final size from the first frame
     assert sc.nbytes() == bound.total_bytes
+
+
+def test_quantized_camera_workspace_is_the_budget_from_frame_one():
+    """With `quantize_camera` the camera trunk's window (2049 rows x 128) is the largest workspace user:
+    the shared workspace takes that size at the first frame, as the budget says."""
+    cfg = CacheConfig("xstream", 2048, 16, kv_bits=4, group_size=64, quantize_camera=True)
+    sc = build_stream_cache(BIG, cfg, "cpu", torch.float16)
+    k = torch.zeros(1, 16, TPF, 64, dtype=torch.float16)
+    for layer in sc.global_layers:
+        layer.update(k, k)
+        layer.after_attention(k)
+    kc = torch.zeros(1, 16, 1, 128, dtype=torch.float16)
+    for layer in sc.camera_layers:
+        for _ in range(4):
+            layer.update(kc, kc)
+            layer.after_attention(kc)
+    b = cache_budget(BIG, cfg, TPF, 2, max_frames=1)
+    assert b.parts["workspace"] == 2 * 16 * 2049 * 128 * 2
+    assert sc.nbytes() == b.total_bytes
 
 
 def test_cli_text_and_json(capsys):
