@@ -29,6 +29,8 @@ CONFIGS = [
     pytest.param(CacheConfig("sliding", 50, kv_bits=2, group_size=32), marks=SLOW),
     pytest.param(CacheConfig("sliding", 50, kv_bits=8, group_size=16), marks=SLOW),
     pytest.param(CacheConfig("xstream", 64, 16, kv_bits=4, group_size=16, fake_quant=True), marks=SLOW),
+    pytest.param(CacheConfig("xstream", 64, 16, kv_bits=4, group_size=16, full_precision_special=True,
+                             value_residual=False), marks=SLOW),
 ]
 
 
@@ -47,7 +49,8 @@ def _outputs(r) -> list[np.ndarray]:
 
 
 def _id(c) -> str:
-    return f"{c.policy}-{c.kv_bits}b{'-cam' if c.quantize_camera else ''}{'-fake' if c.fake_quant else ''}"
+    return (f"{c.policy}-{c.kv_bits}b{'-cam' if c.quantize_camera else ''}{'-fake' if c.fake_quant else ''}"
+            f"{'-special' if c.full_precision_special else ''}{'' if c.value_residual else '-novres'}")
 
 
 @pytest.mark.parametrize("cfg", CONFIGS, ids=[_id(c.values[0] if hasattr(c, "values") else c) for c in CONFIGS])
