@@ -271,6 +271,26 @@ def test_budget_cli_sessions_fit_on_80_gib():
     assert 400 < k < 600  # the 1B model at 518x392, xstream INT4 L_max 2048, bf16 (not ~68 as before)
 
 
+def test_budget_cli_counts_the_weights_as_a_server_loads_them():
+    def fit(dtype_bytes: int) -> dict:
+        out = subprocess.run([sys.executable, "-m", "xstreamvggt", "budget", "--capacity", "80GiB", "--json",
+                              "--dtype-bytes", str(dtype_bytes)], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        return json.loads(out.stdout)
+
+    from xstreamvggt.config import ModelConfig
+    from xstreamvggt.model.streamvggt import build_model
+    from xstreamvggt.precision import cast_model, weight_bytes
+
+    half, full = fit(2), fit(4)
+    model = build_model(ModelConfig.preset("streamvggt-1b").with_(track_head=None), meta=True)
+    buffers = sum(b.numel() * b.element_size() for b in model.buffers())  # normalisation constants
+    assert full["weights_bytes"] == sum(weight_bytes(model).values()) + buffers  # float32: 4 bytes a parameter
+    # bfloat16: the aggregator's matmul weights in 16 bits, the rest float32 (xstreamvggt.precision)
+    half_bytes = sum(weight_bytes(cast_model(model, "bfloat16")).values()) + buffers
+    assert half["weights_bytes"] == half_bytes < full["weights_bytes"]
+
+
 def test_budget_cli_bad_capacity_is_one_line():
     out = subprocess.run([sys.executable, "-m", "xstreamvggt", "budget", "--capacity", "lots"],
                          capture_output=True, text=True, timeout=120)

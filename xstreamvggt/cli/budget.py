@@ -44,6 +44,7 @@ def _fit(args: argparse.Namespace, model_cfg, cache_cfg) -> dict:
     """sessions_fit on a CUDA server of `--capacity` bytes serving sessions of this configuration
     with this configuration as its default (imports torch and the server's sizing)."""
     from xstreamvggt.model.streamvggt import build_model
+    from xstreamvggt.precision import cast_model
     from xstreamvggt_server.config import ServerConfig
     from xstreamvggt_server.sizing import estimate_batch_workspace, session_reservation, sessions_fit
 
@@ -60,7 +61,8 @@ def _fit(args: argparse.Namespace, model_cfg, cache_cfg) -> dict:
     dtype = "float32" if args.dtype_bytes == 4 else "bfloat16"
     server = ServerConfig(dtype=dtype, default_cache=cache_cfg, default_target_size=args.slot_size,
                           max_batch_size=args.max_batch_size, max_full_frames=args.max_frames or 1)
-    model = build_model(model_cfg.with_(track_head=None), meta=True)  # shapes only: the serving model's bytes
+    # shapes only, stored as a server loads them (`--dtype bfloat16`: the aggregator's matmul weights in 16 bits)
+    model = cast_model(build_model(model_cfg.with_(track_head=None), meta=True), dtype)
     weights = sum(t.numel() * t.element_size() for t in (*model.parameters(), *model.buffers()))
     workspace = estimate_batch_workspace(model_cfg, server)
     one = session_reservation(model_cfg, cache_cfg, (args.height, args.width), args.dtype_bytes, args.max_frames,
