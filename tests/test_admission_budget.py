@@ -98,6 +98,7 @@ def test_capacity_below_weights_and_workspace_is_a_clear_error(model):
             pass
 
 
+@pytest.mark.slow
 def test_a_full_batch_stays_within_the_reservation(model):
     """Allocations tracked by torch.profiler(profile_memory=True): the CPU allocator reports every
     allocation and free as a `[memory]` event; their running sum is the live bytes, its maximum
@@ -259,6 +260,7 @@ def test_server_session_bytes_cap_defaults_to_a_quarter(model):
         channel.close()
 
 
+@pytest.mark.slow
 # ---------------------------------------------------------------- CLI
 def test_budget_cli_sessions_fit_on_80_gib():
     out = subprocess.run([sys.executable, "-m", "xstreamvggt", "budget", "--capacity", "80GiB", "--json"],
@@ -271,6 +273,7 @@ def test_budget_cli_sessions_fit_on_80_gib():
     assert 400 < k < 600  # the 1B model at 518x392, xstream INT4 L_max 2048, bf16 (not ~68 as before)
 
 
+@pytest.mark.slow
 def test_budget_cli_counts_the_weights_as_a_server_loads_them():
     def fit(dtype_bytes: int) -> dict:
         out = subprocess.run([sys.executable, "-m", "xstreamvggt", "budget", "--capacity", "80GiB", "--json",
@@ -291,6 +294,7 @@ def test_budget_cli_counts_the_weights_as_a_server_loads_them():
     assert half["weights_bytes"] == half_bytes < full["weights_bytes"]
 
 
+@pytest.mark.slow
 def test_budget_cli_bad_capacity_is_one_line():
     out = subprocess.run([sys.executable, "-m", "xstreamvggt", "budget", "--capacity", "lots"],
                          capture_output=True, text=True, timeout=120)

@@ -32,9 +32,11 @@ def _steady(model, cfg: CacheConfig, batch: int = 2):
     return caches, torch.rand(batch, 3, H, W, generator=g)
 
 
+# the fast lane keeps the packed INT4 cache (the storage with the most device-side bookkeeping)
 CONFIGS = [CacheConfig("xstream", 24, 16, kv_bits=4, group_size=16),
-           CacheConfig("xstream", 24, 16, kv_bits=4, group_size=16, full_precision_special=True),
-           CacheConfig("xstream", 24, 16, kv_bits=16)]
+           pytest.param(CacheConfig("xstream", 24, 16, kv_bits=4, group_size=16, full_precision_special=True),
+                        marks=pytest.mark.slow),
+           pytest.param(CacheConfig("xstream", 24, 16, kv_bits=16), marks=pytest.mark.slow)]
 IDS = ["int4-packed", "int4-packed-exact-specials", "16-bit"]
 
 

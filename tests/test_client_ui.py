@@ -182,6 +182,7 @@ def test_page_streams_the_photos_and_shows_the_cloud_and_depth(tmp_path):
                 ui.wait()
 
 
+@pytest.mark.slow
 def test_ui_without_gradio_or_with_a_bad_port_is_one_line(monkeypatch, capsys):
     from xstreamvggt.cli import main
 

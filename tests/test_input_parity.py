@@ -129,6 +129,7 @@ SIZE = 126
 OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc", "extrinsic", "intrinsic", "images")
 
 
+@pytest.mark.slow
 def test_streamed_photos_give_exactly_what_reconstruct_gives(tmp_path, tiny_dir):
     from test_client_e2e import start_server
 

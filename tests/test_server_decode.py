@@ -208,6 +208,7 @@ def test_concurrent_big_decodes_never_exceed_the_pool(model, monkeypatch):
         assert [m.result.sequence_number for m in msgs if m.WhichOneof("kind") == "result"] == list(range(frames))
 
 
+@pytest.mark.slow
 def test_slow_decode_is_not_client_idleness(model, monkeypatch):
     """A frame whose decode outlasts --idle-timeout several times over: the session is not ended
     as idle (decoding is the server's time), the frame gets its result and the close is clean."""

@@ -75,6 +75,7 @@ class HealthProbe:
         self.channel.close()
 
 
+@pytest.mark.slow
 def test_200_silent_streams_never_starve_health(model):
     from xstreamvggt_server.status import retry_after_seconds
 

@@ -58,6 +58,7 @@ def test_stream_writes_what_it_received_when_the_server_is_killed(tmp_path, caps
         assert len(z["depth"]) == summary["frames"]
 
 
+@pytest.mark.slow
 def test_stream_writes_what_it_received_when_the_source_fails(tmp_path, capsys):
     """A folder whose last image has another size: the source fails after 30 frames, the session is
     cancelled, and the results that came back before are written."""

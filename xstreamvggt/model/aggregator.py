@@ -94,7 +94,7 @@ class Aggregator(nn.Module):
         first step, so that a compiled step finds them instead of creating them (one recompile less)."""
         if self.rope is None:
             return
-        head_dim = self.frame_blocks[0].attn.head_dim
+        head_dim = self.cfg.aggregator.embed_dim // self.cfg.aggregator.num_heads  # the blocks' attention head size
         grid = GridPositions(height // self.patch_size, width // self.patch_size, self.patch_start_idx)
         self.rope.prepare(grid, head_dim, self.camera_token.device, self.camera_token.dtype)
 
