@@ -46,7 +46,7 @@ def building_run(server, tmp_path_factory):
 
 
 def _expected_cloud_size(arrays, percentile: float, voxel: float) -> int:
-    conf, pts = arrays["world_points_conf"], arrays["world_points"].astype(np.float64)
+    conf, pts = arrays["world_points_conf"].astype(np.float64), arrays["world_points"].astype(np.float64)
     keep = conf >= np.percentile(conf, percentile)
     keep &= np.isfinite(pts).all(-1)
     return len({tuple(c) for c in np.floor(pts[keep] / voxel).astype(np.int64)})
@@ -118,7 +118,7 @@ def test_building_depth_pngs(building_run):
     arrays = np.load(run / "results.npz")
     pngs = sorted((run / "depth").glob("*.png"))
     assert [p.name for p in pngs] == [f"{i}.png" for i in range(9)]
-    conf = arrays["depth_conf"]
+    conf = arrays["depth_conf"].astype(np.float64)  # the sinks compare in float64 (confidence_mask)
     valid = conf >= np.percentile(conf, 20)
     for i in range(9):
         im = Image.open(run / "depth" / f"{i}.png")
