@@ -22,6 +22,7 @@ from xstreamvggt_client.cli_options import (
     bearer_token,
     cache_config_from_args,
     cache_settings_from_args,
+    run_command,
     size_from_args,
 )
 from xstreamvggt_client.images import PATCH_SIZE
@@ -356,18 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """The `xstreamvggt-client` command: a CLIError is one line on stderr and exit status 2."""
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    try:
-        return int(args.func(args) or 0)
-    except CLIError as e:
-        print(f"{parser.prog} {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    return run_command(parser, argv, parser.prog)
 
 
 if __name__ == "__main__":

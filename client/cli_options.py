@@ -11,6 +11,8 @@ Torch-free (this module ships in the client distribution).
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -19,7 +21,7 @@ from xstreamvggt_client.images import INPUT_MODES as RESIZE_MODES, PATCH_SIZE
 
 __all__ = ["ADD", "CACHE_FLAGS", "KV_BITS", "POLICIES", "RESIZE_MODES", "SIZE_HELP", "ArgparseAdder", "CLIError",
            "HelpFormatter", "add_cache_options", "add_resize_options", "add_size_option", "bearer_token",
-           "cache_config_from_args", "cache_settings_from_args", "default_kv_bits", "size_from_args"]
+           "cache_config_from_args", "cache_settings_from_args", "default_kv_bits", "run_command", "size_from_args"]
 
 
 class CLIError(Exception):
@@ -151,3 +153,31 @@ def bearer_token(token: str | None, token_file: str | None, file_flag: str) -> s
         return Path(token_file).read_text().strip()
     except OSError as e:
         raise CLIError(f"cannot read {file_flag}: {e}") from None
+
+
+def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str) -> int:
+    """Parse `argv` and run the chosen subcommand's `func`: the exit status, with a CLIError as one line
+    on stderr (status 2), Ctrl-C as 130 and a closed stdout (`... | head -1`) as 141, never a traceback."""
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except CLIError as e:
+        print(f"{prog} {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # the reader left: nothing to report
+        _silence_stdout()
+        return 141
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so that Python's exit flush does not raise a second BrokenPipeError."""
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass

@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-from xstreamvggt_client.cli_options import CLIError  # one class: client code raises it too
+from xstreamvggt_client.cli_options import CLIError, run_command  # one class: client code raises it too
 
 __all__ = ["CLIError", "SUBCOMMANDS", "build_parser", "main"]
 
@@ -37,32 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    try:
-        return int(args.func(args) or 0)
-    except CLIError as e:
-        print(f"xstreamvggt {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # e.g. `xstreamvggt budget | head -1`: the reader left, nothing to report
-        _silence_stdout()
-        return 141
-
-
-def _silence_stdout() -> None:
-    """Point stdout at /dev/null so that Python's exit flush does not raise a second BrokenPipeError."""
-    import os
-
-    try:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-    except (OSError, ValueError):
-        pass
+    return run_command(build_parser(), argv, "xstreamvggt")
 
 
 if __name__ == "__main__":
