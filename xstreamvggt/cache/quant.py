@@ -45,21 +45,32 @@ def quantize(x: Tensor, bits: int, dim: int, clamp_zero: bool = False) -> tuple[
     (float16, `x`'s shape with `dim` kept as size 1). Computed in float32. clamp_zero: clamp
     the zero point to [0, 2^b - 1] like the official code (default: to +-2048, see above).
     """
-    levels = (1 << bits) - 1
     xf = _as(x, torch.float32)
-    lo = xf.amin(dim=dim, keepdim=True)
-    hi = xf.amax(dim=dim, keepdim=True)
+    scale16, zero16 = scale_zero(xf.amin(dim=dim, keepdim=True), xf.amax(dim=dim, keepdim=True), bits, clamp_zero)
+    return encode(xf, scale16, zero16, bits), scale16, zero16
+
+
+def scale_zero(lo: Tensor, hi: Tensor, bits: int, clamp_zero: bool = False) -> tuple[Tensor, Tensor]:
+    """The (scale, zero) pair, float16, of groups whose float32 minimum is `lo` and maximum `hi`
+    (any matching shapes): the formula above, the scale rounded up to a float16."""
+    levels = (1 << bits) - 1
     scale = ((hi - lo) / levels).clamp_min(_FP16_MIN_SCALE)
     scale16 = scale.half()
     # round up to the next representable float16 where the cast rounded down
     # (positive float16: the next value up is the next bit pattern; works on every device)
     low = scale16.float() < scale
     scale16 = torch.where(low, (scale16.view(torch.int16) + 1).view(torch.float16), scale16)
-    scale = scale16.float()
-    zero = torch.round(-lo / scale)
+    zero = torch.round(-lo / scale16.float())
     zero = zero.clamp_(0, levels) if clamp_zero else zero.clamp_(-_ZERO_LIMIT, _ZERO_LIMIT)
-    codes = (torch.round(xf / scale) + zero).clamp_(0, levels).to(torch.uint8)
-    return codes, scale16, zero.half()
+    return scale16, zero.half()
+
+
+def encode(x: Tensor, scale: Tensor, zero: Tensor, bits: int) -> Tensor:
+    """Codes (uint8) of float `x` under float16 `scale`, `zero` (broadcasting):
+    `clamp(round(x / scale) + zero, 0, 2^b - 1)`, computed in float32."""
+    levels = (1 << bits) - 1
+    xf = _as(x, torch.float32)
+    return (torch.round(xf / _as(scale, torch.float32)) + _as(zero, torch.float32)).clamp_(0, levels).to(torch.uint8)
 
 
 def dequantize(codes: Tensor, scale: Tensor, zero: Tensor, dtype: torch.dtype) -> Tensor:

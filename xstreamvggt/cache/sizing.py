@@ -27,10 +27,9 @@ FLAG_BYTES = 1      # bool entries of the special-token flags
 def max_key_groups(tokens: int, group_size: int) -> int:
     """Most key groups `tokens` quantized keys can occupy under the storage's merge rule.
 
-    The storage merges neighbouring groups only while their combined size is <= G, and
-    keeps merging until every neighbouring pair holds more than G tokens, which allows
-    at most 2 * floor(T / (G + 1)) + 1 groups for T tokens (pairs (1,2), (3,4), ... each
-    hold >= G + 1 tokens).
+    The storage merges runs of neighbouring groups of combined size <= G (`key_groups`); once
+    every neighbouring pair holds more than G tokens there are at most 2 * floor(T / (G + 1)) + 1
+    groups for T tokens (pairs (1,2), (3,4), ... each hold >= G + 1 tokens).
     """
     if tokens <= 0:
         return 0

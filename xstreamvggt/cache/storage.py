@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from . import quant
+from . import key_groups, quant
 from .sizing import check_packable, max_key_groups, special_capacity, value_group
 from .specs import grown_capacity
 from .state import Stateful
@@ -246,21 +246,21 @@ class PackedStorage(Storage):
     Each token is quantized once, from full precision, when stored. Pruning removes code rows
     but leaves the survivors' codes and their group's scale/zero untouched: a group may end up
     with fewer than G members, and nothing is re-quantized. Re-quantization happens only in one
-    case: when the key-group table would exceed its fixed capacity M, neighbouring groups with
-    combined size <= G are merged: their tokens are dequantized and quantized again with the
-    merged group's min/max. Among mergeable pairs the one whose tokens have been re-quantized
-    the fewest times goes first (then the smaller, then the earlier). Bound: every merge removes
-    one group and every group is created holding G fresh tokens, so merges <= (tokens stored) / G
-    and re-quantizations of tokens <= tokens stored: on average at most one per stored token
-    over the whole stream (the official simulation re-quantizes every token every frame). A
-    mergeable pair always exists when one is needed (see `sizing.max_key_groups`).
+    case: when the key-group table would exceed its fixed capacity M, runs of neighbouring groups
+    with combined size <= G are merged: their tokens are dequantized and quantized again with the
+    merged group's min/max. Only as many runs as needed are merged, those whose tokens have been
+    re-quantized the fewest times first (then the smaller, then the earlier); `key_groups` states
+    the rule and why room always exists. Bound: every merge of k groups removes k - 1 and
+    re-quantizes <= G tokens, and every group is created holding G fresh tokens, so re-quantizations
+    of tokens <= tokens stored: on average at most one per stored token over the whole stream
+    (the official simulation re-quantizes every token every frame).
 
     Device-resident bookkeeping (no host round trip per update): the arena slot order is the
     token order, quantized keys first, then the residual; `gid[s]` is the key group of slot s,
     `gtab` `[2, M]` the size and generation of each group, `ctr` = (quantized tokens, groups,
     re-quantized tokens, max generation). Eviction and merges are fixed-shape gathers, scatters
-    and masks; the merge loop runs a fixed (G - 1 + N) // G times per update, each pass a no-op
-    when no merge is needed. `requant_events`, `tokens_stored`, `max_generation`, `groups`,
+    and masks; the merges of an update are one fixed-shape pass (a no-op when none is needed), whatever
+    their number. `requant_events`, `tokens_stored`, `max_generation`, `groups`,
     `nres` and `num_quantized` report the state (reading them syncs; they are for tests).
 
     Special tokens (`num_special` > 0, global layers): the first `num_special` tokens of each
@@ -580,8 +580,7 @@ class PackedStorage(Storage):
         first: Tensor | int = 0  # pending rows quantized now
         if fmax:
             M = self.gtab.shape[1]
-            for _ in range(fmax):
-                self._merge_one(self._c[1] + f > M)
+            self._merge_to_fit(f)
             ng = self._c[1]
             blocks = pending[:, :fmax * G].reshape(h, fmax, G, d)
             if self.spcap:
@@ -611,56 +610,45 @@ class PackedStorage(Storage):
         self.num_tokens = t + n
         self.tokens_stored += n
 
-    def _merge_one(self, needed: Tensor) -> None:
-        """Merge the best mergeable pair of neighbouring key groups if `needed` (0-d bool), re-quantizing
-        its tokens; otherwise leave everything as it is. Fixed shapes, no host round trip."""
+    def _merge_to_fit(self, f: Tensor) -> None:
+        """Merge key groups so that `f` (0-d) new ones fit the table, re-quantizing the merged tokens with
+        their merged group's min/max; a no-op when they already fit. One fixed-shape pass whatever the
+        number of merges (`key_groups.merge_plan`), no host round trip."""
         assert self.kcodes is not None and self.kscale is not None and self.kzero is not None
-        assert self.gid is not None and self.gtab is not None and self.ctr is not None
-        G, S = self.G, self.cap
-        M = self.gtab.shape[1]
+        assert self.gid is not None and self.gtab is not None
+        M, S, h, d = self.gtab.shape[1], self.cap, self._h, self._d
         if M < 2:
             return  # one group: nothing to merge (and never needed)
-        sizes, gens = self.gtab[0], self.gtab[1]
-        ng = self._c[1]
-        i = self._range(M - 1)
-        pair = sizes[:-1] + sizes[1:]
-        gen = torch.maximum(gens[:-1], gens[1:])
-        ok = (i + 1 < ng) & (pair <= G)
-        key = torch.where(ok, (gen * (G + 1) + pair) * M + i, torch.iinfo(torch.long).max)
-        best = key.argmin(dim=0, keepdim=True)  # [1]
-        do = needed & ok.any()
-        size, g_new = pair.index_select(0, best)[0], gen.index_select(0, best)[0] + 1
-        best = best[0]
-        a = self._range(M)
-        start = torch.where(a < best, sizes, 0).sum()
-        w = min(G, S)
-        rows = (start + self._range(w)) % S  # distinct slots (w <= S)
-        member = self._range(w) < size
-        gid = self.gid.index_select(0, rows)
-        old_codes = self.kcodes.index_select(1, rows)
-        x = quant.dequantize(quant.unpack(old_codes, self.bits), self.kscale.index_select(1, gid),
-                             self.kzero.index_select(1, gid), torch.float32)
-        write = (member & do)[None, :, None]
+        nq, ng = self._c[0], self._c[1]
+        plan = key_groups.merge_plan(self.gtab, ng, ng + f - M, self.G)
+        gid = self.gid
+        quantized = self._range(S) < nq
+        redo = quantized & plan.merged.index_select(0, gid)  # [S] slots re-quantized now
+        run = plan.run.index_select(0, gid)                   # [S] their merged group
+        x = quant.dequantize(quant.unpack(self.kcodes, self.bits), self.kscale.index_select(1, gid),
+                             self.kzero.index_select(1, gid), torch.float32)  # [H, S, D]
+        member = redo
         if self.spcap:
             assert self.spflag is not None
-            member = member & self.spflag.index_select(0, rows).logical_not()  # exact specials: no say
-            x = _fill_non_members(x, member[None, :, None], dim=1)
-        else:
-            x = torch.where(member[None, :, None], x, x[:, :1])  # non-members repeat a member: same min/max
-        codes, scale, zero = quant.quantize(x, self.bits, dim=1)
-        self.kcodes.index_copy_(1, rows, torch.where(write, quant.pack(codes, self.bits), old_codes))
-        # the table: entry `best` becomes the merged group, the ones after it move down by one
-        src = (a + (a > best).long()).clamp(max=M - 1)
-        at = (a == best)[None, :, None]
-        self.kscale.copy_(torch.where(do, torch.where(at, scale, self.kscale.index_select(1, src)), self.kscale))
-        self.kzero.copy_(torch.where(do, torch.where(at, zero, self.kzero.index_select(1, src)), self.kzero))
-        tab = torch.where(a == best, torch.stack([size, g_new])[:, None], self.gtab.index_select(1, src))
-        tab = torch.where(a >= ng - 1, 0, tab)
-        self.gtab = torch.where(do, tab, self.gtab)
-        self.gid.sub_((do & (self.gid > best)).long())
-        self._c[1] = ng - do.long()
-        self._c[2] = self._c[2] + torch.where(do, size, 0)
-        self._c[3] = torch.where(do, torch.maximum(self._c[3], g_new), self._c[3])
+            member = redo & self.spflag.logical_not()  # exact specials have no say in the range
+        into = torch.where(member, run, M)[None, :, None].expand(h, S, d)  # M: a discarded row
+        lo = torch.full((h, M + 1, d), torch.inf, device=self.device).scatter_reduce_(1, into, x, "amin")[:, :M]
+        hi = torch.full((h, M + 1, d), -torch.inf, device=self.device).scatter_reduce_(1, into, x, "amax")[:, :M]
+        lo, hi = torch.where(torch.isfinite(lo), lo, 0), torch.where(torch.isfinite(hi), hi, 0)
+        scale, zero = quant.scale_zero(lo, hi, self.bits)  # [H, M, D] per merged group (run)
+        codes = quant.encode(x, scale.index_select(1, run), zero.index_select(1, run), self.bits)
+        self.kcodes.copy_(torch.where(redo[None, :, None], quant.pack(codes, self.bits), self.kcodes))
+        # the table: a merged run's entry takes the new scale/zero, the others move to their new index
+        src = plan.src
+        fresh = plan.merged.index_select(0, src)[None, :, None]
+        run_of = plan.run.index_select(0, src)
+        self.kscale.copy_(torch.where(fresh, scale.index_select(1, run_of), self.kscale.index_select(1, src)))
+        self.kzero.copy_(torch.where(fresh, zero.index_select(1, run_of), self.kzero.index_select(1, src)))
+        self.gtab = plan.table
+        self.gid.copy_(torch.where(quantized, plan.new_id.index_select(0, gid), gid))
+        self._c[1] = plan.ng
+        self._c[2] = self._c[2] + redo.sum()
+        self._c[3] = torch.maximum(self._c[3], plan.top_generation)
 
 
 def _fill_non_members(x: Tensor, member: Tensor, dim: int) -> Tensor:
