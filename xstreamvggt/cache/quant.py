@@ -69,14 +69,13 @@ def encode(x: Tensor, scale: Tensor, zero: Tensor, bits: int) -> Tensor:
     """Codes (uint8) of float `x` under float16 `scale`, `zero` (broadcasting):
     `clamp(round(x / scale) + zero, 0, 2^b - 1)`, computed in float32."""
     levels = (1 << bits) - 1
-    xf = _as(x, torch.float32)
-    return (torch.round(xf / _as(scale, torch.float32)) + _as(zero, torch.float32)).clamp_(0, levels).to(torch.uint8)
+    return (torch.round(_as(x, torch.float32) / scale) + zero).clamp_(0, levels).to(torch.uint8)
 
 
 def dequantize(codes: Tensor, scale: Tensor, zero: Tensor, dtype: torch.dtype) -> Tensor:
     """`scale * (codes - zero)` in float32, cast to `dtype` (broadcasting scale/zero)."""
-    f32 = torch.float32
-    return _as((_as(codes, f32) - _as(zero, f32)) * _as(scale, f32), dtype)
+    # float16 scale/zero meet float32 codes: type promotion computes in float32, as explicit casts would
+    return _as((_as(codes, torch.float32) - zero) * scale, dtype)
 
 
 def pack(codes: Tensor, bits: int) -> Tensor:
@@ -91,9 +90,9 @@ def pack(codes: Tensor, bits: int) -> Tensor:
     if d % per:
         raise ValueError(f"cannot pack {d} codes of {bits} bits into whole bytes")
     c = _as(codes, torch.uint8).reshape(*codes.shape[:-1], d // per, per)
-    out = c[..., 0].clone()
+    out = c[..., 0]
     for i in range(1, per):
-        out |= c[..., i] << (bits * i)
+        out = out | (c[..., i] << (bits * i))
     return out
 
 
@@ -102,10 +101,10 @@ def unpack(packed: Tensor, bits: int) -> Tensor:
     if bits == 8:
         return packed
     per = 8 // bits
-    shifts = torch.arange(0, 8, bits, dtype=torch.uint8, device=packed.device)
     mask = (1 << bits) - 1
-    out = (packed.unsqueeze(-1) >> shifts) & mask
-    return out.reshape(*packed.shape[:-1], packed.shape[-1] * per)
+    # the lowest code needs no shift and the highest no mask
+    parts = [packed & mask] + [(packed >> s) & mask for s in range(bits, 8 - bits, bits)] + [packed >> (8 - bits)]
+    return torch.stack(parts, dim=-1).reshape(*packed.shape[:-1], packed.shape[-1] * per)
 
 
 def fake_quantize_official(x: Tensor, bits: int = 4, group_size: int = 64, per_channel: bool = True) -> Tensor:
