@@ -31,7 +31,16 @@ SYNC_OPS = ("aten::_local_scalar_dense", "aten::item", "aten::nonzero", "aten::b
 CASES = [  # (name, aggregator depth, H, W, L_max, group)
     ("tiny (4 layers, 70x98, 40 tok/frame)", 4, 70, 98, 100, 64),
     ("mid (8 layers, 126x182, 122 tok/frame)", 8, 126, 182, 512, 64),
+    # the 1B model's tokens per frame and L_max at the tiny width: the cache code at its real shapes
+    ("full-size tokens (4 layers, 392x518, 1041 tok/frame, L_max 2048)", 4, 392, 518, 2048, 64),
 ]
+# ops that only make a new view of a tensor (no kernel on a GPU)
+VIEW_OPS = ("aten::view", "aten::slice", "aten::select", "aten::unsqueeze", "aten::squeeze", "aten::expand",
+            "aten::t", "aten::transpose", "aten::permute", "aten::alias", "aten::detach", "aten::as_strided",
+            "aten::_unsafe_view", "aten::unbind", "aten::split", "aten::narrow", "aten::view_as", "aten::lift_fresh",
+            "aten::resolve_conj", "aten::resolve_neg", "aten::_reshape_alias", "aten::reshape", "aten::flatten",
+            "aten::chunk", "aten::unflatten", "aten::detach_", "aten::result_type", "aten::is_nonzero",
+            "aten::empty", "aten::scalar_tensor")
 CACHES = [("xstream int4", 4), ("xstream 16-bit", 16)]
 
 # Runs inside the tree under test (its own `xstreamvggt`), prints one JSON line.
@@ -43,6 +52,7 @@ from xstreamvggt.cache import CacheConfig, build_stream_cache
 from xstreamvggt.model.streamvggt import build_model
 depth, H, W, L, G, bits, frames = map(int, sys.argv[1:8])
 sync = tuple(sys.argv[8].split(","))
+views = set(sys.argv[9].split(","))
 cfg = ModelConfig.preset("tiny")
 cfg = dataclasses.replace(cfg, aggregator=dataclasses.replace(cfg.aggregator, depth=depth))
 torch.manual_seed(0)
@@ -63,7 +73,11 @@ names = [e.name for e in prof.events() if e.name.startswith("aten::")]
 def is_top(e):
     return e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")
 top = [e.name for e in prof.events() if e.name.startswith("aten::") and is_top(e)]
-print(json.dumps({"ops": len(names), "top_ops": len(top), "syncs": sum(names.count(s) for s in sync),
+# kernels: the aten ops that do work themselves (no aten op below them) and are not views
+kernels = [e.name for e in prof.events() if e.name.startswith("aten::") and e.name not in views
+           and not any(c.name.startswith("aten::") for c in e.cpu_children)]
+print(json.dumps({"ops": len(names), "top_ops": len(top), "kernels": len(kernels),
+                  "syncs": sum(names.count(s) for s in sync),
                   "sync_kinds": sorted({s for s in sync if s in names}), "ms": wall * 1e3,
                   "lengths": caches[0].global_lengths()}))
 """
@@ -73,51 +87,78 @@ def probe(tree: Path, case: tuple, bits: int, frames: int) -> dict:
     _, depth, h, w, lmax, group = case
     env = {**os.environ, "PYTHONPATH": str(tree)}
     out = subprocess.run([sys.executable, "-c", PROBE, str(depth), str(h), str(w), str(lmax), str(group), str(bits),
-                          str(frames), ",".join(SYNC_OPS)], capture_output=True, text=True, env=env, cwd=tree,
-                         check=True)
+                          str(frames), ",".join(SYNC_OPS), ",".join(VIEW_OPS)],
+                         capture_output=True, text=True, env=env, cwd=tree, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+READING = """\
+Reading it:
+
+- **Host syncs: 0** in every case (before: 136-272 per frame). `torch._dynamo.explain` finds 0 graph breaks
+  (tests/test_cache_graph.py): the whole steady-state step is one graph, which `--compile` turns into fused
+  kernels, and on CUDA (`reduce-overhead`) into one CUDA-graph replay per frame.
+- **16-bit cache: 1.4-1.5x fewer aten ops, 1.9-2.1x fewer kernel ops** than before (RoPE tables cached
+  and folded into one rotation, no-op casts skipped).
+- **INT4 packed cache: about as many ops as before (0.8-1.0x).** The fixed-shape bookkeeping (masks,
+  gathers, one merge pass per update that is a no-op unless needed) replaces fewer, data-dependent,
+  host-synchronising ops; the eager step pays for being capturable.
+- **The previous round's INT4 step at full-size tokens was 4.2x the before count** (43k aten ops, 14k
+  kernels): it ran one key-group merge pass per possible merge, (G - 1 + n) // G = 17 passes per layer
+  at 1041 tokens per frame. All merges of an update are now one fixed-shape pass (`cache/key_groups.py`):
+  3.5x fewer aten ops and 4.7x fewer kernel ops than the previous round at that size, and the count no
+  longer grows with the frame size. At the tiny size (one pass either way) the new pass costs ~60 ops
+  more per layer than the old single pass.
+- **Not met: the issue's >= 3x fewer eager ops.** Most of what is left is per session and per layer
+  (the cache's window, prune and store run once for every session of a batch); batching them across the
+  sessions of a batch (one cache tensor for all of them, as paged KV caches do) is the step that would
+  divide them by the batch size."""
+
+
+def export(rev: str, into: str) -> Path:
+    """The `xstreamvggt` package of `rev`, exported into the folder `into`."""
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", rev, "xstreamvggt"], capture_output=True,
+                             check=True).stdout
+    subprocess.run(["tar", "-x", "-C", into], input=archive, check=True)
+    return Path(into)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--before", default="76daf88", help="git revision of the 'before' tree")
+    ap.add_argument("--previous", default="575ab98",
+                    help="git revision of the previous round (before the one-pass key-group merges)")
     ap.add_argument("--frames", type=int, default=8, help="warm-up frames (past the first prune)")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        before_tree = Path(tmp)
-        archive = subprocess.run(["git", "-C", str(REPO), "archive", args.before, "xstreamvggt"],
-                                 capture_output=True, check=True).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+    with tempfile.TemporaryDirectory() as t1, tempfile.TemporaryDirectory() as t2:
+        trees = {"before": export(args.before, t1), "previous": export(args.previous, t2), "after": REPO}
         rows = []
         for case in CASES:
             for cache_name, bits in CACHES:
-                b = probe(before_tree, case, bits, args.frames)
-                a = probe(REPO, case, bits, args.frames)
-                assert a["lengths"] == b["lengths"], (a["lengths"], b["lengths"])
-                rows.append([case[0], cache_name, b["ops"], a["ops"], f"{b['ops'] / a['ops']:.2f}x",
-                             b["top_ops"], a["top_ops"], f"{b['syncs']} ({', '.join(b['sync_kinds']) or '-'})",
+                r = {name: probe(tree, case, bits, args.frames) for name, tree in trees.items()}
+                b, p, a = r["before"], r["previous"], r["after"]
+                assert a["lengths"] == b["lengths"] == p["lengths"], (a["lengths"], b["lengths"], p["lengths"])
+                rows.append([case[0], cache_name, b["ops"], p["ops"], a["ops"], f"{b['ops'] / a['ops']:.2f}x",
+                             b["top_ops"], a["top_ops"], b["kernels"], p["kernels"], a["kernels"],
+                             f"{b['kernels'] / a['kernels']:.2f}x",
+                             f"{b['syncs']} ({', '.join(b['sync_kinds']) or '-'})",
                              f"{a['syncs']} ({', '.join(a['sync_kinds']) or '-'})",
                              f"{b['ms']:.0f}", f"{a['ms']:.0f}"])
-    header = ["model", "cache", "aten ops before", "aten ops after", "ratio", "top-level before",
-              "top-level after", "syncing ops before", "syncing ops after", "ms before", "ms after"]
+    header = ["model", "cache", "aten ops before", "previous", "after", "ratio", "top-level before",
+              "top-level after", "kernel ops before", "previous", "after", "ratio", "syncing ops before",
+              "syncing ops after", "ms before", "ms after"]
     text = "\n".join([
         "# Eager ops per steady-state frame (2 sessions per batch)",
         "",
         f"Machine: {machine()}; one thread; random weights; `python bench/bench_step_ops.py` "
-        f"(before = `{args.before}`, after = this tree). One `StreamVGGT.step` of 2 sessions after "
-        f"{args.frames} warm-up frames (caches pruned to L_max), profiled with torch.profiler: all `aten::` "
-        "events (nested included), the top-level ones, and the host-syncing ones "
-        f"({', '.join(SYNC_OPS)}). ms: one unprofiled step (noisy, shared machine).",
+        f"(before = `{args.before}`, previous = `{args.previous}` (the last round), after = this tree). One "
+        f"`StreamVGGT.step` of 2 sessions after {args.frames} warm-up frames (caches pruned to L_max), profiled "
+        "with torch.profiler: all `aten::` events (nested included), the top-level ones, the kernel ones (aten "
+        "ops with no aten op below them that are not views: what launches work on a GPU), and the "
+        f"host-syncing ones ({', '.join(SYNC_OPS)}). ms: one unprofiled step (noisy).",
         "",
         table(header, rows),
         "",
-        "Reading: the host syncs of the packed cache are gone (0 per frame, and `torch._dynamo.explain` "
-        "finds 0 graph breaks: tests/test_cache_graph.py), and the 16-bit step dispatches 1.4-1.5x fewer "
-        "ops (RoPE tables cached and folded into one rotation, no-op casts skipped). The packed INT4 step "
-        "dispatches slightly MORE eager ops than before (~0.93x): the fixed-shape bookkeeping (masks, "
-        "gathers, a merge pass per update that is a no-op unless needed) replaces fewer, host-synchronising, "
-        "data-dependent ops. The issue's >= 3x target is not met in eager mode; the graph-break-free step "
-        "is what lets `torch.compile` (CUDA graphs on a GPU) fuse these small ops.",
+        READING,
         "",
     ])
     write("step_ops", text)

@@ -291,31 +291,44 @@ def test_compile_step_is_one_per_model_and_picks_the_device_mode(model):
     assert steady_state_frames(fresh.cfg, FULL, 28, 42) == 3
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("backend", [
-    "aot_eager",
-    pytest.param("inductor", marks=[pytest.mark.skipif(
-        not os.environ.get("XSV_TEST_INDUCTOR"),
-        reason="a CPU inductor compile takes 10+ minutes on 2 cores: XSV_TEST_INDUCTOR=1 runs it"), pytest.mark.xfail(
-        reason="CPU inductor: on the old cache code pose_enc drifted up to 1.6e-2 from eager over 5 frames while "
-               "depth/points matched to 1e-7 (aot_eager: exact); on the graph-break-free cache frames 0-2 match to "
-               "1.4e-6 (16-bit), the camera-trunk prune frames are unchecked under inductor; open", strict=False)]),
-])
-def test_compiled_step_matches_eager_on_cpu(backend):
-    """torch.compile of the step of a bounded INT4 cache on CPU: one bucket (1 session, 28x42), frames
-    until the cache is full and past it, outputs equal to eager within float tolerance. aot_eager checks
-    the capture (dynamo + AOT autograd), inductor adds the generated kernels. Minutes on a small CPU."""
-    from xstreamvggt.cache import CacheConfig
-    from xstreamvggt.compile import compile_step, steady_state_frames
+INDUCTOR = pytest.mark.skipif(not os.environ.get("XSV_TEST_INDUCTOR"),
+                              reason="a CPU inductor compile takes minutes on 2 cores: XSV_TEST_INDUCTOR=1 runs it")
+
+
+def _small_compile_model():
     from xstreamvggt.config import ModelConfig
     from xstreamvggt.model.streamvggt import build_model
 
     tiny = ModelConfig.preset("tiny")  # fewer DINO and camera-trunk blocks: fewer graphs to compile
     cfg = tiny.with_(dino=replace(tiny.dino, depth=1), camera_head=replace(tiny.camera_head, trunk_depth=1))
     torch.manual_seed(0)
-    model = build_model(cfg)
-    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
-    frames = steady_state_frames(cfg, cache, 28, 42)
+    return build_model(cfg)
+
+
+def _close(got, expected, where) -> None:
+    for key in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc"):
+        a, b = np.asarray(getattr(got, key)), np.asarray(getattr(expected, key))
+        assert np.abs(a - b).max() <= 1e-4 * max(1.0, float(np.abs(b).max())), (where, key)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("backend", "bits"), [
+    ("aot_eager", 4),
+    pytest.param("inductor", 16, marks=INDUCTOR),
+])
+def test_compiled_step_matches_eager_on_cpu(backend, bits):
+    """torch.compile of the step of a bounded cache on CPU: one bucket (1 session, 28x42), frames until
+    the cache is full and past it (global and camera-trunk prunes), outputs equal to eager within float
+    tolerance over the whole stream. aot_eager checks the capture (dynamo + AOT autograd) on the INT4
+    cache, bit for bit in effect; inductor adds the generated kernels, on the 16-bit cache (an INT4 cache
+    turns their last-bit differences into different codes: see the per-step test below). Minutes on a
+    small CPU."""
+    from xstreamvggt.cache import CacheConfig
+    from xstreamvggt.compile import compile_step, steady_state_frames
+
+    model = _small_compile_model()
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=bits, group_size=16, pool_size=4)
+    frames = steady_state_frames(model.cfg, cache, 28, 42)
     images = torch.rand(frames, 3, 28, 42, generator=torch.Generator().manual_seed(1))
     eager = StreamingSession(model, cache)
     expected = [eager.step(f) for f in images]
@@ -323,9 +336,44 @@ def test_compiled_step_matches_eager_on_cpu(backend):
     compiled = StreamingSession(model, cache, compile=True)
     for i, frame in enumerate(images):
         got = compiled.step(frame)
-        for key in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc"):
-            a, b = getattr(got, key), getattr(expected[i], key)
-            assert np.abs(a - b).max() <= 1e-4 * max(1.0, float(np.abs(b).max())), (i, key)
+        _close(got, expected[i], i)
         assert got.cache_len_global == expected[i].cache_len_global
     assert compile_step(model).buckets[(1, 28, 42)].frames == frames
     assert expected[-1].cache_len_global == expected[-2].cache_len_global  # the last frames: steady state
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["aot_eager", pytest.param("inductor", marks=INDUCTOR)])
+def test_compiled_int4_step_matches_eager_from_the_same_cache(backend):
+    """The compiled step on the INT4 cache, one step at a time from the same cache state (a copy of the eager
+    stream's caches before each frame): outputs within float tolerance of eager on every frame, prunes
+    included. Over a whole stream the two drift apart by more than that (pose_enc ~1e-2 on this random
+    model): inductor's kernels round the new values differently in the last bit, and where a value sits on
+    a quantization boundary its code (or its group's float16 scale) comes out one step apart, which later
+    frames read. The 16-bit cache, with no quantizer, matches over the whole stream (test above)."""
+    import copy
+
+    from torch._dynamo.utils import counters
+
+    from xstreamvggt.cache import CacheConfig, build_stream_cache
+    from xstreamvggt.compile import compile_step, steady_state_frames
+
+    model = _small_compile_model()
+    cache_cfg = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    frames = steady_state_frames(model.cfg, cache_cfg, 28, 42)
+    images = torch.rand(frames + 2, 1, 3, 28, 42, generator=torch.Generator().manual_seed(1))
+    torch._dynamo.reset()  # compile here: graphs of an earlier test of the same shapes would serve otherwise
+    start = counters["stats"]["unique_graphs"]
+    compiled = compile_step(model, backend=backend)
+    caches = [build_stream_cache(model.cfg, cache_cfg)]
+    graphs = []
+    for i in range(frames + 2):
+        twin = copy.deepcopy(caches)
+        expected = model.step(images[i], caches)
+        got = compiled(images[i], twin)
+        _close(got, expected, i)
+        assert [c.global_lengths() for c in twin] == [c.global_lengths() for c in caches]
+        graphs.append(counters["stats"]["unique_graphs"])
+    assert caches[0].camera_layers[0].prune_count >= 2 and caches[0].global_layers[0].prune_count >= 2
+    # past the steady state the copies run through the graphs already compiled (no eager fallback)
+    assert graphs[-1] == graphs[frames - 1] > start
