@@ -99,6 +99,9 @@ def main() -> None:
         print(rows[-1], file=sys.stderr, flush=True)
         del compiled, model
         torch._dynamo.reset()
+    skipped = [n for n in configs() if n not in args.configs.split(",")]
+    not_run = (f"\n\nNot run here: {', '.join(skipped)} (`--configs {','.join(skipped)}`; its inductor compiles take "
+               "tens of minutes on 2 CPU cores)." if skipped else "")
     write("compile_latency", f"""# Eager vs compiled step latency (CPU)
 
 Machine: {machine()}; torch {torch.__version__}, {args.threads} threads; backend {args.backend} (mode
@@ -115,7 +118,7 @@ Reading it: the warm-up (`steady_state_frames`: until every global and camera-tr
 has pruned twice) compiles a handful of graphs per bucket; the measured frames then run those graphs
 without recompiling and without graph breaks (the whole step is one graph). Latency on this shared 2-core
 CPU is noisy; on a GPU the point of the compiled step is the launch count (one CUDA graph replay per frame
-instead of thousands of eager ops, bench/results/step_ops.md).
+instead of thousands of eager ops, bench/results/step_ops.md).{not_run}
 """)
 
 
