@@ -100,8 +100,8 @@ def main() -> None:
         del compiled, model
         torch._dynamo.reset()
     skipped = [n for n in configs() if n not in args.configs.split(",")]
-    not_run = (f"\n\nNot run here: {', '.join(skipped)} (`--configs {','.join(skipped)}`; its inductor compiles take "
-               "tens of minutes on 2 CPU cores)." if skipped else "")
+    not_run = (f"\n\nNot run here: {', '.join(skipped)} (`--configs {','.join(skipped)}`; not run for time: the tiny "
+               "config's compiles alone took minutes on 2 CPU cores)." if skipped else "")
     write("compile_latency", f"""# Eager vs compiled step latency (CPU)
 
 Machine: {machine()}; torch {torch.__version__}, {args.threads} threads; backend {args.backend} (mode
