@@ -20,6 +20,8 @@ GiB = 1 << 30
 MAX_SESSION_FRACTION = 0.25
 # gRPC handler threads kept for unary calls (GetServerInfo, health, refusals): streams never take them.
 UNARY_THREADS = 8
+# Longest batch delay accepted: beyond it the delay would be the latency, not a top-up.
+MAX_BATCH_DELAY_MS = 1000.0
 
 DTYPES = {"float32": 4, "float16": 2, "bfloat16": 2}  # compute dtype -> bytes per element
 
@@ -91,6 +93,8 @@ class ServerConfig:
     # batching worker
     batching: bool = True  # cross-session batching of same-size frames
     max_batch_size: int = 8
+    # a round that is not full waits this long (from its oldest frame) for live sessions with no frame ready
+    max_batch_delay_ms: float = 2.0
     torch_threads: int = 0  # torch intra-op threads; 0 = torch's default (all cores)
 
     # transport
@@ -140,6 +144,9 @@ class ServerConfig:
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.max_batch_delay_ms <= MAX_BATCH_DELAY_MS:
+            raise ValueError(f"--max-batch-delay-ms must be in [0, {MAX_BATCH_DELAY_MS:g}], "
+                             f"got {self.max_batch_delay_ms}")
         if self.capacity_bytes is not None and self.capacity_bytes < 1:
             raise ValueError(f"--capacity-bytes must be >= 1, got {self.capacity_bytes}")
         if self.default_target_size % PATCH_SIZE:

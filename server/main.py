@@ -209,7 +209,8 @@ class XsvServer:
             compute_limit=self._compute_limit, max_session_bytes=min(max_session, self.capacity),
             max_per_client=cfg.max_sessions_per_client)
         self.worker = BatchingWorker(self.model, self.registry, self.metrics, batching=cfg.batching,
-                                     max_batch_size=cfg.max_batch_size)
+                                     max_batch_size=cfg.max_batch_size,
+                                     max_batch_delay_s=cfg.max_batch_delay_ms / 1000)
         self._description = device_description(self.device)
         self._torch = torch
         self._stopped = threading.Event()  # stop() began: background threads end

@@ -6,6 +6,12 @@ ready sessions and batches of B every session gets a frame within ceil(N / B) ro
 are grouped by input size and each group runs through one batched `step_sessions` call (or one
 `step` per session when batching is off or a group has one frame). Order within a session holds
 because a session has at most one frame in flight and its queue is FIFO.
+
+Batch delay (`max_batch_delay_s`, as Triton's max queue delay): a round that is not full while other
+live sessions have no frame ready yet waits for them, at most until its oldest frame has waited that
+long, then tops up. Without it, lock-step clients (each sends its next frame when its result is back)
+stay out of phase and every pass carries one frame; a delay of a few milliseconds lets them fall into
+one batch.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ import grpc
 
 from xstreamvggt.v1 import reconstruction_pb2 as pb
 
-from .sessions import Outcome, PendingFrame, ServerSession, SessionRegistry
+from .sessions import Outcome, PendingFrame, ServerSession, SessionRegistry, SessionState
 
 if TYPE_CHECKING:
     import torch
@@ -57,15 +63,17 @@ class RoundRobin:
         self._next_id: str | None = None  # the session the next round starts with
         self._next_index = 0  # its position, for when it has left
 
-    def gather(self, sessions: Sequence[S]) -> list[tuple[S, PendingFrame]]:
+    def gather(self, sessions: Sequence[S], limit: int | None = None) -> list[tuple[S, PendingFrame]]:
+        """One frame from each ready session, at most `limit` (default `max_batch_size`) frames."""
         n = len(sessions)
         if n == 0:
             return []
+        limit = self.max_batch_size if limit is None else limit
         ids = [s.id for s in sessions]
         start = ids.index(self._next_id) if self._next_id in ids else self._next_index % n
         batch: list[tuple[S, PendingFrame]] = []
         visited = 0
-        while visited < n and len(batch) < self.max_batch_size:
+        while visited < n and len(batch) < limit:
             session = sessions[(start + visited) % n]
             visited += 1
             frame = session.take()
@@ -84,12 +92,14 @@ class BatchingWorker:
     """
 
     def __init__(self, model: torch.nn.Module | None, registry: SessionRegistry, metrics: Metrics,
-                 batching: bool = True, max_batch_size: int = 8, step_many: StepMany | None = None) -> None:
+                 batching: bool = True, max_batch_size: int = 8, step_many: StepMany | None = None,
+                 max_batch_delay_s: float = 0.0) -> None:
         self.model = model
         self.registry = registry
         self.metrics = metrics
         self.batching = batching
         self.max_batch_size = max_batch_size
+        self.max_batch_delay_s = max_batch_delay_s if batching else 0.0
         if step_many is None:
             from xstreamvggt.session import step_sessions
 
@@ -133,7 +143,27 @@ class BatchingWorker:
                         self._step(chunk)
 
     def _gather(self) -> list[tuple[ServerSession, PendingFrame]]:
-        return self._rounds.gather(self.registry.snapshot())
+        batch = self._rounds.gather(self.registry.snapshot())
+        if batch and self.max_batch_delay_s > 0 and len(batch) < self.max_batch_size:
+            batch = self._top_up(batch)
+        return batch
+
+    def _top_up(self, batch: list[tuple[ServerSession, PendingFrame]]) -> list[tuple[ServerSession, PendingFrame]]:
+        """Wait for live sessions with no frame ready until the oldest frame of `batch` has waited
+        `max_batch_delay_s`, adding their frames as they come (the batch delay, module docstring)."""
+        deadline = min(f.arrived for _, f in batch) + self.max_batch_delay_s
+        while len(batch) < self.max_batch_size and not self._stop.is_set():
+            taken = {s.id for s, _ in batch}
+            others = [s for s in self.registry.snapshot()
+                      if s.id not in taken and s.state is SessionState.ACTIVE]
+            if not others:
+                break  # nobody else can send: waiting would only add latency
+            batch += self._rounds.gather(others, limit=self.max_batch_size - len(batch))
+            remaining = deadline - time.monotonic()
+            if len(batch) >= self.max_batch_size or remaining <= 0:
+                break
+            self.registry.wait_for_work(remaining)
+        return batch
 
     def _step(self, items: list[tuple[ServerSession, PendingFrame]]) -> None:
         """One forward pass over `items` (one frame per session, one input size)."""

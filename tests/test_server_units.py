@@ -434,6 +434,96 @@ def test_worker_is_fair_keeps_order_and_batches_by_size():
     assert len(finalized) == 4 and all(s.stream.closed for s in sessions)
 
 
+def _delay_worker_setup(delay_s: float, n_sessions: int = 2):
+    from xstreamvggt_server.metrics import Metrics
+    from xstreamvggt_server.sessions import ServerSession, SessionRegistry, SessionSpec
+    from xstreamvggt_server.worker import BatchingWorker
+
+    log: list = []
+
+    def step_many(streams, images):
+        log.append((len(streams), [s.name for s in streams]))
+        return [_FakeResult() for _ in streams]
+
+    registry, metrics = SessionRegistry(), Metrics()
+    spec = SessionSpec(cache=None, max_frames=0, outputs=(), precision=pb.PRECISION_FLOAT32, label="",
+                       frame_hw=(14, 14), input_hw=(14, 14), resize_mode="none", target_size=14,
+                       backpressure=pb.BACKPRESSURE_POLICY_WAIT, wait_for_admission=False, admission_timeout_s=0)
+    sessions = []
+    for k in range(n_sessions):
+        s = ServerSession(f"s{k}", spec, None, _FakeStream(log, f"s{k}"), max_pending=8, metrics=metrics,
+                          on_finalize=lambda _s: None, wake_worker=registry.wake)
+        registry.add(s)
+        sessions.append(s)
+    worker = BatchingWorker(None, registry, metrics, batching=True, max_batch_size=4, step_many=step_many,
+                            max_batch_delay_s=delay_s)
+    return worker, sessions, log
+
+
+def _offer_later(session, delay_s: float, seq: int = 0) -> threading.Thread:
+    import torch
+
+    from xstreamvggt_server.sessions import PendingFrame
+
+    def go():
+        time.sleep(delay_s)
+        session.offer(PendingFrame(seq, 0, torch.zeros(3, 14, 14), time.monotonic()))
+
+    t = threading.Thread(target=go)
+    t.start()
+    return t
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.5])
+def test_batch_delay_tops_up_a_round_with_a_late_session(delay_s):
+    """A round that is not full waits (up to the delay) for a live session whose frame comes 50 ms
+    later, and both frames go through one pass; without a delay they take two passes."""
+    worker, (s0, s1), log = _delay_worker_setup(delay_s)
+    worker.start()
+    try:
+        late = _offer_later(s1, 0.05)
+        _offer_later(s0, 0.0).join()
+        late.join()
+        deadline = time.monotonic() + 5
+        while s0.counters.processed + s1.counters.processed < 2:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+    finally:
+        worker.stop()
+    assert log == ([(2, ["s0", "s1"])] if delay_s else [(1, ["s0"]), (1, ["s1"])])
+    for s in (s0, s1):
+        s.end(pb.END_REASON_CLIENT_END, grpc.StatusCode.OK, "done")
+
+
+def test_batch_delay_does_not_wait_without_live_sessions_to_wait_for():
+    """Alone, or beside a session whose client has half-closed, a frame runs at once."""
+    worker, (s0, s1), log = _delay_worker_setup(5.0)
+    s1.finish_input()
+    worker.start()
+    try:
+        t0 = time.monotonic()
+        _offer_later(s0, 0.0).join()
+        while s0.counters.processed < 1:
+            assert time.monotonic() - t0 < 2.0, "the worker waited for a session that cannot send"
+            time.sleep(0.005)
+    finally:
+        worker.stop()
+    assert log == [(1, ["s0"])]
+    for s in (s0, s1):
+        s.end(pb.END_REASON_CLIENT_END, grpc.StatusCode.OK, "done")
+
+
+def test_batch_delay_is_validated():
+    from xstreamvggt.weights import ModelSource
+    from xstreamvggt_server.config import ServerConfig
+
+    cfg = ServerConfig(model=ModelSource(random_preset="tiny"), metrics_port=None)
+    assert cfg.validate().max_batch_delay_ms == 2.0
+    for bad in (-1.0, 5000.0):
+        with pytest.raises(ValueError, match="max-batch-delay-ms"):
+            cfg.with_(max_batch_delay_ms=bad).validate()
+
+
 def test_serve_compile_flag_reaches_the_config_and_warm_up_logs_its_buckets(tiny_dir, monkeypatch):
     from xstreamvggt.cache import CacheConfig
     from xstreamvggt.compile import CompiledStep

@@ -169,6 +169,9 @@ def register(subparsers) -> None:
     g = p.add_argument_group("worker")
     add.switch(g, "--batching", default=True, help="batch same-size frames of different sessions")
     add(g, "--max-batch-size", type=int, default=8, help="most frames per forward pass")
+    add(g, "--max-batch-delay-ms", type=float, default=2.0,
+        help="a pass that is not full waits up to this long (from its oldest frame) for other live sessions' "
+             "frames (0 = never wait)")
     add(g, "--torch-threads", type=int, default=0, help="torch intra-op threads (0 = torch's default)")
     add(g, "--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
     p.set_defaults(func=run, _env_errors=add.env_errors)
@@ -212,7 +215,7 @@ def config_from_args(args):
             drain_grace_s=args.drain_grace, resume_window_s=args.resume_window,
             resume_replay_frames=args.resume_replay_frames, snapshot_store=args.snapshot_store,
             batching=args.batching, max_batch_size=args.max_batch_size,
-            torch_threads=args.torch_threads,
+            max_batch_delay_ms=args.max_batch_delay_ms, torch_threads=args.torch_threads,
             max_message_bytes=args.max_message_bytes, grpc_threads=args.grpc_threads, tls=tls,
             auth_token=token or None, log_level=args.log_level)
         return cfg.validate()
