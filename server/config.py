@@ -95,7 +95,7 @@ class ServerConfig:
     max_batch_size: int = 8
     # a round that is not full waits this long (from its oldest frame) for live sessions with no frame ready
     max_batch_delay_ms: float = 2.0
-    torch_threads: int = 0  # torch intra-op threads; 0 = torch's default (all cores)
+    torch_threads: int = 0  # torch intra-op threads; 0: `serve` on a CPU uses all cores but one, else torch's default
 
     # transport
     max_message_bytes: int = 64 * MiB  # both directions; a 518x518 float32 result is ~6.5 MB

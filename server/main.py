@@ -13,6 +13,7 @@ import gc
 import ipaddress
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -166,6 +167,19 @@ def grpc_server_options(max_message_bytes: int) -> list[tuple[str, int]]:
             ("grpc.http2.min_ping_interval_without_data_ms", int(MIN_CLIENT_PING_INTERVAL_S * 1000)),
             ("grpc.http2.max_pings_without_data", 0),
             ("grpc.so_reuseport", 0)]
+
+
+def cpu_serving_threads() -> int:
+    """torch intra-op threads for serving on the CPU: the cores this process may use, but one.
+
+    The model's OpenMP threads spin between ops; on every core they starve the gRPC, decode and encode
+    threads that feed them (`bench/results/server_threads.md`: 2 cores, tiny model at 98x70, a lock-step
+    client: 41 ms a frame on 1 thread, 73 ms on 2)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, cores - 1)
 
 
 class XsvServer:
@@ -460,8 +474,14 @@ class XsvServer:
 
 
 def serve(cfg: ServerConfig) -> int:
-    """Run until SIGTERM/SIGINT, then drain. Returns the exit status."""
+    """Run until SIGTERM/SIGINT, then drain. Returns the exit status.
+
+    The process's torch threads: `--torch-threads`, or with 0 on a CPU device all cores but one
+    (`cpu_serving_threads`); an XsvServer made in a library process leaves torch's setting alone."""
     setup_logging(cfg.log_level)
+    if cfg.torch_threads == 0 and resolve_device(cfg.device).type == "cpu":
+        cfg = cfg.with_(torch_threads=cpu_serving_threads())
+        event("torch_threads", threads=cfg.torch_threads, reason="cpu device: all cores but one")
     server = XsvServer(cfg).start()
 
     drainer = threading.Thread(target=server.drain, name="xsv-drain", daemon=True)

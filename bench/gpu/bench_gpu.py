@@ -223,6 +223,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
                 starts.append(sent[warm] if len(sent) > warm else time.perf_counter())
                 ends.append(time.perf_counter())
 
+    passes = ""
     try:
         threads = [threading.Thread(target=client, name=f"bench-client-{i}") for i in range(n)]
         reset_peak(device)
@@ -230,8 +231,10 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
             t.start()
         for t in threads:
             t.join(timeout=max(1.0, deadline - time.perf_counter()) + 60.0)
+        passes = f"{server.worker.frames / max(1, server.worker.batches):.2f} frames per pass"
     finally:
         server.stop()
+    row.note = passes  # the worker's batching (--max-batch-delay-ms at its default)
     if errors:
         row.note = f"{len(errors)} client(s) failed: {errors[0]}"
     elif cut:

@@ -172,7 +172,9 @@ def register(subparsers) -> None:
     add(g, "--max-batch-delay-ms", type=float, default=2.0,
         help="a pass that is not full waits up to this long (from its oldest frame) for other live sessions' "
              "frames (0 = never wait)")
-    add(g, "--torch-threads", type=int, default=0, help="torch intra-op threads (0 = torch's default)")
+    add(g, "--torch-threads", type=int, default=0,
+        help="torch intra-op threads (0 = on a CPU all cores but one, leaving one to gRPC and decoding; "
+             "else torch's default)")
     add(g, "--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
     p.set_defaults(func=run, _env_errors=add.env_errors)
 
