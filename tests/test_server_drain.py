@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 import time
@@ -73,6 +74,9 @@ def test_sigterm_finishes_inflight_frames_tells_clients_and_exits():
     assert "drain_start" in names and "drain_end" in names and "server_stop" in names
     ends = [e for e in events if e.get("event") == "session_end"]
     assert len(ends) == 1 and ends[0]["reason"] == "drain"
+    # no --torch-threads on a CPU device: all cores but one, said in the log
+    threads = [e for e in events if e.get("event") == "torch_threads"]
+    assert [e["threads"] for e in threads] == [max(1, len(os.sched_getaffinity(0)) - 1)]
 
 
 def test_drain_turns_health_off_and_refuses_new_sessions(monkeypatch):
