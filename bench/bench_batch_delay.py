@@ -29,10 +29,12 @@ from grpc_common import CLIENT_OPTIONS, load_tiny_model, rgb_frames, start_serve
 H, W = 70, 98
 DELAYS_MS = (0.0, 2.0, 10.0)
 SESSIONS = (1, 2, 4)
+STAGGERS_S = (0.0, 0.02)  # clients start together, or 20 ms apart (out of phase, as real clients start)
 
 
-def run(model, n: int, delay_ms: float, frames) -> tuple[float, float, float]:
-    """(ms per frame per session, frames/s in all, frames per pass) for n lock-step sessions."""
+def run(model, n: int, delay_ms: float, frames, stagger_s: float) -> tuple[float, float, float]:
+    """(ms per frame per session, frames/s in all, frames per pass) for n lock-step sessions, client i
+    starting i * stagger_s after the first."""
     from xstreamvggt.cache import CacheConfig
     from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 
@@ -43,6 +45,7 @@ def run(model, n: int, delay_ms: float, frames) -> tuple[float, float, float]:
     seconds = [0.0] * n
     try:
         def client(i: int) -> None:
+            time.sleep(i * stagger_s)
             with grpc.insecure_channel(f"127.0.0.1:{server.port}", options=CLIENT_OPTIONS) as channel:
                 dt, results = stream_session(pb_grpc.ReconstructionStub(channel), frames, cache_pb, lockstep=True)
                 assert len(results) == len(frames), f"session {i}: {len(results)} of {len(frames)} results"
@@ -71,28 +74,29 @@ def main() -> None:
     rows = []
     for n in SESSIONS:
         for delay in DELAYS_MS:
-            ms, fps, per_pass = run(model, n, delay, frames)
-            rows.append([n, f"{delay:g}", f"{ms:.1f}", f"{fps:.1f}", f"{per_pass:.2f}"])
+            row = [n, f"{delay:g}"]
+            for stagger in STAGGERS_S:
+                ms, fps, per_pass = run(model, n, delay, frames, stagger)
+                row += [f"{ms:.1f}", f"{fps:.1f}", f"{per_pass:.2f}"]
+            rows.append(row)
             print(rows[-1], file=sys.stderr, flush=True)
     text = "\n".join([
         "# Batch delay: lock-step sessions, frames per pass",
         "",
         f"Machine: {machine()}; `bench/bench_batch_delay.py --frames {args.frames}`. Loopback server in this process, "
         f"tiny reference model, CPU, float32, torch on 1 thread, xstream INT4 L_max 1024, raw RGB8 {W}x{H}, "
-        "`--max-batch-size 8`; N clients in lock step (the next frame after the previous result).",
+        "`--max-batch-size 8`; N clients in lock step (the next frame after the previous result), starting "
+        "together or 20 ms apart.",
         "",
-        table(["sessions", "--max-batch-delay-ms", "ms/frame per session", "frames/s in all", "frames per pass"],
-              rows),
+        table(["sessions", "--max-batch-delay-ms", "together: ms/frame per session", "frames/s in all",
+               "frames per pass", "20 ms apart: ms/frame per session", "frames/s in all", "frames per pass"], rows),
         "",
-        "Reading it: without a delay, lock-step sessions fall out of phase and stay there (2 sessions: one "
-        "frame per pass). With one, the sessions that are between frames join the pass, and once sessions share "
-        "a pass they stay together (their results come back at once, their next frames arrive within the "
-        "delay). The delay counts from a round's oldest frame, so it bounds what any frame waits, and it bridges "
-        "gaps up to its length only: groups of sessions a whole pass apart stay apart (4 sessions at 2 ms: "
-        "their first frames came more than 2 ms apart, two groups of 2 formed and kept their phases; at 10 ms "
-        "one group of 4). On this CPU a pass of k frames costs about k frames, so frames/s hardly moves; on a GPU, "
-        "where a batch of 8 costs little more than one frame, frames per pass is the multiplier. One session "
-        "never waits (nobody else to wait for).",
+        "Reading it: without a delay, lock-step sessions fall out of phase and stay there: a session's "
+        "next frame arrives while the others' pass runs, so passes alternate between phase groups. With one, a "
+        "round that is not full waits (up to the delay, counted from the round) for the sessions between "
+        "frames, which need one client round trip; once they share a pass they stay together. On this CPU a "
+        "pass of k frames costs about k frames, so frames/s moves little; on a GPU, where a batch of 8 costs "
+        "little more than one frame, frames per pass is the multiplier. One session never waits.",
         "",
     ])
     write("batch_delay", text)

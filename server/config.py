@@ -93,7 +93,7 @@ class ServerConfig:
     # batching worker
     batching: bool = True  # cross-session batching of same-size frames
     max_batch_size: int = 8
-    # a round that is not full waits this long (from its oldest frame) for live sessions with no frame ready
+    # a round that is not full waits up to this long for live sessions with no frame ready (worker docstring)
     max_batch_delay_ms: float = 2.0
     torch_threads: int = 0  # torch intra-op threads; 0: `serve` on a CPU uses all cores but one, else torch's default
 

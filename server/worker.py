@@ -7,11 +7,12 @@ are grouped by input size and each group runs through one batched `step_sessions
 `step` per session when batching is off or a group has one frame). Order within a session holds
 because a session has at most one frame in flight and its queue is FIFO.
 
-Batch delay (`max_batch_delay_s`, as Triton's max queue delay): a round that is not full while other
-live sessions have no frame ready yet waits for them, at most until its oldest frame has waited that
-long, then tops up. Without it, lock-step clients (each sends its next frame when its result is back)
-stay out of phase and every pass carries one frame; a delay of a few milliseconds lets them fall into
-one batch.
+Batch delay (`max_batch_delay_s`): a round that is not full while other live sessions have no frame
+ready waits up to that long for them and tops up. Without it, lock-step clients (each sends its next
+frame when its result is back) stay out of phase and every pass carries one frame. The wait counts
+from the round, not from its oldest frame: out-of-phase lock-step sessions hold frames that already
+waited a whole pass, and only a round that waits a client round trip lets the others join (once
+joined they stay together). The cost is bounded by the delay per pass.
 """
 
 from __future__ import annotations
@@ -149,9 +150,9 @@ class BatchingWorker:
         return batch
 
     def _top_up(self, batch: list[tuple[ServerSession, PendingFrame]]) -> list[tuple[ServerSession, PendingFrame]]:
-        """Wait for live sessions with no frame ready until the oldest frame of `batch` has waited
-        `max_batch_delay_s`, adding their frames as they come (the batch delay, module docstring)."""
-        deadline = min(f.arrived for _, f in batch) + self.max_batch_delay_s
+        """Wait up to `max_batch_delay_s` for live sessions with no frame ready, adding their frames as
+        they come (the batch delay, module docstring)."""
+        deadline = time.monotonic() + self.max_batch_delay_s
         while len(batch) < self.max_batch_size and not self._stop.is_set():
             taken = {s.id for s, _ in batch}
             others = [s for s in self.registry.snapshot()

@@ -170,8 +170,8 @@ def register(subparsers) -> None:
     add.switch(g, "--batching", default=True, help="batch same-size frames of different sessions")
     add(g, "--max-batch-size", type=int, default=8, help="most frames per forward pass")
     add(g, "--max-batch-delay-ms", type=float, default=2.0,
-        help="a pass that is not full waits up to this long (from its oldest frame) for other live sessions' "
-             "frames (0 = never wait)")
+        help="a pass that is not full waits up to this long for the frames of other live sessions "
+             "(0 = never wait)")
     add(g, "--torch-threads", type=int, default=0,
         help="torch intra-op threads (0 = on a CPU all cores but one, leaving one to gRPC and decoding; "
              "else torch's default)")
