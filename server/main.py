@@ -479,10 +479,12 @@ def serve(cfg: ServerConfig) -> int:
     The process's torch threads: `--torch-threads`, or with 0 on a CPU device all cores but one
     (`cpu_serving_threads`); an XsvServer made in a library process leaves torch's setting alone."""
     setup_logging(cfg.log_level)
-    if cfg.torch_threads == 0 and resolve_device(cfg.device).type == "cpu":
+    auto_threads = cfg.torch_threads == 0 and resolve_device(cfg.device).type == "cpu"
+    if auto_threads:
         cfg = cfg.with_(torch_threads=cpu_serving_threads())
-        event("torch_threads", threads=cfg.torch_threads, reason="cpu device: all cores but one")
     server = XsvServer(cfg).start()
+    if auto_threads:  # said once the server runs (a setup error stays the one line on stderr)
+        event("torch_threads", threads=cfg.torch_threads, reason="cpu device: all cores but one")
 
     drainer = threading.Thread(target=server.drain, name="xsv-drain", daemon=True)
 

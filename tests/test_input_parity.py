@@ -136,7 +136,8 @@ def test_streamed_photos_give_exactly_what_reconstruct_gives(tmp_path, tiny_dir)
     model = ["--model-config", str(tiny_dir / "config.json"), "--weights", str(tiny_dir / "weights.safetensors")]
     assert cli(["reconstruct", str(EXAMPLE_BUILDING), *model, "--size", str(SIZE),
                 "--out", str(tmp_path / "r.npz")]) == 0
-    with start_server("--dtype", "float32") as proc:
+    # the server on as many threads as `reconstruct` had here: another count sums in another order
+    with start_server("--dtype", "float32", "--torch-threads", str(torch.get_num_threads())) as proc:
         assert cli(["stream", str(EXAMPLE_BUILDING), "--server", proc.address, "--out", str(tmp_path / "s"),
                     "--size", str(SIZE), "--cache", "full", "--kv-bits", "16", "--precision", "float32",
                     "--no-progress"]) == 0
