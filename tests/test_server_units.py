@@ -380,24 +380,37 @@ class _FakeResult:
     cache_bytes = 0
 
 
-def test_worker_is_fair_keeps_order_and_batches_by_size():
-    import torch
+def _fake_spec():
+    """A session spec for worker tests: 14x14 frames, float32, WAIT backpressure."""
+    from xstreamvggt_server.sessions import SessionSpec
 
-    from xstreamvggt_server.metrics import Metrics
-    from xstreamvggt_server.sessions import Outcome, PendingFrame, ServerSession, SessionRegistry, SessionSpec
-    from xstreamvggt_server.worker import BatchingWorker
+    return SessionSpec(cache=None, max_frames=0, outputs=(), precision=pb.PRECISION_FLOAT32, label="",
+                       frame_hw=(14, 14), input_hw=(14, 14), resize_mode="none", target_size=14,
+                       backpressure=pb.BACKPRESSURE_POLICY_WAIT, wait_for_admission=False, admission_timeout_s=0)
 
-    log: list = []
+
+def _recording_step_many(log: list):
+    """A `step_many` that records (batch size, session names) per call and returns fake results."""
 
     def step_many(streams, images):
         assert len({tuple(i.shape) for i in images}) == 1  # one size per batched call
         log.append((len(streams), [s.name for s in streams]))
         return [_FakeResult() for _ in streams]
 
+    return step_many
+
+
+def test_worker_is_fair_keeps_order_and_batches_by_size():
+    import torch
+
+    from xstreamvggt_server.metrics import Metrics
+    from xstreamvggt_server.sessions import Outcome, PendingFrame, ServerSession, SessionRegistry
+    from xstreamvggt_server.worker import BatchingWorker
+
+    log: list = []
+    step_many = _recording_step_many(log)
     registry, metrics = SessionRegistry(), Metrics()
-    spec = SessionSpec(cache=None, max_frames=0, outputs=(), precision=pb.PRECISION_FLOAT32, label="",
-                       frame_hw=(14, 14), input_hw=(14, 14), resize_mode="none", target_size=14,
-                       backpressure=pb.BACKPRESSURE_POLICY_WAIT, wait_for_admission=False, admission_timeout_s=0)
+    spec = _fake_spec()
     finalized = []
     sessions = []
     for k in range(4):
@@ -436,19 +449,13 @@ def test_worker_is_fair_keeps_order_and_batches_by_size():
 
 def _delay_worker_setup(delay_s: float, n_sessions: int = 2):
     from xstreamvggt_server.metrics import Metrics
-    from xstreamvggt_server.sessions import ServerSession, SessionRegistry, SessionSpec
+    from xstreamvggt_server.sessions import ServerSession, SessionRegistry
     from xstreamvggt_server.worker import BatchingWorker
 
     log: list = []
-
-    def step_many(streams, images):
-        log.append((len(streams), [s.name for s in streams]))
-        return [_FakeResult() for _ in streams]
-
+    step_many = _recording_step_many(log)
     registry, metrics = SessionRegistry(), Metrics()
-    spec = SessionSpec(cache=None, max_frames=0, outputs=(), precision=pb.PRECISION_FLOAT32, label="",
-                       frame_hw=(14, 14), input_hw=(14, 14), resize_mode="none", target_size=14,
-                       backpressure=pb.BACKPRESSURE_POLICY_WAIT, wait_for_admission=False, admission_timeout_s=0)
+    spec = _fake_spec()
     sessions = []
     for k in range(n_sessions):
         s = ServerSession(f"s{k}", spec, None, _FakeStream(log, f"s{k}"), max_pending=8, metrics=metrics,
