@@ -106,8 +106,8 @@ Reading it:
   kernels): it ran one key-group merge pass per possible merge, (G - 1 + n) // G = 17 passes per layer
   at 1041 tokens per frame. All merges of an update are now one fixed-shape pass (`cache/key_groups.py`):
   3.5x fewer aten ops and 4.7x fewer kernel ops than the previous round at that size, and the count no
-  longer grows with the frame size. At the tiny size (one pass either way) the new pass costs ~60 ops
-  more per layer than the old single pass.
+  longer grows with the frame size. At the tiny size (one pass either way) the new pass costs more than
+  the old single pass: ~200 aten ops (~45 kernel ops) more per layer and session.
 - **Not met: the issue's >= 3x fewer eager ops.** Most of what is left is per session and per layer
   (the cache's window, prune and store run once for every session of a batch); batching them across the
   sessions of a batch (one cache tensor for all of them, as paged KV caches do) is the step that would
