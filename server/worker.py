@@ -154,16 +154,14 @@ class BatchingWorker:
         they come (the batch delay, module docstring)."""
         deadline = time.monotonic() + self.max_batch_delay_s
         while len(batch) < self.max_batch_size and not self._stop.is_set():
+            remaining = deadline - time.monotonic()
             taken = {s.id for s, _ in batch}
             others = [s for s in self.registry.snapshot()
                       if s.id not in taken and s.state is SessionState.ACTIVE]
-            if not others:
-                break  # nobody else can send: waiting would only add latency
+            if not others or remaining <= 0:
+                break  # nobody else can send (waiting would only add latency), or the delay is over
+            self.registry.wait_for_work(remaining)  # the round just visited them all: wait, then look
             batch += self._rounds.gather(others, limit=self.max_batch_size - len(batch))
-            remaining = deadline - time.monotonic()
-            if len(batch) >= self.max_batch_size or remaining <= 0:
-                break
-            self.registry.wait_for_work(remaining)
         return batch
 
     def _step(self, items: list[tuple[ServerSession, PendingFrame]]) -> None:
