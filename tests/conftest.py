@@ -37,6 +37,15 @@ def tiny_dir() -> Path:
     return TINY
 
 
+@pytest.fixture(scope="module")
+def model(tiny_dir):
+    """The tiny reference model (official tiny weights), in eval mode, loaded once per test module.
+    A module that needs another model defines its own `model` fixture, which takes precedence."""
+    from xstreamvggt.weights import load_model
+
+    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
+
+
 def make_test_certificates(folder: Path) -> Path:
     """A CA plus a server (localhost, 127.0.0.1) and a client certificate in `folder`, made with the
     openssl CLI: ca.pem, server.pem/.key, client.pem/.key. Skips the test without openssl."""

@@ -22,13 +22,6 @@ from server_helpers import FULL16, Requests, open_msg, running_server, server_fi
 pytestmark = pytest.mark.timeout(180)
 
 
-@pytest.fixture(scope="module")
-def model(tiny_dir):
-    from xstreamvggt.weights import load_model
-
-    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
-
-
 # ---------------------------------------------------------------- sizing
 def test_reservation_is_cache_plus_buffers_not_a_forward_pass(model):
     from xstreamvggt_server.sizing import (

@@ -14,20 +14,10 @@ import pytest
 import torch
 
 from xstreamvggt.cache import CacheConfig
-from xstreamvggt.config import ModelConfig
 
 ARRAYS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc", "pose_enc_iters",
           "agg_tokens", "dino_patch_tokens")
 OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
-
-
-@pytest.fixture(scope="module")
-def model(tiny_dir):
-    from xstreamvggt.weights import load_model
-
-    cfg = ModelConfig.from_json_file(tiny_dir / "config.json")
-    m = load_model(model_config=cfg, weights=tiny_dir / "weights.safetensors")
-    return m.eval()
 
 
 @pytest.fixture(scope="module")

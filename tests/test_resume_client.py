@@ -22,13 +22,6 @@ FAST = ResumePolicy(max_attempts=8, backoff=RetryPolicy(initial_backoff_s=0.05, 
 
 
 @pytest.fixture(scope="module")
-def model(tiny_dir):
-    from xstreamvggt.weights import load_model
-
-    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
-
-
-@pytest.fixture(scope="module")
 def server(model):
     with running_server(model, resume_window_s=20.0) as s:
         yield s

@@ -18,13 +18,6 @@ pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # real servers on loo
 
 
 @pytest.fixture(scope="module")
-def model(tiny_dir):
-    from xstreamvggt.weights import load_model
-
-    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
-
-
-@pytest.fixture(scope="module")
 def server(model):
     with running_server(model, resume_window_s=20.0) as s:
         yield s

@@ -20,13 +20,6 @@ N = 18
 FAST = ResumePolicy(max_attempts=10, backoff=RetryPolicy(initial_backoff_s=0.05, max_backoff_s=0.5))
 
 
-@pytest.fixture(scope="module")
-def model(tiny_dir):
-    from xstreamvggt.weights import load_model
-
-    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
-
-
 def frames() -> list[np.ndarray]:
     f = tiny_frames()
     return [np.ascontiguousarray(f[i % len(f)].transpose(1, 2, 0)) for i in range(N)]

@@ -30,13 +30,6 @@ from server_helpers import (
 pytestmark = pytest.mark.timeout(120)
 
 
-@pytest.fixture(scope="module")
-def model(tiny_dir):
-    from xstreamvggt.weights import load_model
-
-    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
-
-
 def png_header_only(width: int, height: int) -> bytes:
     """A PNG whose header says `width` x `height` RGB8 but whose pixel data is a few bytes: decoding
     it would fail as corrupt (or cost seconds and hundreds of MB for a real one); only a check of

@@ -41,13 +41,6 @@ CLEAR_CODES = {grpc.StatusCode.OK, grpc.StatusCode.INVALID_ARGUMENT, grpc.Status
                grpc.StatusCode.UNIMPLEMENTED, grpc.StatusCode.INTERNAL}
 
 
-@pytest.fixture(scope="module")
-def model(tiny_dir):
-    from xstreamvggt.weights import load_model
-
-    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
-
-
 def _raw_stream(channel):
     """A Stream call that sends pre-serialised bytes (so the fuzzer can send anything)."""
     return channel.stream_stream(STREAM, request_serializer=lambda b: b,

@@ -36,13 +36,6 @@ pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # real servers on loo
 
 
 @pytest.fixture(scope="module")
-def model(tiny_dir):
-    from xstreamvggt.weights import load_model
-
-    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
-
-
-@pytest.fixture(scope="module")
 def server(model):
     with running_server(model, max_frame_pixels=200 * 200, max_message_bytes=1 << 20) as s:
         yield s

@@ -20,13 +20,6 @@ SILENT = 200
 HEALTH_SLA_S = 0.2  # the spec: a probe answers within 200 ms, whatever the streams do
 
 
-@pytest.fixture(scope="module")
-def model(tiny_dir):
-    from xstreamvggt.weights import load_model
-
-    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
-
-
 class Silent:
     """A request iterator that never yields: the stream is opened and nothing is ever sent."""
 

@@ -25,13 +25,6 @@ from server_helpers import Requests, collect, open_msg, running_server, stub_for
 SIDE = 28  # the smallest input: 2 x 2 patches of the tiny model
 
 
-@pytest.fixture(scope="module")
-def model(tiny_dir):
-    from xstreamvggt.weights import load_model
-
-    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
-
-
 def raw_frames(n: int, seed: int = 0) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)
     return [rng.integers(0, 256, (SIDE, SIDE, 3), dtype=np.uint8) for _ in range(min(n, 16))]

@@ -18,11 +18,6 @@ REL_TOL = 1e-5  # max|ours - ref| <= REL_TOL * max|ref| (official float32 vs flo
 
 
 @pytest.fixture(scope="module")
-def model(tiny_dir):
-    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors")
-
-
-@pytest.fixture(scope="module")
 def images(tiny_dir):
     return np.load(tiny_dir / "inputs.npz")["images"]
 

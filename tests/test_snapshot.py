@@ -35,11 +35,6 @@ CONFIGS = [
 
 
 @pytest.fixture(scope="module")
-def model(tiny_dir):
-    return load_model(model_config=tiny_dir / "config.json", weights=tiny_dir / "weights.safetensors").eval()
-
-
-@pytest.fixture(scope="module")
 def images(tiny_dir):
     return torch.from_numpy(np.load(tiny_dir / "inputs.npz")["images"])
 
