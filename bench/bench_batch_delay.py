@@ -35,11 +35,12 @@ STAGGERS_S = (0.0, 0.02)  # clients start together, or 20 ms apart (out of phase
 def run(model, n: int, delay_ms: float, frames, stagger_s: float) -> tuple[float, float, float]:
     """(ms per frame per session, frames/s in all, frames per pass) for n lock-step sessions, client i
     starting i * stagger_s after the first."""
+    from xstreamvggt import wire
     from xstreamvggt.cache import CacheConfig
-    from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
+    from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 
     cache = CacheConfig(policy="xstream", max_tokens=1024, kv_bits=4)
-    cache_pb = pb.CacheSettings(policy=pb.CACHE_POLICY_XSTREAM, max_tokens=1024, kv_bits=4)
+    cache_pb = wire.cache_settings_message(cache)
     server = start_server(model, default_cache=cache, batching=True, max_batch_size=8,
                           max_batch_delay_ms=delay_ms, torch_threads=1)
     seconds = [0.0] * n

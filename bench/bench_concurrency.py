@@ -60,11 +60,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
+    from xstreamvggt import wire
     from xstreamvggt.cache.config import CacheConfig
-    from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
+    from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 
     cache_cfg = CacheConfig(policy="xstream", max_tokens=512, kv_bits=4)
-    cache_pb = pb.CacheSettings(policy=pb.CACHE_POLICY_XSTREAM, max_tokens=512, kv_bits=4)
+    cache_pb = wire.cache_settings_message(cache_cfg)
     model = load_tiny_model()
     frames = rgb_frames(args.frames, args.height, args.width)
     table: dict[tuple[int, bool], tuple[float, float]] = {}

@@ -50,11 +50,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
+    from xstreamvggt import wire
     from xstreamvggt.cache.config import CacheConfig
-    from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
+    from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
 
     cache_cfg = CacheConfig(policy="xstream", max_tokens=1024, kv_bits=4)
-    cache_pb = pb.CacheSettings(policy=pb.CACHE_POLICY_XSTREAM, max_tokens=1024, kv_bits=4)
+    cache_pb = wire.cache_settings_message(cache_cfg)
     model = load_tiny_model()
     server = start_server(model, default_cache=cache_cfg)
     channel = grpc.insecure_channel(f"127.0.0.1:{server.port}", options=CLIENT_OPTIONS)

@@ -159,6 +159,7 @@ def main(argv=None) -> int:
 
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+    from xstreamvggt import wire
     from xstreamvggt.cache.config import CacheConfig
     from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
     from xstreamvggt_server.codec import raw_frame
@@ -167,7 +168,7 @@ def main(argv=None) -> int:
     from xstreamvggt_server.sizing import Sizer, estimate_batch_workspace
 
     cache_cfg = CacheConfig(policy="xstream", max_tokens=512, kv_bits=4)
-    cache_pb = pb.CacheSettings(policy=pb.CACHE_POLICY_XSTREAM, max_tokens=512, kv_bits=4)
+    cache_pb = wire.cache_settings_message(cache_cfg)
     model = load_tiny_model()
     frames = rgb_frames(args.frames, H, W)
 

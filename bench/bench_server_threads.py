@@ -27,7 +27,9 @@ SIZES = [(70, 98), (224, 294)]
 
 
 def main() -> None:
-    from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
+    from xstreamvggt import wire
+    from xstreamvggt.cache import CacheConfig
+    from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
     from xstreamvggt_server.launcher import ServerProcess
     from xstreamvggt_server.main import cpu_serving_threads
 
@@ -37,7 +39,7 @@ def main() -> None:
     cores = len(os.sched_getaffinity(0))
     settings = [("1", ["--torch-threads", "1"]), (f"{cores} (every core)", ["--torch-threads", str(cores)]),
                 (f"default ({cpu_serving_threads()})", [])]
-    cache = pb.CacheSettings(policy=pb.CACHE_POLICY_XSTREAM, max_tokens=1024, kv_bits=4)
+    cache = wire.cache_settings_message(CacheConfig(policy="xstream", max_tokens=1024, kv_bits=4))
     rows = []
     for h, w in SIZES:
         frames = rgb_frames(args.frames, h, w)
