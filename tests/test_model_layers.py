@@ -147,6 +147,17 @@ def test_block_is_pre_norm_with_layerscale():
 
 
 def test_equal_cache_lengths_run_as_one_attention_call(monkeypatch):
+    # one thread: a multi-threaded GEMM may split a batch of 3 differently from a batch of 1 (last-bit
+    # differences in the projections), and this test compares batched and separate runs bit for bit
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _one_attention_call(monkeypatch)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _one_attention_call(monkeypatch):
     torch.manual_seed(5)
     attn = Attention(32, 2, qk_norm=True, rope=RotaryPositionEmbedding2D()).eval()
     past = [(torch.randn(1, 2, 6, 16), torch.randn(1, 2, 6, 16)) for _ in range(3)]
