@@ -13,6 +13,7 @@ RoPE-rotated (positions are per frame, so stored keys never need re-rotation).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -34,6 +35,13 @@ class LayerCache(ABC):
         """Called once per `update`, after attention, with the frame's queries `[1, H, N, D]`
         (normed and rotated). The policy prunes here and the storage commits the new tokens."""
 
+    @classmethod
+    def after_attention_batch(cls, caches: Sequence[LayerCache], qs: Sequence[Tensor]) -> None:
+        """`caches[b].after_attention(qs[b])` for every b: one layer of several streams, all of this
+        class. A subclass may run them as one batched pass; the result is the same."""
+        for cache, q in zip(caches, qs, strict=True):
+            cache.after_attention(q)
+
     @property
     @abstractmethod
     def num_tokens(self) -> int:
@@ -54,6 +62,16 @@ class LayerCache(ABC):
     def load_state_dict(self, state: dict) -> None:
         """Put back a `state_dict()` of a layer built with the same settings."""
         raise NotImplementedError(f"{type(self).__name__} cannot be restored")
+
+
+def after_attention_all(caches: Sequence[LayerCache], q: Tensor) -> None:
+    """`after_attention` of one layer's caches for a batch, `q` `[B, H, N, D]` (row b: caches[b]'s
+    stream), through each cache class's `after_attention_batch`."""
+    by_class: dict[type[LayerCache], list[int]] = {}
+    for b, cache in enumerate(caches):
+        by_class.setdefault(type(cache), []).append(b)
+    for cls, rows in by_class.items():
+        cls.after_attention_batch([caches[b] for b in rows], [q[b:b + 1] for b in rows])
 
 
 @dataclass

@@ -75,7 +75,7 @@ def _next_fit_heads(sizes: Tensor, group_size: int) -> Tensor:
     for k in range(rounds):
         pos = torch.where(bit[k], jump.index_select(0, pos), pos)
         jump = jump.index_select(0, jump)
-    heads = torch.zeros(M + 1, dtype=torch.bool, device=dev).index_fill_(0, pos, True)
+    heads = torch.zeros(M + 1, dtype=torch.bool, device=dev).index_fill(0, pos, True)
     return heads[:M]
 
 
@@ -90,9 +90,9 @@ def merge_plan(table: Tensor, ng: Tensor, need: Tensor, group_size: int) -> Merg
     # groups past the live ones are singletons that never merge (size G + 1)
     heads = _next_fit_heads(torch.where(live, sizes, group_size + 1), group_size)
     run = torch.cumsum(heads, 0) - 1
-    members = torch.zeros(M, dtype=torch.long, device=dev).scatter_add_(0, run, live.long())
-    run_size = torch.zeros(M, dtype=torch.long, device=dev).scatter_add_(0, run, torch.where(live, sizes, 0))
-    run_gen = torch.zeros(M, dtype=torch.long, device=dev).scatter_reduce_(0, run, torch.where(live, gens, 0),
+    members = torch.zeros(M, dtype=torch.long, device=dev).scatter_add(0, run, live.long())
+    run_size = torch.zeros(M, dtype=torch.long, device=dev).scatter_add(0, run, torch.where(live, sizes, 0))
+    run_gen = torch.zeros(M, dtype=torch.long, device=dev).scatter_reduce(0, run, torch.where(live, gens, 0),
                                                                          "amax")
     removes = (members - 1).clamp(min=0)
     # runs by priority (generation, size, position); runs that merge nothing go last
@@ -100,13 +100,13 @@ def merge_plan(table: Tensor, ng: Tensor, need: Tensor, group_size: int) -> Merg
     order = torch.argsort(key)
     removed = removes.index_select(0, order)
     chosen = (torch.cumsum(removed, 0) - removed < need) & (removed > 0)
-    take = torch.zeros(M, dtype=torch.bool, device=dev).scatter_(0, order, chosen)  # per run
+    take = torch.zeros(M, dtype=torch.bool, device=dev).scatter(0, order, chosen)  # per run
     merged = take.index_select(0, run) & live
     keeps_entry = live & (heads | merged.logical_not())  # a merged run keeps its first entry
     new_id = torch.cumsum(keeps_entry, 0) - 1
     ng_new = keeps_entry.sum()
     slot = torch.where(keeps_entry, new_id, M)
-    src = torch.zeros(M + 1, dtype=torch.long, device=dev).scatter_(0, slot, a)[:M]
+    src = torch.zeros(M + 1, dtype=torch.long, device=dev).scatter(0, slot, a)[:M]
     new_size = torch.where(merged, run_size.index_select(0, run), sizes)
     new_gen = torch.where(merged, run_gen.index_select(0, run) + 1, gens)
     new_table = torch.where(a < ng_new, torch.stack([new_size, new_gen]).index_select(1, src), 0)

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 
+import torch
 from torch import Tensor
 
 from .base import LayerCache
@@ -35,6 +36,10 @@ class PolicyCache(LayerCache):
         return self.storage.window(k, v, self.policy.max_stored(self._n))
 
     def after_attention(self, q: Tensor) -> None:
+        self.storage.commit(self._select(q))
+
+    def _select(self, q: Tensor) -> Tensor | None:
+        """The policy's rows to keep after this update (None: all), recorded as a prune event."""
         if self._n is None:
             raise RuntimeError("after_attention without update")
         n, self._n = self._n, None
@@ -45,7 +50,24 @@ class PolicyCache(LayerCache):
             self.prune_count += 1
             if self.on_prune is not None:
                 self.on_prune(self.last_prune)
-        self.storage.commit(keep)
+        return keep
+
+    @classmethod
+    def after_attention_batch(cls, caches, qs):
+        """Each stream's policy selects on its own; storages of equal `batch_key` that keep the same
+        number of rows then commit as one batched pass (`Storage.commit_batch`), in eager mode. Under
+        `torch.compile` the streams commit one by one: the compiler fuses them anyway."""
+        if len(caches) < 2 or torch.compiler.is_compiling():
+            return super().after_attention_batch(caches, qs)
+        keeps = [c._select(q) for c, q in zip(caches, qs, strict=True)]
+        groups: dict[Hashable, list[int]] = {}
+        for b, (cache, keep) in enumerate(zip(caches, keeps, strict=True)):
+            key = cache.storage.batch_key()
+            group = (type(cache.storage), key, None if keep is None else keep.numel()) if key is not None else b
+            groups.setdefault(group, []).append(b)
+        for rows in groups.values():
+            storage_cls = type(caches[rows[0]].storage)
+            storage_cls.commit_batch([caches[b].storage for b in rows], [keeps[b] for b in rows])
 
     @property
     def num_tokens(self) -> int:

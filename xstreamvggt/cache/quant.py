@@ -61,7 +61,7 @@ def scale_zero(lo: Tensor, hi: Tensor, bits: int, clamp_zero: bool = False) -> t
     low = scale16.float() < scale
     scale16 = torch.where(low, (scale16.view(torch.int16) + 1).view(torch.float16), scale16)
     zero = torch.round(-lo / scale16.float())
-    zero = zero.clamp_(0, levels) if clamp_zero else zero.clamp_(-_ZERO_LIMIT, _ZERO_LIMIT)
+    zero = zero.clamp(0, levels) if clamp_zero else zero.clamp(-_ZERO_LIMIT, _ZERO_LIMIT)
     return scale16, zero.half()
 
 
@@ -69,7 +69,7 @@ def encode(x: Tensor, scale: Tensor, zero: Tensor, bits: int) -> Tensor:
     """Codes (uint8) of float `x` under float16 `scale`, `zero` (broadcasting):
     `clamp(round(x / scale) + zero, 0, 2^b - 1)`, computed in float32."""
     levels = (1 << bits) - 1
-    return (torch.round(_as(x, torch.float32) / scale) + zero).clamp_(0, levels).to(torch.uint8)
+    return (torch.round(_as(x, torch.float32) / scale) + zero).clamp(0, levels).to(torch.uint8)
 
 
 def dequantize(codes: Tensor, scale: Tensor, zero: Tensor, dtype: torch.dtype) -> Tensor:

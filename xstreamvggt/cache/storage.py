@@ -21,13 +21,14 @@ update makes no host round trip. `nbytes()` is what the tensors occupy.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Hashable, Sequence
 from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 from . import key_groups, quant
+from .batching import batched_update
 from .sizing import check_packable, max_key_groups, special_capacity, value_group
 from .specs import grown_capacity
 from .state import Stateful
@@ -106,6 +107,18 @@ class Storage(Stateful):
 
     def commit(self, keep: Tensor | None) -> None:
         raise NotImplementedError
+
+    def batch_key(self) -> Hashable | None:
+        """Storages of one layer of several streams whose keys are equal (not None) can `commit_batch`
+        together; None: this one commits alone."""
+        return None
+
+    @classmethod
+    def commit_batch(cls, storages: Sequence[Storage], keeps: Sequence[Tensor | None]) -> None:
+        """`storages[b].commit(keeps[b])` for every b (all of one `batch_key`); a subclass may run them
+        as one batched pass with the same result."""
+        for storage, keep in zip(storages, keeps, strict=True):
+            storage.commit(keep)
 
     def nbytes(self) -> int:
         raise NotImplementedError
@@ -292,6 +305,9 @@ class PackedStorage(Storage):
 
     STATE = ("kcodes", "kscale", "kzero", "kres", "vcodes", "vscale", "vzero", "vres", "spk", "spv", "spflag",
              "gid", "gtab", "ctr", "cap", "_wcap", "spcap", "num_tokens", "tokens_stored", "_h", "_d", "_n")
+    # every tensor of the state (None until allocated; vres and the special-token ones may stay None)
+    TENSORS = ("kcodes", "kscale", "kzero", "kres", "gid", "gtab", "ctr", "vcodes", "vscale", "vzero", "vres",
+               "spk", "spv", "spflag")
 
     # ---- state
     def reset(self) -> None:
@@ -331,8 +347,7 @@ class PackedStorage(Storage):
         return r
 
     def _tensors(self) -> tuple[Tensor | None, ...]:
-        return (self.kcodes, self.kscale, self.kzero, self.kres, self.gid, self.gtab, self.ctr,
-                self.vcodes, self.vscale, self.vzero, self.vres, self.spk, self.spv, self.spflag)
+        return tuple(getattr(self, n) for n in self.TENSORS)
 
     def nbytes(self):
         return sum(t.numel() * t.element_size() for t in self._tensors() if t is not None)
@@ -458,8 +473,25 @@ class PackedStorage(Storage):
         return self._win[0]
 
     def commit(self, keep):
+        k, v = self._new_tokens()
+        self._store(keep, k, v)  # reads the window: release it only afterwards
+        self._release()
+
+    def _new_tokens(self) -> tuple[Tensor, Tensor]:
+        """The current update's K, V `[H, N, D]`: the window's last N rows."""
         assert self._win is not None
         K, V = self._win
+        t = self.num_tokens
+        return K[0, :, t:], V[0, :, t:]
+
+    def _release(self) -> None:
+        self._win = None
+        self.ws.release(self)
+
+    def _store(self, keep: Tensor | None, k: Tensor, v: Tensor) -> None:
+        """Evict to the stored rows of `keep` and append the update's `k`, `v` `[H, N, D]`. Touches only
+        the tensors in `TENSORS` and Python ints that depend on the frame count alone, so that
+        `commit_batch` can run it for several streams at once."""
         t, n = self.num_tokens, self._n
         assert self.ctr is not None
         # the counters as 0-d tensors while this update changes them, stored back as one tensor
@@ -468,10 +500,37 @@ class PackedStorage(Storage):
             old = keep.numel() - n  # the policy keeps the whole current update
             if old < t:
                 self._evict(keep[:old])
-        self._append(K[0, :, t:], V[0, :, t:])  # reads the window: release it only afterwards
+        self._append(k, v)
         self.ctr = torch.stack(self._c)
-        self._win = None
-        self.ws.release(self)
+
+    def batch_key(self):
+        if self._win is None or self.ctr is None:
+            return None
+        shapes = tuple(None if t is None else tuple(t.shape) for t in self._tensors())
+        return (self.bits, self.G, self.num_special, self.value_residual, self.dtype, self.device, self.num_tokens,
+                self._n, self.cap, self.spcap, shapes)
+
+    @classmethod
+    def commit_batch(cls, storages, keeps):
+        """The streams' updates as one vmapped `_store` (`batching.batched_update`): the ops dispatch once
+        for the batch; bit-identical to committing them one by one."""
+        if len(storages) < 2:
+            return super().commit_batch(storages, keeps)
+        first = storages[0]
+        names = [n for n in cls.TENSORS if getattr(first, n) is not None]
+        new = [s._new_tokens() for s in storages]
+        args = [torch.stack([k for k, _ in new]), torch.stack([v for _, v in new])]
+        if keeps[0] is not None:  # all or none prune (one batch key, one policy size rule)
+            args.append(torch.stack([keep for keep in keeps if keep is not None]))
+
+        def store(s: PackedStorage, k: Tensor, v: Tensor, *keep: Tensor) -> None:
+            s._store(keep[0] if keep else None, k, v)
+
+        done = batched_update(storages, names, store, args)
+        for s in storages:
+            s.num_tokens = done.num_tokens
+            s.tokens_stored += first._n
+            s._release()
 
     # ---- eviction: drop rows, keep everyone else's codes and scales as they are
     def _evict(self, old: Tensor) -> None:
@@ -503,7 +562,7 @@ class PackedStorage(Storage):
         self.kcodes[:, :m] = self.kcodes.index_select(1, old)
         g_old = self.gid.index_select(0, old)
         # groups that lost every member leave the table; the others keep their order
-        count = torch.zeros(M, device=dev, dtype=torch.long).scatter_add_(0, g_old, is_q.long())
+        count = torch.zeros(M, device=dev, dtype=torch.long).scatter_add(0, g_old, is_q.long())
         alive = count > 0
         ng2 = alive.sum()
         order = torch.sort(alive.logical_not().to(torch.int32), stable=True).indices
@@ -632,8 +691,8 @@ class PackedStorage(Storage):
             assert self.spflag is not None
             member = redo & self.spflag.logical_not()  # exact specials have no say in the range
         into = torch.where(member, run, M)[None, :, None].expand(h, S, d)  # M: a discarded row
-        lo = torch.full((h, M + 1, d), torch.inf, device=self.device).scatter_reduce_(1, into, x, "amin")[:, :M]
-        hi = torch.full((h, M + 1, d), -torch.inf, device=self.device).scatter_reduce_(1, into, x, "amax")[:, :M]
+        lo = torch.full((h, M + 1, d), torch.inf, device=self.device).scatter_reduce(1, into, x, "amin")[:, :M]
+        hi = torch.full((h, M + 1, d), -torch.inf, device=self.device).scatter_reduce(1, into, x, "amax")[:, :M]
         lo, hi = torch.where(torch.isfinite(lo), lo, 0), torch.where(torch.isfinite(hi), hi, 0)
         scale, zero = quant.scale_zero(lo, hi, self.bits)  # [H, M, D] per merged group (run)
         codes = quant.encode(x, scale.index_select(1, run), zero.index_select(1, run), self.bits)

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..cache.base import LayerCache
+from ..cache.base import LayerCache, after_attention_all
 from .rope import GridPositions
 
 
@@ -69,7 +69,8 @@ class Attention(nn.Module):
         Without `caches` the N tokens attend to each other (no mask). With `caches` (one
         `LayerCache` per batch element) element b's tokens attend to `caches[b]`'s stored
         tokens plus themselves: `K, V = cache.update(k_b, v_b)` for every b, one attention call
-        for the batch (see `_cached_attention`), then `cache.after_attention(q_b)`; cache
+        for the batch (see `_cached_attention`), then `cache.after_attention(q_b)` (batched across the
+        elements where the caches allow: `cache.base.after_attention_all`); cache
         layouts `[1, heads, tokens, head_dim]`.
         """
         B, N, C = x.shape
@@ -121,8 +122,7 @@ def _cached_attention(q: Tensor, k: Tensor, v: Tensor, caches: Sequence[LayerCac
         K = _as(torch.cat([K for K, _ in windows]), q.dtype)
         V = _as(torch.cat([V for _, V in windows]), q.dtype)
         out = F.scaled_dot_product_attention(q, K, V, attn_mask=mask)
-    for b, cache in enumerate(caches):
-        cache.after_attention(q[b:b + 1])
+    after_attention_all(caches, q)
     return out
 
 

@@ -1,0 +1,142 @@
+"""Committing one layer's caches of several streams as one vmapped pass (`cache.batching`) gives exactly
+what committing them one by one gives: outputs and every cache tensor, bit for bit, through prunes,
+key-group merges and full-precision special tokens."""
+
+from __future__ import annotations
+
+import contextlib
+
+import pytest
+import torch
+
+from xstreamvggt.cache import CacheConfig, build_stream_cache, storage as storage_module
+from xstreamvggt.cache.batching import batched_update
+
+H, W = 28, 42  # 2 x 3 patches -> 11 tokens per frame: L_max 24 or 30 prunes from frame 2 on
+FRAMES = 9
+
+CONFIGS = {
+    # G = 8 with 11 tokens a frame: key groups shrink under pruning and merge (first at frame 7)
+    "int4-merging": CacheConfig("xstream", 30, 16, kv_bits=4, group_size=8),
+    "int4-exact-specials": CacheConfig("xstream", 24, 16, kv_bits=4, group_size=16, full_precision_special=True),
+    "int2-no-value-residual": CacheConfig("xstream", 24, 16, kv_bits=2, group_size=8, value_residual=False),
+    "int8-sliding-camera": CacheConfig("sliding", 30, 16, kv_bits=8, group_size=16, quantize_camera=True),
+}
+
+
+@contextlib.contextmanager
+def _no_vmap_fallback():
+    """vmap's per-sample fallback (an op with no batching rule) would loop over the streams: make it an
+    error, so the batched pass provably dispatches each op once."""
+    torch._C._functorch._set_vmap_fallback_enabled(False)
+    try:
+        yield
+    finally:
+        torch._C._functorch._set_vmap_fallback_enabled(True)
+
+
+def _spy(monkeypatch) -> list[int]:
+    """Record the batch size of every batched commit."""
+    sizes: list[int] = []
+    real = storage_module.batched_update
+
+    def spy(objs, names, fn, args):
+        sizes.append(len(objs))
+        return real(objs, names, fn, args)
+
+    monkeypatch.setattr(storage_module, "batched_update", spy)
+    return sizes
+
+
+def _frames(streams: int, seed: int = 0) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return [torch.rand(streams, 3, H, W, generator=g) for _ in range(FRAMES)]
+
+
+def _assert_same_caches(a, b) -> None:
+    for la, lb in zip([*a.global_layers, *a.camera_layers], [*b.global_layers, *b.camera_layers], strict=True):
+        sa, sb = la.storage.state_dict(), lb.storage.state_dict()
+        assert sa.keys() == sb.keys()
+        for key in sa:
+            if isinstance(sa[key], torch.Tensor):
+                assert torch.equal(sa[key], sb[key]), key
+            else:
+                assert sa[key] == sb[key], key
+        assert la.prune_count == lb.prune_count
+
+
+def _one_by_one(monkeypatch) -> None:
+    """Make packed storages commit one stream at a time (the base class's loop)."""
+    monkeypatch.setattr(storage_module.PackedStorage, "commit_batch",
+                        classmethod(storage_module.Storage.commit_batch.__func__))
+
+
+def _run(model, cfg, frames, streams: int, batched: bool, monkeypatch, start: int = 0):
+    """Stream `frames` through `streams` caches in one batch; stream `streams - 1` starts `start` frames
+    ahead (alone). Returns the caches, the outputs and the sizes of the commits (1: a stream on its own).
+    """
+    caches = [build_stream_cache(model.cfg, cfg) for _ in range(streams)]
+    with torch.no_grad():
+        for x in frames[:start]:
+            model.step(x[-1:], caches[-1:])
+    with monkeypatch.context() as m:
+        if not batched:
+            _one_by_one(m)
+        sizes = _spy(m)
+        commit = storage_module.PackedStorage.commit
+        m.setattr(storage_module.PackedStorage, "commit", lambda self, keep: (sizes.append(1), commit(self, keep)))
+        with torch.no_grad(), _no_vmap_fallback():
+            outs = [model.step(x, caches) for x in frames[start:]]
+    return caches, outs, sizes
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_batched_commits_equal_one_stream_at_a_time(model, monkeypatch, name):
+    cfg, frames = CONFIGS[name], _frames(3)
+    want_caches, want, none = _run(model, cfg, frames, 3, False, monkeypatch)
+    got_caches, got, sizes = _run(model, cfg, frames, 3, True, monkeypatch)
+    # every packed layer update of every frame (the first included) committed the 3 streams in one pass
+    assert set(none) == {1} and set(sizes) == {3} and 3 * len(sizes) == len(none)
+    for t in range(FRAMES):
+        for key, value in vars(got[t]).items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(value, getattr(want[t], key)), (t, key)
+    for a, b in zip(got_caches, want_caches, strict=True):
+        _assert_same_caches(a, b)
+    if name == "int4-merging":
+        assert max(c.storage.requant_events for c in got_caches[0].global_layers) > 0  # merges did run
+
+
+def test_streams_at_different_frames_commit_in_matching_groups(model, monkeypatch):
+    """Two streams in step and one a frame ahead: while its cache is longer, the pair commits together and
+    the third alone; once all three are pruned to L_max (same shapes), the three commit together."""
+    cfg, frames = CONFIGS["int4-merging"], _frames(3, seed=1)[:5]
+    want_caches, want, _ = _run(model, cfg, frames, 3, False, monkeypatch, start=1)
+    got_caches, got, sizes = _run(model, cfg, frames, 3, True, monkeypatch, start=1)
+    assert sizes[:2] == [2, 1] and sizes[-1] == 3
+    for t in range(len(got)):
+        assert torch.equal(got[t].world_points, want[t].world_points)
+    for a, b in zip(got_caches, want_caches, strict=True):
+        _assert_same_caches(a, b)
+
+
+def test_batched_update_keeps_each_objects_own_tensors():
+    class Box:
+        def __init__(self, x):
+            self.x = x
+
+    boxes = [Box(torch.tensor([1.0, 2.0])), Box(torch.tensor([3.0, 4.0]))]
+    before = [b.x.data_ptr() for b in boxes]
+
+    def add(box, y):
+        box.x = box.x + y  # rebinds: the result is copied back into the object's own tensor
+
+    batched_update(boxes, ["x"], add, [torch.tensor([[10.0, 10.0], [20.0, 20.0]])])
+    assert [b.x.tolist() for b in boxes] == [[11.0, 12.0], [23.0, 24.0]]
+    assert [b.x.data_ptr() for b in boxes] == before
+
+    def grow(box):
+        box.x = torch.cat([box.x, box.x])
+
+    with pytest.raises(RuntimeError, match="changed x from"):
+        batched_update(boxes, ["x"], grow, [])
