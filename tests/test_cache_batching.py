@@ -35,16 +35,16 @@ def _no_vmap_fallback():
         torch._C._functorch._set_vmap_fallback_enabled(True)
 
 
-def _spy(monkeypatch) -> list[int]:
-    """Record the batch size of every batched commit."""
+def _spy(monkeypatch, name: str) -> list[int]:
+    """Record the batch size of every call of `storage.<name>` (batched_update or batched_read)."""
     sizes: list[int] = []
-    real = storage_module.batched_update
+    real = getattr(storage_module, name)
 
-    def spy(objs, names, fn, args):
+    def spy(objs, *args):
         sizes.append(len(objs))
-        return real(objs, names, fn, args)
+        return real(objs, *args)
 
-    monkeypatch.setattr(storage_module, "batched_update", spy)
+    monkeypatch.setattr(storage_module, name, spy)
     return sizes
 
 
@@ -66,15 +66,16 @@ def _assert_same_caches(a, b) -> None:
 
 
 def _one_by_one(monkeypatch) -> None:
-    """Make packed storages commit one stream at a time (the base class's loop)."""
-    monkeypatch.setattr(storage_module.PackedStorage, "commit_batch",
-                        classmethod(storage_module.Storage.commit_batch.__func__))
+    """Make packed storages read their windows and commit one stream at a time (the base class's loops)."""
+    for name in ("window_batch", "commit_batch"):
+        monkeypatch.setattr(storage_module.PackedStorage, name,
+                            classmethod(getattr(storage_module.Storage, name).__func__))
 
 
 def _run(model, cfg, frames, streams: int, batched: bool, monkeypatch, start: int = 0):
     """Stream `frames` through `streams` caches in one batch; stream `streams - 1` starts `start` frames
-    ahead (alone). Returns the caches, the outputs and the sizes of the commits (1: a stream on its own).
-    """
+    ahead (alone). Returns the caches, the outputs, the sizes of the commits (1: a stream on its own) and
+    of the batched window reads."""
     caches = [build_stream_cache(model.cfg, cfg) for _ in range(streams)]
     with torch.no_grad():
         for x in frames[:start]:
@@ -82,21 +83,25 @@ def _run(model, cfg, frames, streams: int, batched: bool, monkeypatch, start: in
     with monkeypatch.context() as m:
         if not batched:
             _one_by_one(m)
-        sizes = _spy(m)
+        sizes, reads = _spy(m, "batched_update"), _spy(m, "batched_read")
         commit = storage_module.PackedStorage.commit
         m.setattr(storage_module.PackedStorage, "commit", lambda self, keep: (sizes.append(1), commit(self, keep)))
         with torch.no_grad(), _no_vmap_fallback():
             outs = [model.step(x, caches) for x in frames[start:]]
-    return caches, outs, sizes
+    return caches, outs, sizes, reads
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_batched_commits_equal_one_stream_at_a_time(model, monkeypatch, name):
     cfg, frames = CONFIGS[name], _frames(3)
-    want_caches, want, none = _run(model, cfg, frames, 3, False, monkeypatch)
-    got_caches, got, sizes = _run(model, cfg, frames, 3, True, monkeypatch)
+    want_caches, want, none, no_reads = _run(model, cfg, frames, 3, False, monkeypatch)
+    got_caches, got, sizes, reads = _run(model, cfg, frames, 3, True, monkeypatch)
     # every packed layer update of every frame (the first included) committed the 3 streams in one pass
     assert set(none) == {1} and set(sizes) == {3} and 3 * len(sizes) == len(none)
+    # and read their windows in one pass, but for each layer's first update (it allocates the arenas)
+    packed = sum(isinstance(c.storage, storage_module.PackedStorage)
+                 for c in [*got_caches[0].global_layers, *got_caches[0].camera_layers])
+    assert no_reads == [] and set(reads) == {3} and len(reads) == len(sizes) - packed
     for t in range(FRAMES):
         for key, value in vars(got[t]).items():
             if isinstance(value, torch.Tensor):
@@ -111,9 +116,10 @@ def test_streams_at_different_frames_commit_in_matching_groups(model, monkeypatc
     """Two streams in step and one a frame ahead: while its cache is longer, the pair commits together and
     the third alone; once all three are pruned to L_max (same shapes), the three commit together."""
     cfg, frames = CONFIGS["int4-merging"], _frames(3, seed=1)[:5]
-    want_caches, want, _ = _run(model, cfg, frames, 3, False, monkeypatch, start=1)
-    got_caches, got, sizes = _run(model, cfg, frames, 3, True, monkeypatch, start=1)
+    want_caches, want, _, _ = _run(model, cfg, frames, 3, False, monkeypatch, start=1)
+    got_caches, got, sizes, reads = _run(model, cfg, frames, 3, True, monkeypatch, start=1)
     assert sizes[:2] == [2, 1] and sizes[-1] == 3
+    assert reads[-1] == 3  # windows are read together only when the whole batch matches
     for t in range(len(got)):
         assert torch.equal(got[t].world_points, want[t].world_points)
     for a, b in zip(got_caches, want_caches, strict=True):

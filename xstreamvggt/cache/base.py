@@ -36,6 +36,16 @@ class LayerCache(ABC):
         (normed and rotated). The policy prunes here and the storage commits the new tokens."""
 
     @classmethod
+    def update_batch(cls, caches: Sequence[LayerCache], k: Tensor, v: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        """`update` of one layer of several streams, all of this class: `k`, `v` `[B, H, N, D]` (row b:
+        caches[b]'s stream) -> `(K, V, mask)`, what the batch attends to: `[B, H, T, D]` for the longest
+        window T, shorter ones zero-padded and masked out by `mask` `[B, 1, 1, T]` bool (None: no padding).
+        A subclass may read the windows as one batched pass; the result is the same."""
+        from .batching import stack_windows
+
+        return stack_windows([cache.update(k[b:b + 1], v[b:b + 1]) for b, cache in enumerate(caches)])
+
+    @classmethod
     def after_attention_batch(cls, caches: Sequence[LayerCache], qs: Sequence[Tensor]) -> None:
         """`caches[b].after_attention(qs[b])` for every b: one layer of several streams, all of this
         class. A subclass may run them as one batched pass; the result is the same."""
@@ -62,16 +72,6 @@ class LayerCache(ABC):
     def load_state_dict(self, state: dict) -> None:
         """Put back a `state_dict()` of a layer built with the same settings."""
         raise NotImplementedError(f"{type(self).__name__} cannot be restored")
-
-
-def after_attention_all(caches: Sequence[LayerCache], q: Tensor) -> None:
-    """`after_attention` of one layer's caches for a batch, `q` `[B, H, N, D]` (row b: caches[b]'s
-    stream), through each cache class's `after_attention_batch`."""
-    by_class: dict[type[LayerCache], list[int]] = {}
-    for b, cache in enumerate(caches):
-        by_class.setdefault(type(cache), []).append(b)
-    for cls, rows in by_class.items():
-        cls.after_attention_batch([caches[b] for b in rows], [q[b:b + 1] for b in rows])
 
 
 @dataclass

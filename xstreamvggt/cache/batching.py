@@ -12,6 +12,8 @@ that is launch-bound and grows with B. When the B storages of a layer have the s
    allocations, and the bytes the budget counts, stay each stream's own. The stack is scratch of one
    layer for the duration of the update.
 
+`batched_read` is the same without step 3, for code that only reads the state (the window's dequantization).
+
 The result is bit-identical to B separate updates: the cache ops are gathers, scatters, integer
 bookkeeping and elementwise quantization, and none of them changes with a batch dim. The per-stream code
 must therefore use out-of-place ops on tensors it creates (`torch.zeros(M).scatter_add(...)`, not
@@ -22,12 +24,42 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable, Sequence
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
+from .base import LayerCache
+
 T = TypeVar("T")
+R = TypeVar("R")
+
+
+def _vmapped(objs: Sequence[T], names: Sequence[str], fn: Callable[..., R],
+             args: Sequence[Tensor]) -> tuple[T, tuple[Tensor, ...], R]:
+    """`fn(scratch, *args_b)` under vmap, the scratch's `names` being the stacked objects' tensors:
+    returns the scratch, its tensors after `fn` and `fn`'s result, both batched `[B, ...]`."""
+    scratch = copy.copy(objs[0])
+    stacked = [torch.stack([getattr(o, n) for o in objs]) for n in names]
+
+    def one(tensors: list[Tensor], xs: list[Tensor]) -> tuple[tuple[Tensor, ...], Any]:
+        for n, t in zip(names, tensors, strict=True):
+            setattr(scratch, n, t)
+        result = fn(scratch, *xs)
+        # vmap returns tensors only: an update's None travels as an empty tuple
+        return tuple(getattr(scratch, n) for n in names), (() if result is None else result)
+
+    state, result = torch.func.vmap(one)(stacked, list(args))
+    for n in names:
+        setattr(scratch, n, getattr(objs[0], n))  # the scratch must not keep the stack alive
+    return scratch, state, result
+
+
+def batched_read(objs: Sequence[T], names: Sequence[str], fn: Callable[[T], R]) -> R:
+    """`fn(obj)` for every `obj` of `objs` as one vmapped pass; `fn` reads the tensors `names` (and must
+    not change them) and returns tensors, here stacked `[B, ...]` (row b: objs[b])."""
+    return _vmapped(objs, names, fn, [])[2]
 
 
 def batched_update(objs: Sequence[T], names: Sequence[str], fn: Callable[..., None],
@@ -39,20 +71,10 @@ def batched_update(objs: Sequence[T], names: Sequence[str], fn: Callable[..., No
     under `names` and the same Python-side state (`fn` runs once, on a copy of `objs[0]`). Returns
     that copy after the update: its non-tensor attributes are what every object's become.
     """
-    scratch = copy.copy(objs[0])
-    stacked = [torch.stack([getattr(o, n) for o in objs]) for n in names]
-
-    def one(tensors: list[Tensor], xs: list[Tensor]) -> tuple[Tensor, ...]:
-        for n, t in zip(names, tensors, strict=True):
-            setattr(scratch, n, t)
-        fn(scratch, *xs)
-        return tuple(getattr(scratch, n) for n in names)
-
-    out = torch.func.vmap(one)(stacked, list(args))
+    scratch, out, _ = _vmapped(objs, names, fn, args)
     dst, src = [], []
     for n, new in zip(names, out, strict=True):
-        rows = new.unbind(0)
-        for o, row in zip(objs, rows, strict=True):
+        for o, row in zip(objs, new.unbind(0), strict=True):
             old = getattr(o, n)
             if old.shape != row.shape or old.dtype != row.dtype:
                 raise RuntimeError(f"batched update changed {n} from {tuple(old.shape)} {old.dtype} to "
@@ -60,6 +82,39 @@ def batched_update(objs: Sequence[T], names: Sequence[str], fn: Callable[..., No
             dst.append(old)
             src.append(row)
     torch._foreach_copy_(dst, src)
-    for n in names:
-        setattr(scratch, n, getattr(objs[0], n))  # the scratch must not keep the stack alive
     return scratch
+
+
+def stack_windows(windows: Sequence[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Windows `[1, H, T_b, D]` as one batch `(K, V, mask)` (see `LayerCache.update_batch`); a single
+    window is returned as it is (no copy)."""
+    if len(windows) == 1:
+        K, V = windows[0]
+        return K, V, None
+    lengths = [K.shape[2] for K, _ in windows]
+    longest = max(lengths)
+    mask = None
+    if min(lengths) != longest:
+        windows = [(F.pad(K, (0, 0, 0, longest - n)), F.pad(V, (0, 0, 0, longest - n)))
+                   for (K, V), n in zip(windows, lengths, strict=True)]
+        keys = torch.arange(longest, device=windows[0][0].device)
+        mask = torch.stack([keys < n for n in lengths])[:, None, None, :]  # [B, 1, 1, T]
+    return torch.cat([K for K, _ in windows]), torch.cat([V for _, V in windows]), mask
+
+
+def update_all(caches: Sequence[LayerCache], k: Tensor, v: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+    """`update` of one layer's caches for a batch (`LayerCache.update_batch`, through the caches' own
+    class when they share one)."""
+    classes = {type(cache) for cache in caches}
+    cls = classes.pop() if len(classes) == 1 else LayerCache
+    return cls.update_batch(caches, k, v)
+
+
+def after_attention_all(caches: Sequence[LayerCache], q: Tensor) -> None:
+    """`after_attention` of one layer's caches for a batch, `q` `[B, H, N, D]` (row b: caches[b]'s
+    stream), through each cache class's `after_attention_batch`."""
+    by_class: dict[type[LayerCache], list[int]] = {}
+    for b, cache in enumerate(caches):
+        by_class.setdefault(type(cache), []).append(b)
+    for cls, rows in by_class.items():
+        cls.after_attention_batch([caches[b] for b in rows], [q[b:b + 1] for b in rows])

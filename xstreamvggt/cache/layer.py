@@ -35,6 +35,21 @@ class PolicyCache(LayerCache):
         self._n = k.shape[2]
         return self.storage.window(k, v, self.policy.max_stored(self._n))
 
+    @classmethod
+    def update_batch(cls, caches, k, v):
+        """In eager mode, streams whose storages have one `window_key` and whose policies one bound read
+        their windows as one batched pass (`Storage.window_batch`); otherwise one by one."""
+        n = k.shape[2]
+        if len(caches) >= 2 and not torch.compiler.is_compiling():
+            keys = {c.storage.window_key(n) for c in caches}
+            bounds = {c.policy.max_stored(n) for c in caches}
+            if len(keys) == 1 and None not in keys and len(bounds) == 1 and all(c._n is None for c in caches):
+                for c in caches:
+                    c._n = n
+                K, V = type(caches[0].storage).window_batch([c.storage for c in caches], k, v, bounds.pop())
+                return K, V, None
+        return super().update_batch(caches, k, v)
+
     def after_attention(self, q: Tensor) -> None:
         self.storage.commit(self._select(q))
 

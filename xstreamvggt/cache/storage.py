@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from . import key_groups, quant
-from .batching import batched_update
+from .batching import batched_read, batched_update
 from .sizing import check_packable, max_key_groups, special_capacity, value_group
 from .specs import grown_capacity
 from .state import Stateful
@@ -107,6 +107,19 @@ class Storage(Stateful):
 
     def commit(self, keep: Tensor | None) -> None:
         raise NotImplementedError
+
+    def window_key(self, n: int) -> Hashable | None:
+        """Storages of one layer of several streams whose keys for an update of `n` tokens are equal (not
+        None) can `window_batch` together; None: this one reads its window alone."""
+        return None
+
+    @classmethod
+    def window_batch(cls, storages: Sequence[Storage], k: Tensor, v: Tensor,
+                     bound: int | None) -> tuple[Tensor, Tensor]:
+        """The windows of several streams of one `window_key`, `k`, `v` `[B, H, N, D]` (row b: storages[b])
+        -> `(K, V)` `[B, H, T + N, D]`, equal to their `window`s stacked."""
+        windows = [s.window(k[b:b + 1], v[b:b + 1], bound) for b, s in enumerate(storages)]
+        return torch.cat([K for K, _ in windows]), torch.cat([V for _, V in windows])
 
     def batch_key(self) -> Hashable | None:
         """Storages of one layer of several streams whose keys are equal (not None) can `commit_batch`
@@ -428,6 +441,18 @@ class PackedStorage(Storage):
     # ---- the three steps
     def window(self, k, v, bound=None):
         _, h, n, d = k.shape
+        t = self._prepare(h, n, d, bound)
+        K, V = self.ws.acquire(self, h, t + n, d, self._wcap)
+        if t:
+            K[0, :, :t], V[0, :, :t] = self._stored(t)
+        K[0, :, t:] = k[0]
+        V[0, :, t:] = v[0]
+        self._n = n
+        self._win = (K, V)
+        return K, V
+
+    def _prepare(self, h: int, n: int, d: int, bound: int | None) -> int:
+        """Check the layout on the first update and size the arenas for this one; returns the stored tokens."""
         if self._h == 0:
             check_packable(d, self.bits)
             value_group(d, self.G)
@@ -435,38 +460,65 @@ class PackedStorage(Storage):
         t = self.num_tokens
         self._ensure_capacity(t + n if bound is None else min(t + n, bound), bound, n)
         self._wcap = _capacity(self._wcap, t + n, bound, n)
-        K, V = self.ws.acquire(self, h, t + n, d, self._wcap)
-        if t:
-            assert self.kcodes is not None and self.kscale is not None and self.kzero is not None
-            assert self.kres is not None and self.gid is not None and self.ctr is not None
-            nq = self.ctr[0]
-            gid = self.gid[:t]
-            keys = quant.dequantize(quant.unpack(self.kcodes[:, :t], self.bits), self.kscale.index_select(1, gid),
-                                    self.kzero.index_select(1, gid), torch.float32)
-            slots = self._range(t)
-            rslot = (slots - nq).clamp(0, self.kres.shape[1] - 1)
-            quantized = (slots < nq)[None, :, None]
-            K[0, :, :t] = torch.where(quantized, keys, self.kres.index_select(1, rslot))
-            values = self._dequant_values(t)
-            if self.vres is not None:
-                values = torch.where(quantized, values, self.vres.index_select(1, rslot))
-            V[0, :, :t] = values
-            if self.spcap:
-                self._read_special(K, V, t)
-        K[0, :, t:] = k[0]
-        V[0, :, t:] = v[0]
-        self._n = n
-        self._win = (K, V)
-        return K, V
+        return t
 
-    def _read_special(self, K: Tensor, V: Tensor, t: int) -> None:
-        """Overwrite the window rows of the full-precision special tokens with their exact K/V."""
+    def _stored(self, t: int) -> tuple[Tensor, Tensor]:
+        """The `t` stored tokens' K, V `[H, t, D]` float32 (the model-dtype ones exact): codes dequantized,
+        the residual's and the special tokens' read as they are. Reads only tensors in `TENSORS`."""
+        assert self.kcodes is not None and self.kscale is not None and self.kzero is not None
+        assert self.kres is not None and self.gid is not None and self.ctr is not None
+        nq = self.ctr[0]
+        gid = self.gid[:t]
+        keys = quant.dequantize(quant.unpack(self.kcodes[:, :t], self.bits), self.kscale.index_select(1, gid),
+                                self.kzero.index_select(1, gid), torch.float32)
+        slots = self._range(t)
+        rslot = (slots - nq).clamp(0, self.kres.shape[1] - 1)
+        quantized = (slots < nq)[None, :, None]
+        keys = torch.where(quantized, keys, self.kres.index_select(1, rslot))
+        values = self._dequant_values(t)
+        if self.vres is not None:
+            values = torch.where(quantized, values, self.vres.index_select(1, rslot))
+        if self.spcap:
+            keys, values = self._read_special(keys, values, t)
+        return keys, values
+
+    def _read_special(self, keys: Tensor, values: Tensor, t: int) -> tuple[Tensor, Tensor]:
+        """`keys`, `values` `[H, t, D]` with the full-precision special tokens' rows replaced by their exact K/V."""
         assert self.spflag is not None and self.spk is not None and self.spv is not None
         flag = self.spflag[:t]
         idx = (torch.cumsum(flag, 0) - 1).clamp(0, self.spcap - 1)  # slot -> its row of spk/spv
         m = flag[None, :, None]
-        K[0, :, :t] = torch.where(m, self.spk.index_select(1, idx), K[0, :, :t])
-        V[0, :, :t] = torch.where(m, self.spv.index_select(1, idx), V[0, :, :t])
+        return (torch.where(m, self.spk.index_select(1, idx), keys),
+                torch.where(m, self.spv.index_select(1, idx), values))
+
+    @classmethod
+    def window_batch(cls, storages, k, v, bound):
+        """`window` of several streams of one `window_key` (`k`, `v` `[B, H, N, D]`, row b for storages[b])
+        as one vmapped read: `(K, V)` `[B, H, T + N, D]`, bit-identical to the B windows stacked. The
+        windows are rows of that batch tensor instead of each stream's workspace, so attention reads them
+        without another copy."""
+        _, h, n, d = k.shape
+        t = [s._prepare(h, n, d, bound) for s in storages][0]
+        first = storages[0]
+        if t:
+            names = [name for name in cls.TENSORS if getattr(first, name) is not None]
+            keys, values = batched_read(storages, names, lambda s: s._stored(t))
+            K = torch.cat([keys.to(first.dtype), k.to(first.dtype)], dim=2)
+            V = torch.cat([values.to(first.dtype), v.to(first.dtype)], dim=2)
+        else:
+            K, V = k.to(first.dtype), v.to(first.dtype)
+        for b, s in enumerate(storages):
+            s._n = n
+            s._win = (K[b:b + 1], V[b:b + 1])
+        return K, V
+
+    def window_key(self, n: int) -> Hashable | None:
+        """Storages of equal window keys (not None) can `window_batch` an update of `n` tokens together."""
+        if self.ctr is None or self._win is not None:
+            return None
+        shapes = tuple(None if t is None else tuple(t.shape) for t in self._tensors())
+        return (self.bits, self.G, self.num_special, self.value_residual, self.dtype, self.device, self.num_tokens,
+                n, self.cap, self.spcap, shapes)
 
     def policy_keys(self):
         assert self._win is not None

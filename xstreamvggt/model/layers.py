@@ -13,7 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..cache.base import LayerCache, after_attention_all
+from ..cache.base import LayerCache
+from ..cache.batching import after_attention_all, update_all
 from .rope import GridPositions
 
 
@@ -70,7 +71,7 @@ class Attention(nn.Module):
         `LayerCache` per batch element) element b's tokens attend to `caches[b]`'s stored
         tokens plus themselves: `K, V = cache.update(k_b, v_b)` for every b, one attention call
         for the batch (see `_cached_attention`), then `cache.after_attention(q_b)` (batched across the
-        elements where the caches allow: `cache.base.after_attention_all`); cache
+        elements where the caches allow: `cache.batching.after_attention_all`); cache
         layouts `[1, heads, tokens, head_dim]`.
         """
         B, N, C = x.shape
@@ -100,28 +101,14 @@ def _cached_attention(q: Tensor, k: Tensor, v: Tensor, caches: Sequence[LayerCac
     """Attention of `q` `[B, H, N, D]` over each element's cache window, as ONE SDPA call.
 
     Windows of equal length (bounded caches at steady state) are stacked; unequal ones are
-    zero-padded to the longest with a key mask (padding gets zero weight). One element attends
-    to its window in place (no copy).
+    zero-padded to the longest with a key mask (padding gets zero weight); see
+    `cache.batching.update_all`. One element attends to its window in place (no copy).
     """
     B = q.shape[0]
     if len(caches) != B:
         raise ValueError(f"got {len(caches)} caches for a batch of {B}")
-    windows = [cache.update(k[b:b + 1], v[b:b + 1]) for b, cache in enumerate(caches)]
-    if B == 1:
-        K, V = windows[0]
-        out = F.scaled_dot_product_attention(q, _as(K, q.dtype), _as(V, q.dtype))
-    else:
-        lengths = [K.shape[2] for K, _ in windows]
-        longest = max(lengths)
-        mask = None
-        if min(lengths) != longest:
-            windows = [(F.pad(K, (0, 0, 0, longest - n)), F.pad(V, (0, 0, 0, longest - n)))
-                       for (K, V), n in zip(windows, lengths, strict=True)]
-            keys = torch.arange(longest, device=q.device)
-            mask = torch.stack([keys < n for n in lengths])[:, None, None, :]  # [B, 1, 1, T]
-        K = _as(torch.cat([K for K, _ in windows]), q.dtype)
-        V = _as(torch.cat([V for _, V in windows]), q.dtype)
-        out = F.scaled_dot_product_attention(q, K, V, attn_mask=mask)
+    K, V, mask = update_all(caches, k, v)
+    out = F.scaled_dot_product_attention(q, _as(K, q.dtype), _as(V, q.dtype), attn_mask=mask)
     after_attention_all(caches, q)
     return out
 
