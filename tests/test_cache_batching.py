@@ -1,6 +1,6 @@
-"""Committing one layer's caches of several streams as one vmapped pass (`cache.batching`) gives exactly
-what committing them one by one gives: outputs and every cache tensor, bit for bit, through prunes,
-key-group merges and full-precision special tokens."""
+"""Running one layer's caches of several streams as one batched pass (`cache.batching`: windows, policy
+selection, commits) gives exactly what running them one by one gives: outputs and every cache tensor, bit
+for bit, through prunes, key-group merges and full-precision special tokens."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import contextlib
 import pytest
 import torch
 
-from xstreamvggt.cache import CacheConfig, build_stream_cache, storage as storage_module
+from xstreamvggt.cache import CacheConfig, LayerCache, PolicyCache, build_stream_cache, storage as storage_module
 from xstreamvggt.cache.batching import batched_update
 
 H, W = 28, 42  # 2 x 3 patches -> 11 tokens per frame: L_max 24 or 30 prunes from frame 2 on
@@ -63,13 +63,16 @@ def _assert_same_caches(a, b) -> None:
             else:
                 assert sa[key] == sb[key], key
         assert la.prune_count == lb.prune_count
+        assert (la.last_prune is None) == (lb.last_prune is None)
+        if la.last_prune is not None:  # the policies chose the same rows
+            assert la.last_prune.total == lb.last_prune.total and torch.equal(la.last_prune.kept, lb.last_prune.kept)
 
 
 def _one_by_one(monkeypatch) -> None:
-    """Make packed storages read their windows and commit one stream at a time (the base class's loops)."""
-    for name in ("window_batch", "commit_batch"):
-        monkeypatch.setattr(storage_module.PackedStorage, name,
-                            classmethod(getattr(storage_module.Storage, name).__func__))
+    """Make every layer cache of a batch update, select and commit one stream at a time (the interface's
+    default loops: what the model did before caches were batched)."""
+    for name in ("update_batch", "after_attention_batch"):
+        monkeypatch.setattr(PolicyCache, name, classmethod(getattr(LayerCache, name).__func__))
 
 
 def _run(model, cfg, frames, streams: int, batched: bool, monkeypatch, start: int = 0):

@@ -34,14 +34,18 @@ def test_xstream_reproduces_reference_kept_rows(tiny_dir, mode, cache):
 
 def test_pooled_queries_special_then_runs():
     q = torch.arange(2 * 40 * 3, dtype=torch.float32).reshape(1, 2, 40, 3)
-    p = XStreamPolicy(100, pool_size=16, num_special=5).pooled_queries(q)
-    assert p.shape == (8, 3)  # 5 special + 35 patches -> 16, 16, 3
+    pooled = XStreamPolicy(100, pool_size=16, num_special=5).pooled_queries(q)
+    assert pooled.shape == (1, 8, 3)  # 5 special + 35 patches -> 16, 16, 3
+    p = pooled[0]
     head_mean = q[0].mean(0)
     assert torch.allclose(p[:5], head_mean[:5])
     assert torch.allclose(p[5], head_mean[5:21].mean(0))
     assert torch.allclose(p[7], head_mean[37:40].mean(0))
     # camera trunk: one token per step, nothing to pool
-    assert XStreamPolicy(12).pooled_queries(q[:, :, :1]).shape == (1, 3)
+    assert XStreamPolicy(12).pooled_queries(q[:, :, :1]).shape == (1, 1, 3)
+    # a batch of streams: row b is stream b's own pooling
+    both = XStreamPolicy(100, pool_size=16, num_special=5).pooled_queries(torch.cat([q, -q]))
+    assert torch.equal(both[0], p) and torch.equal(both[1], -p)
 
 
 def test_xstream_scores_are_plain_dot_products():

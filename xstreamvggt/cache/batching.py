@@ -1,23 +1,29 @@
-"""One cache update for several streams at once: the per-stream code, run batched with `torch.func.vmap`.
+"""The cache steps of one layer for the B streams of a batch, and running per-stream cache code batched.
 
-The cache code (eviction, appends, key-group merges) is written for one layer of one stream. In a
-batch of B sessions, every layer runs it B times, each a few hundred small ops: in eager mode on a GPU
-that is launch-bound and grows with B. When the B storages of a layer have the same shapes and sizes
-(bounded caches at steady state always do), `batched_update` runs the same code once for all of them:
+The model calls `update_all` (what the batch attends to: `K`, `V` `[B, H, T, D]` and a padding mask) and,
+after attention, `after_attention_all`. They go through each cache class's `update_batch` /
+`after_attention_batch`, which by default loop over the streams (`stack_windows` pads and stacks).
+
+The packed cache code (window dequantization, eviction, appends, key-group merges) is written for one
+layer of one stream, a few hundred small ops; in a batch of B sessions every layer would run it B times,
+which in eager mode on a GPU is launch-bound and grows with B. When the B storages of a layer have the
+same shapes and sizes (bounded caches at steady state always do), `batched_update` runs the code once
+for all of them:
 
 1. their state tensors are stacked along a new leading dim (one op per tensor);
-2. the update runs once, under `vmap`, on a scratch copy of the first storage whose tensors are the
-   per-stream slices, so every op dispatches once for the batch;
+2. the update runs once, under `torch.func.vmap`, on a scratch copy of the first storage whose tensors
+   are the per-stream slices, so every op dispatches once for the batch;
 3. the results are copied back into each storage's own tensors (one multi-tensor copy), so the
    allocations, and the bytes the budget counts, stay each stream's own. The stack is scratch of one
    layer for the duration of the update.
 
-`batched_read` is the same without step 3, for code that only reads the state (the window's dequantization).
+`batched_read` is the same without step 3, for code that only reads the state (the window).
 
 The result is bit-identical to B separate updates: the cache ops are gathers, scatters, integer
 bookkeeping and elementwise quantization, and none of them changes with a batch dim. The per-stream code
 must therefore use out-of-place ops on tensors it creates (`torch.zeros(M).scatter_add(...)`, not
-`scatter_add_`): vmap cannot write a batched result into an unbatched tensor.
+`scatter_add_`): vmap cannot write a batched result into an unbatched tensor. Under `torch.compile`
+the streams run one by one (the compiler fuses their ops anyway).
 """
 
 from __future__ import annotations

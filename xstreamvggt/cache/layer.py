@@ -51,15 +51,18 @@ class PolicyCache(LayerCache):
         return super().update_batch(caches, k, v)
 
     def after_attention(self, q: Tensor) -> None:
-        self.storage.commit(self._select(q))
+        total, n = self._finish_update()
+        self.storage.commit(self._record(total, self.policy.select(total, n, self.storage.policy_keys, q)))
 
-    def _select(self, q: Tensor) -> Tensor | None:
-        """The policy's rows to keep after this update (None: all), recorded as a prune event."""
+    def _finish_update(self) -> tuple[int, int]:
+        """(rows the policy sees, rows of this update), closing the update."""
         if self._n is None:
             raise RuntimeError("after_attention without update")
         n, self._n = self._n, None
-        total = self.storage.num_tokens + n
-        keep = self.policy.select(total, n, self.storage.policy_keys, q)
+        return self.storage.num_tokens + n, n
+
+    def _record(self, total: int, keep: Tensor | None) -> Tensor | None:
+        """Note the policy's choice (None: keep all) as a prune event; returns it."""
         if keep is not None:
             self.last_prune = PruneRecord(total, keep)
             self.prune_count += 1
@@ -69,12 +72,23 @@ class PolicyCache(LayerCache):
 
     @classmethod
     def after_attention_batch(cls, caches, qs):
-        """Each stream's policy selects on its own; storages of equal `batch_key` that keep the same
-        number of rows then commit as one batched pass (`Storage.commit_batch`), in eager mode. Under
-        `torch.compile` the streams commit one by one: the compiler fuses them anyway."""
+        """In eager mode: policies of one `batch_key` select as one pass (`Policy.select_batch`), then
+        storages of equal `batch_key` that keep the same number of rows commit as one batched pass
+        (`Storage.commit_batch`). Under `torch.compile` the streams run one by one: the compiler fuses
+        them anyway."""
         if len(caches) < 2 or torch.compiler.is_compiling():
             return super().after_attention_batch(caches, qs)
-        keeps = [c._select(q) for c, q in zip(caches, qs, strict=True)]
+        sizes = [c._finish_update() for c in caches]
+        keeps: list[Tensor | None] = [None] * len(caches)
+        by_policy: dict[tuple[Hashable, tuple[int, int]], list[int]] = {}
+        for b, (cache, size) in enumerate(zip(caches, sizes, strict=True)):
+            by_policy.setdefault((cache.policy.batch_key(), size), []).append(b)
+        for (_, (total, n)), rows in by_policy.items():
+            chosen = type(caches[rows[0]].policy).select_batch(
+                [caches[b].policy for b in rows], total, n, [caches[b].storage.policy_keys for b in rows],
+                torch.cat([qs[b] for b in rows]))
+            for b, keep in zip(rows, chosen, strict=True):
+                keeps[b] = caches[b]._record(total, keep)
         groups: dict[Hashable, list[int]] = {}
         for b, (cache, keep) in enumerate(zip(caches, keeps, strict=True)):
             key = cache.storage.batch_key()

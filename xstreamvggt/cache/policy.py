@@ -19,7 +19,7 @@ first and last N rows stay (2N > L_max tokens).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -29,6 +29,11 @@ from torch import Tensor
 from .specs import PolicySpec, policy_spec
 
 KeysFn = Callable[[], Tensor]
+
+
+def _row(q: Tensor, b: int) -> Tensor:
+    """Stream b's queries `[1, H, N, D]` of a batch (None: a policy that reads none, in tests)."""
+    return q if q is None else q[b:b + 1]
 
 
 @dataclass
@@ -64,6 +69,17 @@ class Policy:
         """
         raise NotImplementedError
 
+    def batch_key(self) -> Hashable:
+        """Policies of equal keys (the same rule and settings) can `select_batch` together."""
+        return (type(self), self.max_tokens)
+
+    @classmethod
+    def select_batch(cls, policies: Sequence[Policy], total: int, n_new: int, keys: Sequence[KeysFn],
+                     q: Tensor) -> list[Tensor | None]:
+        """`policies[b].select(total, n_new, keys[b], q[b:b + 1])` for every b (one `batch_key`), `q`
+        `[B, H, n_new, D]`; a subclass may compute them as one batched pass."""
+        return [p.select(total, n_new, k, _row(q, b)) for b, (p, k) in enumerate(zip(policies, keys, strict=True))]
+
     def reset(self) -> None:
         pass
 
@@ -92,17 +108,33 @@ class _FirstLastMiddle(Policy):
     """Keep the first and last `n_new` rows and the best-ranked middle rows up to L_max."""
 
     def select(self, total, n_new, keys, q):
-        if total <= max(self.max_tokens, 2 * n_new):
-            return None  # within budget, or nothing beyond the protected rows to drop
-        k = max(0, self.max_tokens - 2 * n_new)
+        return self.select_batch([self], total, n_new, [keys], q)[0]
+
+    @classmethod
+    def select_batch(cls, policies, total, n_new, keys, q):
+        """One pass for the batch: the rule depends on `total` and `n_new` only, the ranking is one top-k
+        over `middle_scores_batch`."""
+        first_policy = policies[0]
+        if total <= max(first_policy.max_tokens, 2 * n_new):
+            return [None] * len(policies)  # within budget, or nothing beyond the protected rows to drop
+        k = max(0, first_policy.max_tokens - 2 * n_new)
         device = q.device if q is not None else None
         first = torch.arange(n_new, dtype=torch.long, device=device)
         last = torch.arange(total - n_new, total, dtype=torch.long, device=device)
         if k == 0:
-            return torch.cat([first, last])
-        scores = self.middle_scores(total, n_new, keys, q)
-        top = torch.topk(scores, k).indices.to(torch.long) + n_new
-        return torch.cat([first, torch.sort(top).values.to(first.device), last])
+            return [torch.cat([first, last])] * len(policies)
+        scores = cls.middle_scores_batch(policies, total, n_new, keys, q)  # [B, total - 2 n_new]
+        top = torch.topk(scores, k, dim=-1).indices.to(torch.long) + n_new
+        top = torch.sort(top, dim=-1).values.to(first.device)
+        b = top.shape[0]
+        return list(torch.cat([first.expand(b, n_new), top, last.expand(b, n_new)], dim=1).unbind(0))
+
+    @classmethod
+    def middle_scores_batch(cls, policies: Sequence[_FirstLastMiddle], total: int, n_new: int,
+                            keys: Sequence[KeysFn], q: Tensor) -> Tensor:
+        """`[B, total - 2 n_new]` scores, row b: `policies[b].middle_scores(..., q[b:b + 1])`."""
+        return torch.stack([p.middle_scores(total, n_new, k, _row(q, b))
+                            for b, (p, k) in enumerate(zip(policies, keys, strict=True))])
 
     def middle_scores(self, total: int, n_new: int, keys: KeysFn, q: Tensor) -> Tensor:
         """`[total - 2 n_new]` score per middle row; the largest are kept."""
@@ -129,24 +161,33 @@ class XStreamPolicy(_FirstLastMiddle):
     def build(cls, max_tokens, *, pool_size, num_special, seed):
         return cls(max_tokens, pool_size, num_special)
 
+    def batch_key(self):
+        return (type(self), self.max_tokens, self.pool_size, self.num_special)
+
     def pooled_queries(self, q: Tensor) -> Tensor:
-        """`[1, H, N, D]` -> `[P, D]` head-averaged pooled queries (float32)."""
-        qh = q[0].float()  # [H, N, D]
-        n_sp = min(self.num_special, qh.shape[1])
-        parts = [qh[:, :n_sp]]
-        patches = qh[:, n_sp:]
+        """`[B, H, N, D]` -> `[B, P, D]` head-averaged pooled queries (float32)."""
+        qh = q.float()  # [B, H, N, D]
+        n_sp = min(self.num_special, qh.shape[2])
+        parts = [qh[:, :, :n_sp]]
+        patches = qh[:, :, n_sp:]
         g = self.pool_size
-        n_full = patches.shape[1] // g
+        n_full = patches.shape[2] // g
         if n_full:
-            parts.append(patches[:, :n_full * g].reshape(qh.shape[0], n_full, g, qh.shape[2]).mean(dim=2))
-        if patches.shape[1] % g:
-            parts.append(patches[:, n_full * g:].mean(dim=1, keepdim=True))
-        return torch.cat(parts, dim=1).mean(dim=0)
+            parts.append(patches[:, :, :n_full * g].reshape(*qh.shape[:2], n_full, g, qh.shape[3]).mean(dim=3))
+        if patches.shape[2] % g:
+            parts.append(patches[:, :, n_full * g:].mean(dim=2, keepdim=True))
+        return torch.cat(parts, dim=2).mean(dim=1)
 
     def middle_scores(self, total, n_new, keys, q):
-        qbar = self.pooled_queries(q)                                  # [P, D]
-        kbar = keys()[0, :, n_new:total - n_new].float().mean(dim=0)   # [M, D]
-        return (qbar @ kbar.T).mean(dim=0)
+        return self.middle_scores_batch([self], total, n_new, [keys], q)[0]
+
+    @classmethod
+    def middle_scores_batch(cls, policies, total, n_new, keys, q):
+        """The batch's scores as one pass (the streams share pool size and special count: one `batch_key`)."""
+        qbar = policies[0].pooled_queries(q)  # [B, P, D]
+        stored = keys[0]() if len(keys) == 1 else torch.cat([k() for k in keys])  # [B, H, total, D]
+        kbar = stored[:, :, n_new:total - n_new].float().mean(dim=1)  # [B, M, D]
+        return (qbar @ kbar.transpose(1, 2)).mean(dim=1)
 
 
 class RandomPolicy(_FirstLastMiddle):
