@@ -28,11 +28,13 @@ from _report import table, write
 REPO = Path(__file__).resolve().parents[1]
 SYNC_OPS = ("aten::_local_scalar_dense", "aten::item", "aten::nonzero", "aten::bincount", "aten::repeat_interleave",
             "aten::masked_select", "aten::unique_consecutive", "aten::_unique2")
-CASES = [  # (name, aggregator depth, H, W, L_max, group)
-    ("tiny (4 layers, 70x98, 40 tok/frame)", 4, 70, 98, 100, 64),
-    ("mid (8 layers, 126x182, 122 tok/frame)", 8, 126, 182, 512, 64),
+CASES = [  # (name, aggregator depth, H, W, L_max, group, sessions per batch)
+    ("tiny (4 layers, 70x98, 40 tok/frame)", 4, 70, 98, 100, 64, 2),
+    ("tiny (4 layers, 70x98, 40 tok/frame)", 4, 70, 98, 100, 64, 8),
+    ("mid (8 layers, 126x182, 122 tok/frame)", 8, 126, 182, 512, 64, 2),
+    ("mid (8 layers, 126x182, 122 tok/frame)", 8, 126, 182, 512, 64, 8),
     # the 1B model's tokens per frame and L_max at the tiny width: the cache code at its real shapes
-    ("full-size tokens (4 layers, 392x518, 1041 tok/frame, L_max 2048)", 4, 392, 518, 2048, 64),
+    ("full-size tokens (4 layers, 392x518, 1041 tok/frame, L_max 2048)", 4, 392, 518, 2048, 64, 2),
 ]
 # ops that only make a new view of a tensor (no kernel on a GPU)
 VIEW_OPS = ("aten::view", "aten::slice", "aten::select", "aten::unsqueeze", "aten::squeeze", "aten::expand",
@@ -50,20 +52,20 @@ torch.set_num_threads(1)
 from xstreamvggt.config import ModelConfig
 from xstreamvggt.cache import CacheConfig, build_stream_cache
 from xstreamvggt.model.streamvggt import build_model
-depth, H, W, L, G, bits, frames = map(int, sys.argv[1:8])
-sync = tuple(sys.argv[8].split(","))
-views = set(sys.argv[9].split(","))
+depth, H, W, L, G, bits, frames, B = map(int, sys.argv[1:9])
+sync = tuple(sys.argv[9].split(","))
+views = set(sys.argv[10].split(","))
 cfg = ModelConfig.preset("tiny")
 cfg = dataclasses.replace(cfg, aggregator=dataclasses.replace(cfg.aggregator, depth=depth))
 torch.manual_seed(0)
 model = build_model(cfg)
 cc = CacheConfig("xstream", L, 16, kv_bits=bits, group_size=G)
-caches = [build_stream_cache(cfg, cc) for _ in range(2)]
+caches = [build_stream_cache(cfg, cc) for _ in range(B)]
 g = torch.Generator().manual_seed(0)
 with torch.no_grad():
     for _ in range(frames):
-        model.step(torch.rand(2, 3, H, W, generator=g), caches)
-    x = torch.rand(2, 3, H, W, generator=g)
+        model.step(torch.rand(B, 3, H, W, generator=g), caches)
+    x = torch.rand(B, 3, H, W, generator=g)
     t0 = time.perf_counter()
     model.step(x, caches)
     wall = time.perf_counter() - t0
@@ -84,34 +86,32 @@ print(json.dumps({"ops": len(names), "top_ops": len(top), "kernels": len(kernels
 
 
 def probe(tree: Path, case: tuple, bits: int, frames: int) -> dict:
-    _, depth, h, w, lmax, group = case
+    _, depth, h, w, lmax, group, batch = case
     env = {**os.environ, "PYTHONPATH": str(tree)}
     out = subprocess.run([sys.executable, "-c", PROBE, str(depth), str(h), str(w), str(lmax), str(group), str(bits),
-                          str(frames), ",".join(SYNC_OPS), ",".join(VIEW_OPS)],
+                          str(frames), str(batch), ",".join(SYNC_OPS), ",".join(VIEW_OPS)],
                          capture_output=True, text=True, env=env, cwd=tree, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 READING = """\
 Reading it:
 
-- **Host syncs: 0** in every case (before: 136-272 per frame). `torch._dynamo.explain` finds 0 graph breaks
+- **Host syncs: 0** in every case (before: 136-1088 per step). `torch._dynamo.explain` finds 0 graph breaks
   (tests/test_cache_graph.py): the whole steady-state step is one graph, which `--compile` turns into fused
   kernels, and on CUDA (`reduce-overhead`) into one CUDA-graph replay per frame.
-- **16-bit cache: 1.4-1.5x fewer aten ops, 1.9-2.1x fewer kernel ops** than before (RoPE tables cached
-  and folded into one rotation, no-op casts skipped).
-- **INT4 packed cache: about as many ops as before (0.8-1.0x).** The fixed-shape bookkeeping (masks,
-  gathers, one merge pass per update that is a no-op unless needed) replaces fewer, data-dependent,
-  host-synchronising ops; the eager step pays for being capturable.
-- **The previous round's INT4 step at full-size tokens was 4.2x the before count** (43k aten ops, 14k
-  kernels): it ran one key-group merge pass per possible merge, (G - 1 + n) // G = 17 passes per layer
-  at 1041 tokens per frame. All merges of an update are now one fixed-shape pass (`cache/key_groups.py`):
-  3.5x fewer aten ops and 4.7x fewer kernel ops than the previous round at that size, and the count no
-  longer grows with the frame size. At the tiny size (one pass either way) the new pass costs more than
-  the old single pass: ~200 aten ops (~45 kernel ops) more per layer and session.
-- **Not met: the issue's >= 3x fewer eager ops.** Most of what is left is per session and per layer
-  (the cache's window, prune and store run once for every session of a batch); batching them across the
-  sessions of a batch (one cache tensor for all of them, as paged KV caches do) is the step that would
-  divide them by the batch size."""
+- **This round: the cache steps of a layer run once per batch, not once per session** (`cache/batching.py`:
+  the packed windows and commits as one `torch.func.vmap` pass over the sessions' stacked state, the
+  policies' selection as one batched top-k). Against the previous round, INT4 kernel ops per step fall
+  3273 -> 2501 at 2 sessions and 11313 -> 2861 at 8 (tiny), 22073 -> 5193 at 8 (mid); the count now
+  grows little with the number of sessions.
+- **Against before: >= 3x fewer kernel ops with 8 sessions at the mid size** (INT4 3.50x, 16-bit 3.37x;
+  aten ops 2.77x and 2.10x), 2.06x / 2.86x at the tiny size. With 2 sessions: 16-bit 2.1-2.5x, INT4
+  about even (0.96-1.32x): per session, the INT4 cache's fixed-shape bookkeeping (masks, gathers, one merge
+  pass per update that is a no-op unless needed) costs about as many ops as the old data-dependent,
+  host-synchronising code, and with 2 sessions batching halves it at most.
+- **Not met everywhere: the issue's >= 3x** holds only for the mid size with 8 sessions. What is left per
+  step is mostly the model itself (its ops do not grow with the sessions) and, for INT4, the per-layer
+  bookkeeping; in eager mode it is launch-bound on a GPU, and `--compile` fuses it."""
 
 
 def export(rev: str, into: str) -> Path:
@@ -125,8 +125,8 @@ def export(rev: str, into: str) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--before", default="76daf88", help="git revision of the 'before' tree")
-    ap.add_argument("--previous", default="575ab98",
-                    help="git revision of the previous round (before the one-pass key-group merges)")
+    ap.add_argument("--previous", default="7b4bc60",
+                    help="git revision of the previous round (before the cache commits batched across sessions)")
     ap.add_argument("--frames", type=int, default=8, help="warm-up frames (past the first prune)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as t1, tempfile.TemporaryDirectory() as t2:
@@ -137,21 +137,22 @@ def main() -> None:
                 r = {name: probe(tree, case, bits, args.frames) for name, tree in trees.items()}
                 b, p, a = r["before"], r["previous"], r["after"]
                 assert a["lengths"] == b["lengths"] == p["lengths"], (a["lengths"], b["lengths"], p["lengths"])
-                rows.append([case[0], cache_name, b["ops"], p["ops"], a["ops"], f"{b['ops'] / a['ops']:.2f}x",
+                rows.append([case[0], cache_name, case[-1], b["ops"], p["ops"], a["ops"], f"{b['ops'] / a['ops']:.2f}x",
                              b["top_ops"], a["top_ops"], b["kernels"], p["kernels"], a["kernels"],
                              f"{b['kernels'] / a['kernels']:.2f}x",
                              f"{b['syncs']} ({', '.join(b['sync_kinds']) or '-'})",
                              f"{a['syncs']} ({', '.join(a['sync_kinds']) or '-'})",
                              f"{b['ms']:.0f}", f"{a['ms']:.0f}"])
-    header = ["model", "cache", "aten ops before", "previous", "after", "ratio", "top-level before",
+    header = ["model", "cache", "sessions", "aten ops before", "previous", "after", "ratio", "top-level before",
               "top-level after", "kernel ops before", "previous", "after", "ratio", "syncing ops before",
               "syncing ops after", "ms before", "ms after"]
     text = "\n".join([
-        "# Eager ops per steady-state frame (2 sessions per batch)",
+        "# Eager ops per steady-state step (2 or 8 sessions per batch)",
         "",
         f"Machine: {machine()}; one thread; random weights; `python bench/bench_step_ops.py` "
         f"(before = `{args.before}`, previous = `{args.previous}` (the last round), after = this tree). One "
-        f"`StreamVGGT.step` of 2 sessions after {args.frames} warm-up frames (caches pruned to L_max), profiled "
+        f"`StreamVGGT.step` of all sessions (one frame each; ops per frame = ops / sessions, so the ratios are "
+        f"per frame too) after {args.frames} warm-up frames (caches pruned to L_max), profiled "
         "with torch.profiler: all `aten::` events (nested included), the top-level ones, the kernel ones (aten "
         "ops with no aten op below them that are not views: what launches work on a GPU), and the "
         f"host-syncing ones ({', '.join(SYNC_OPS)}). ms: one unprofiled step (noisy).",
