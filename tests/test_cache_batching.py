@@ -149,3 +149,31 @@ def test_batched_update_keeps_each_objects_own_tensors():
 
     with pytest.raises(RuntimeError, match="changed x from"):
         batched_update(boxes, ["x"], grow, [])
+
+
+def test_batched_cache_steps_under_bfloat16_autocast_equal_one_by_one(monkeypatch):
+    """A bfloat16 model runs its aggregator under autocast: the batched pass (which stacks float16 scales,
+    refused under autocast) turns autocast off for the cache code and gives the same bits."""
+    from xstreamvggt.session import StreamingSession, step_sessions
+    from xstreamvggt.weights import ModelSource
+
+    model = ModelSource(random_preset="tiny").load("cpu", dtype="bfloat16")
+    cfg, frames = CONFIGS["int4-merging"], _frames(2, seed=2)[:5]
+    runs = []
+    for batched in (False, True):
+        with monkeypatch.context() as m:
+            if not batched:
+                _one_by_one(m)
+            reads = _spy(m, "batched_read")
+            sessions = [StreamingSession(model, cfg) for _ in range(2)]
+            results = [step_sessions(model, sessions, [x[0], x[1]])
+                       for x in frames]
+            runs.append((sessions, results, reads))
+    (want_s, want, none), (got_s, got, reads) = runs
+    assert none == [] and reads and set(reads) == {2}
+    for a, b in zip(got, want, strict=True):
+        for ra, rb in zip(a, b, strict=True):
+            for key in ("depth", "world_points", "pose_enc"):
+                assert (getattr(ra, key) == getattr(rb, key)).all(), key
+    for a, b in zip(got_s, want_s, strict=True):
+        _assert_same_caches(a.cache, b.cache)

@@ -47,7 +47,6 @@ def _vmapped(objs: Sequence[T], names: Sequence[str], fn: Callable[..., R],
     """`fn(scratch, *args_b)` under vmap, the scratch's `names` being the stacked objects' tensors:
     returns the scratch, its tensors after `fn` and `fn`'s result, both batched `[B, ...]`."""
     scratch = copy.copy(objs[0])
-    stacked = [torch.stack([getattr(o, n) for o in objs]) for n in names]
 
     def one(tensors: list[Tensor], xs: list[Tensor]) -> tuple[tuple[Tensor, ...], Any]:
         for n, t in zip(names, tensors, strict=True):
@@ -56,7 +55,10 @@ def _vmapped(objs: Sequence[T], names: Sequence[str], fn: Callable[..., R],
         # vmap returns tensors only: an update's None travels as an empty tuple
         return tuple(getattr(scratch, n) for n in names), (() if result is None else result)
 
-    state, result = torch.func.vmap(one)(stacked, list(args))
+    # autocast off: the cache code casts explicitly, and autocast refuses to stack float16 scales under bfloat16
+    with torch.autocast(getattr(objs[0], names[0]).device.type, enabled=False):
+        stacked = [torch.stack([getattr(o, n) for o in objs]) for n in names]
+        state, result = torch.func.vmap(one)(stacked, list(args))
     for n in names:
         setattr(scratch, n, getattr(objs[0], n))  # the scratch must not keep the stack alive
     return scratch, state, result
