@@ -10,10 +10,11 @@ import pytest
 import torch
 
 from xstreamvggt.cache import CacheConfig, LayerCache, PolicyCache, build_stream_cache, storage as storage_module
-from xstreamvggt.cache.batching import batched_update
+from xstreamvggt.cache.batching import VMAP_MIN_BATCH, batched_update
 
 H, W = 28, 42  # 2 x 3 patches -> 11 tokens per frame: L_max 24 or 30 prunes from frame 2 on
 FRAMES = 9
+B = VMAP_MIN_BATCH  # streams per batch in the batched tests: the fewest that take the vmapped pass
 
 CONFIGS = {
     # G = 8 with 11 tokens a frame: key groups shrink under pruning and merge (first at frame 7)
@@ -96,15 +97,15 @@ def _run(model, cfg, frames, streams: int, batched: bool, monkeypatch, start: in
 
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_batched_commits_equal_one_stream_at_a_time(model, monkeypatch, name):
-    cfg, frames = CONFIGS[name], _frames(3)
-    want_caches, want, none, no_reads = _run(model, cfg, frames, 3, False, monkeypatch)
-    got_caches, got, sizes, reads = _run(model, cfg, frames, 3, True, monkeypatch)
-    # every packed layer update of every frame (the first included) committed the 3 streams in one pass
-    assert set(none) == {1} and set(sizes) == {3} and 3 * len(sizes) == len(none)
+    cfg, frames = CONFIGS[name], _frames(B)
+    want_caches, want, none, no_reads = _run(model, cfg, frames, B, False, monkeypatch)
+    got_caches, got, sizes, reads = _run(model, cfg, frames, B, True, monkeypatch)
+    # every packed layer update of every frame (the first included) committed the B streams in one pass
+    assert set(none) == {1} and set(sizes) == {B} and B * len(sizes) == len(none)
     # and read their windows in one pass, but for each layer's first update (it allocates the arenas)
     packed = sum(isinstance(c.storage, storage_module.PackedStorage)
                  for c in [*got_caches[0].global_layers, *got_caches[0].camera_layers])
-    assert no_reads == [] and set(reads) == {3} and len(reads) == len(sizes) - packed
+    assert no_reads == [] and set(reads) == {B} and len(reads) == len(sizes) - packed
     for t in range(FRAMES):
         for key, value in vars(got[t]).items():
             if isinstance(value, torch.Tensor):
@@ -116,15 +117,26 @@ def test_batched_commits_equal_one_stream_at_a_time(model, monkeypatch, name):
 
 
 def test_streams_at_different_frames_commit_in_matching_groups(model, monkeypatch):
-    """Two streams in step and one a frame ahead: while its cache is longer, the pair commits together and
-    the third alone; once all three are pruned to L_max (same shapes), the three commit together."""
-    cfg, frames = CONFIGS["int4-merging"], _frames(3, seed=1)[:5]
-    want_caches, want, _, _ = _run(model, cfg, frames, 3, False, monkeypatch, start=1)
-    got_caches, got, sizes, reads = _run(model, cfg, frames, 3, True, monkeypatch, start=1)
-    assert sizes[:2] == [2, 1] and sizes[-1] == 3
-    assert reads[-1] == 3  # windows are read together only when the whole batch matches
+    """B streams in step and one a frame ahead: while its cache is longer, the B commit together and the
+    last alone; once all are pruned to L_max (same shapes), all B + 1 commit together."""
+    cfg, frames = CONFIGS["int4-merging"], _frames(B + 1, seed=1)[:5]
+    want_caches, want, _, _ = _run(model, cfg, frames, B + 1, False, monkeypatch, start=1)
+    got_caches, got, sizes, reads = _run(model, cfg, frames, B + 1, True, monkeypatch, start=1)
+    assert sizes[:2] == [B, 1] and sizes[-1] == B + 1
+    assert reads[-1] == B + 1  # windows are read together only when the whole batch matches
     for t in range(len(got)):
         assert torch.equal(got[t].world_points, want[t].world_points)
+    for a, b in zip(got_caches, want_caches, strict=True):
+        _assert_same_caches(a, b)
+
+
+def test_fewer_streams_than_the_vmap_threshold_run_one_by_one(model, monkeypatch):
+    """Below `VMAP_MIN_BATCH` streams the plain per-stream passes are cheaper: no vmapped pass runs (the
+    policies still select as one batch), and the result is the same."""
+    cfg, frames = CONFIGS["int4-merging"], _frames(B - 1, seed=3)[:5]
+    want_caches, want, _, _ = _run(model, cfg, frames, B - 1, False, monkeypatch)
+    got_caches, got, sizes, reads = _run(model, cfg, frames, B - 1, True, monkeypatch)
+    assert set(sizes) == {1} and reads == []
     for a, b in zip(got_caches, want_caches, strict=True):
         _assert_same_caches(a, b)
 
@@ -158,19 +170,19 @@ def test_batched_cache_steps_under_bfloat16_autocast_equal_one_by_one(monkeypatc
     from xstreamvggt.weights import ModelSource
 
     model = ModelSource(random_preset="tiny").load("cpu", dtype="bfloat16")
-    cfg, frames = CONFIGS["int4-merging"], _frames(2, seed=2)[:5]
+    cfg, frames = CONFIGS["int4-merging"], _frames(B, seed=2)[:5]
     runs = []
     for batched in (False, True):
         with monkeypatch.context() as m:
             if not batched:
                 _one_by_one(m)
             reads = _spy(m, "batched_read")
-            sessions = [StreamingSession(model, cfg) for _ in range(2)]
-            results = [step_sessions(model, sessions, [x[0], x[1]])
+            sessions = [StreamingSession(model, cfg) for _ in range(B)]
+            results = [step_sessions(model, sessions, list(x))
                        for x in frames]
             runs.append((sessions, results, reads))
     (want_s, want, none), (got_s, got, reads) = runs
-    assert none == [] and reads and set(reads) == {2}
+    assert none == [] and reads and set(reads) == {B}
     for a, b in zip(got, want, strict=True):
         for ra, rb in zip(a, b, strict=True):
             for key in ("depth", "world_points", "pose_enc"):

@@ -7,8 +7,8 @@ after attention, `after_attention_all`. They go through each cache class's `upda
 The packed cache code (window dequantization, eviction, appends, key-group merges) is written for one
 layer of one stream, a few hundred small ops; in a batch of B sessions every layer would run it B times,
 which in eager mode on a GPU is launch-bound and grows with B. When the B storages of a layer have the
-same shapes and sizes (bounded caches at steady state always do), `batched_update` runs the code once
-for all of them:
+same shapes and sizes (bounded caches at steady state always do) and there are at least
+`VMAP_MIN_BATCH` of them, `batched_update` runs the code once for all of them:
 
 1. their state tensors are stacked along a new leading dim (one op per tensor);
 2. the update runs once, under `torch.func.vmap`, on a scratch copy of the first storage whose tensors
@@ -37,6 +37,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .base import LayerCache
+
+# Fewest streams a vmapped pass is used for. vmap dispatches each op with more overhead than a plain op,
+# so for 2 or 3 streams their plain passes one after another cost less (bench/results/cache_batching.md:
+# on a CPU, 2 INT4 sessions 0.82x of the plain time, 4 even, 8 1.26x).
+VMAP_MIN_BATCH = 4
 
 T = TypeVar("T")
 R = TypeVar("R")

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from . import key_groups, quant
-from .batching import batched_read, batched_update
+from .batching import VMAP_MIN_BATCH, batched_read, batched_update
 from .sizing import check_packable, max_key_groups, special_capacity, value_group
 from .specs import grown_capacity
 from .state import Stateful
@@ -496,7 +496,9 @@ class PackedStorage(Storage):
         """`window` of several streams of one `window_key` (`k`, `v` `[B, H, N, D]`, row b for storages[b])
         as one vmapped read: `(K, V)` `[B, H, T + N, D]`, bit-identical to the B windows stacked. The
         windows are rows of that batch tensor instead of each stream's workspace, so attention reads them
-        without another copy."""
+        without another copy. Fewer than `VMAP_MIN_BATCH` streams read one by one."""
+        if len(storages) < VMAP_MIN_BATCH:
+            return super().window_batch(storages, k, v, bound)
         _, h, n, d = k.shape
         t = [s._prepare(h, n, d, bound) for s in storages][0]
         first = storages[0]
@@ -565,8 +567,8 @@ class PackedStorage(Storage):
     @classmethod
     def commit_batch(cls, storages, keeps):
         """The streams' updates as one vmapped `_store` (`batching.batched_update`): the ops dispatch once
-        for the batch; bit-identical to committing them one by one."""
-        if len(storages) < 2:
+        for the batch; bit-identical to committing them one by one, which fewer than `VMAP_MIN_BATCH` do."""
+        if len(storages) < VMAP_MIN_BATCH:
             return super().commit_batch(storages, keeps)
         first = storages[0]
         names = [n for n in cls.TENSORS if getattr(first, n) is not None]
