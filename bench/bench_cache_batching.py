@@ -23,9 +23,12 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_step_ops import REPO, export
+
+from xstreamvggt.cache.batching import VMAP_MIN_BATCH
+
 from _machine import machine
 from _report import table, write
-from bench_step_ops import REPO, export
 
 BATCHES = (1, 2, 4, 8)
 CACHES = (("xstream int4", 4), ("xstream 16-bit", 16))
@@ -38,7 +41,10 @@ torch.set_num_threads(1)
 from xstreamvggt.config import ModelConfig
 from xstreamvggt.cache import CacheConfig, build_stream_cache
 from xstreamvggt.model.streamvggt import build_model
-batches, bits_list, warmup, timed = json.loads(sys.argv[1])
+batches, bits_list, warmup, timed, vmap_from = json.loads(sys.argv[1])
+if vmap_from:
+    import xstreamvggt.cache.batching as batching
+    batching.VMAP_MIN_BATCH = vmap_from
 torch.manual_seed(0)
 model = build_model(ModelConfig.preset("tiny"))
 out = {}
@@ -59,8 +65,8 @@ print(json.dumps(out))
 """
 
 
-def probe(tree: Path) -> dict[str, float]:
-    arg = json.dumps([list(BATCHES), [b for _, b in CACHES], WARMUP, TIMED])
+def probe(tree: Path, vmap_from: int = 0) -> dict[str, float]:
+    arg = json.dumps([list(BATCHES), [b for _, b in CACHES], WARMUP, TIMED, vmap_from])
     env = {**os.environ, "PYTHONPATH": str(tree)}
     out = subprocess.run([sys.executable, "-c", PROBE, arg], capture_output=True, text=True, env=env, cwd=tree,
                          check=True)
@@ -72,36 +78,40 @@ def main() -> None:
     ap.add_argument("--before", default="7b4bc60", help="git revision of the 'before' tree")
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds per tree (the median is reported)")
     args = ap.parse_args()
-    runs: dict[str, list[dict[str, float]]] = {"before": [], "after": []}
+    runs: dict[str, list[dict[str, float]]] = {"before": [], "after": [], "forced": []}
     with tempfile.TemporaryDirectory() as tmp:
-        trees = {"before": export(args.before, tmp), "after": REPO}
+        before = export(args.before, tmp)
         for _ in range(args.rounds):
-            for name, tree in trees.items():
-                runs[name].append(probe(tree))
+            runs["before"].append(probe(before))
+            runs["after"].append(probe(REPO))
+            runs["forced"].append(probe(REPO, vmap_from=2))  # the vmapped pass from 2 sessions on
     rows = []
     for cache_name, bits in CACHES:
         for batch in BATCHES:
             key = f"{batch},{bits}"
-            b = statistics.median(r[key] for r in runs["before"])
-            a = statistics.median(r[key] for r in runs["after"])
-            rows.append([cache_name, batch, f"{b:.1f}", f"{a:.1f}", f"{b / a:.2f}x", f"{b / batch:.1f}",
+            b, a, f = (statistics.median(r[key] for r in runs[name]) for name in ("before", "after", "forced"))
+            rows.append([cache_name, batch, f"{b:.1f}", f"{a:.1f}", f"{b / a:.2f}x", f"{f:.1f}", f"{b / f:.2f}x",
                          f"{a / batch:.1f}"])
-    header = ["cache", "sessions", "ms/step before", "ms/step after", "speed-up", "ms/frame before",
-              "ms/frame after"]
+    header = ["cache", "sessions", "ms/step before", "ms/step after", "speed-up", "ms/step, vmap from 2",
+              "speed-up", "ms/frame after"]
     text = "\n".join([
         "# CPU time per step, cache steps batched across sessions",
         "",
         f"Machine: {machine()}; one torch thread; random weights; `python bench/bench_cache_batching.py` (before = "
-        f"`{args.before}`, the per-session cache steps; after = this tree). Tiny model, 70x98 (40 tokens per frame), "
+        f"`{args.before}`, the per-session cache steps; after = this tree, its vmapped pass from "
+        f"`VMAP_MIN_BATCH` = {VMAP_MIN_BATCH} sessions; 'vmap from 2' = this tree with the threshold at 2). "
+        "Tiny model, 70x98 (40 tokens per frame), "
         f"xstream L_max 100, G = 64; {TIMED} steady-state steps after {WARMUP} warm-up frames, median of "
         f"{args.rounds} alternating rounds.",
         "",
         table(header, rows),
         "",
-        "Reading it: on a CPU an op costs little beside its work, so batching the cache steps (one vmapped pass per "
-        "layer instead of one per session: bench/results/step_ops.md counts the ops) gains little and can cost the "
-        "stacking and vmap overhead at small batches; it is the kernel-launch count on a GPU that it is for. One "
-        "session runs the same code as before (nothing to batch).",
+        "Reading it: at these sizes an op costs about its dispatch, as small ops do on a GPU in eager mode. A vmapped "
+        "op dispatches with more host overhead than a plain one, so one vmapped pass for 2 sessions costs more than "
+        "2 plain passes ('vmap from 2'), and pays from about 4 sessions on: hence the threshold. Fewer sessions run "
+        "the plain passes (with the policies' batched selection). One session dispatches the same ops as before (the "
+        "same count): its differences here are noise, about +-5% on this machine. bench/results/step_ops.md counts "
+        "the ops.",
         "",
     ])
     write("cache_batching", text)

@@ -185,8 +185,9 @@ class XStreamPolicy(_FirstLastMiddle):
     def middle_scores_batch(cls, policies, total, n_new, keys, q):
         """The batch's scores as one pass (the streams share pool size and special count: one `batch_key`)."""
         qbar = policies[0].pooled_queries(q)  # [B, P, D]
-        stored = keys[0]() if len(keys) == 1 else torch.cat([k() for k in keys])  # [B, H, total, D]
-        kbar = stored[:, :, n_new:total - n_new].float().mean(dim=1)  # [B, M, D]
+        # head-averaged middle keys, stream by stream (each stream's keys are its own window: no batch copy)
+        means = [k()[0, :, n_new:total - n_new].float().mean(dim=0) for k in keys]
+        kbar = means[0][None] if len(means) == 1 else torch.stack(means)  # [B, M, D]
         return (qbar @ kbar.transpose(1, 2)).mean(dim=1)
 
 

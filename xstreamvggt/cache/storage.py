@@ -27,8 +27,8 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from . import key_groups, quant
-from .batching import VMAP_MIN_BATCH, batched_read, batched_update
+from . import batching, key_groups, quant
+from .batching import batched_read, batched_update
 from .sizing import check_packable, max_key_groups, special_capacity, value_group
 from .specs import grown_capacity
 from .state import Stateful
@@ -497,7 +497,7 @@ class PackedStorage(Storage):
         as one vmapped read: `(K, V)` `[B, H, T + N, D]`, bit-identical to the B windows stacked. The
         windows are rows of that batch tensor instead of each stream's workspace, so attention reads them
         without another copy. Fewer than `VMAP_MIN_BATCH` streams read one by one."""
-        if len(storages) < VMAP_MIN_BATCH:
+        if len(storages) < batching.VMAP_MIN_BATCH:
             return super().window_batch(storages, k, v, bound)
         _, h, n, d = k.shape
         t = [s._prepare(h, n, d, bound) for s in storages][0]
@@ -568,7 +568,7 @@ class PackedStorage(Storage):
     def commit_batch(cls, storages, keeps):
         """The streams' updates as one vmapped `_store` (`batching.batched_update`): the ops dispatch once
         for the batch; bit-identical to committing them one by one, which fewer than `VMAP_MIN_BATCH` do."""
-        if len(storages) < VMAP_MIN_BATCH:
+        if len(storages) < batching.VMAP_MIN_BATCH:
             return super().commit_batch(storages, keeps)
         first = storages[0]
         names = [n for n in cls.TENSORS if getattr(first, n) is not None]
