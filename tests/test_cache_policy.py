@@ -96,3 +96,22 @@ def test_full_keeps_everything_and_names():
     assert max_stored_tokens("sliding", 2048, 1041) == 2048
     with pytest.raises(ValueError):
         make_policy("lru", 10)
+
+
+def test_batched_scores_read_a_batch_window_in_place_and_own_windows_apart():
+    from xstreamvggt.cache.policy import _rows_of_one_tensor
+
+    batch = torch.randn(3, 2, 10, 4)
+    rows = [batch[b:b + 1] for b in range(3)]
+    assert _rows_of_one_tensor(rows) is batch
+    assert _rows_of_one_tensor(rows[::-1]) is None  # not in batch order
+    assert _rows_of_one_tensor(rows[:2]) is None    # not the whole tensor
+    assert _rows_of_one_tensor([r.clone() for r in rows]) is None
+    # the scores are the same either way
+    torch.manual_seed(1)
+    q = torch.randn(3, 2, 6, 4)
+    p = XStreamPolicy(8, pool_size=2, num_special=1)
+    together = XStreamPolicy.middle_scores_batch([p] * 3, 10, 2, [lambda r=r: r for r in rows], q)
+    apart = XStreamPolicy.middle_scores_batch([p] * 3, 10, 2, [lambda r=r: r.clone() for r in rows], q)
+    torch.testing.assert_close(together, apart, rtol=1e-6, atol=1e-6)
+    assert together.shape == (3, 6)

@@ -31,6 +31,19 @@ from .specs import PolicySpec, policy_spec
 KeysFn = Callable[[], Tensor]
 
 
+def _rows_of_one_tensor(rows: Sequence[Tensor]) -> Tensor | None:
+    """The `[B, ...]` tensor whose rows 0..B-1 are exactly `rows` (`[1, ...]` views, as a batched window
+    read gives), or None when they are not (then stacking them would copy)."""
+    base = rows[0]._base
+    if len(rows) < 2 or base is None or base.shape[0] != len(rows):
+        return None
+    for b, row in enumerate(rows):
+        same_row = row.shape == (1, *base.shape[1:]) and row.stride() == base.stride()
+        if row._base is not base or not same_row or row.data_ptr() != base[b].data_ptr():
+            return None
+    return base
+
+
 def _row(q: Tensor, b: int) -> Tensor:
     """Stream b's queries `[1, H, N, D]` of a batch (None: a policy that reads none, in tests)."""
     return q if q is None else q[b:b + 1]
@@ -185,9 +198,13 @@ class XStreamPolicy(_FirstLastMiddle):
     def middle_scores_batch(cls, policies, total, n_new, keys, q):
         """The batch's scores as one pass (the streams share pool size and special count: one `batch_key`)."""
         qbar = policies[0].pooled_queries(q)  # [B, P, D]
-        # head-averaged middle keys, stream by stream (each stream's keys are its own window: no batch copy)
-        means = [k()[0, :, n_new:total - n_new].float().mean(dim=0) for k in keys]
-        kbar = means[0][None] if len(means) == 1 else torch.stack(means)  # [B, M, D]
+        windows = [k() for k in keys]  # [1, H, total, D] each
+        batch = _rows_of_one_tensor(windows)
+        if batch is not None:  # windows read as one batch: average them in place
+            kbar = batch[:, :, n_new:total - n_new].float().mean(dim=1)  # [B, M, D]
+        else:  # the streams' own windows: average each (no batch copy of the windows)
+            means = [w[0, :, n_new:total - n_new].float().mean(dim=0) for w in windows]
+            kbar = means[0][None] if len(means) == 1 else torch.stack(means)
         return (qbar @ kbar.transpose(1, 2)).mean(dim=1)
 
 
