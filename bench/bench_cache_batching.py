@@ -110,7 +110,7 @@ def main() -> None:
         "op dispatches with more host overhead than a plain one, so one vmapped pass for 2 sessions costs more than "
         "2 plain passes ('vmap from 2'), and pays from about 4 sessions on: hence the threshold. Fewer sessions run "
         "the plain passes (with the policies' batched selection). One session dispatches the same ops as before (the "
-        "same count): its differences here are noise, about +-5% on this machine. bench/results/step_ops.md counts "
+        "same count): its differences here are noise, about +-10% on this machine. bench/results/step_ops.md counts "
         "the ops.",
         "",
     ])

@@ -99,19 +99,21 @@ Reading it:
 - **Host syncs: 0** in every case (before: 136-1088 per step). `torch._dynamo.explain` finds 0 graph breaks
   (tests/test_cache_graph.py): the whole steady-state step is one graph, which `--compile` turns into fused
   kernels, and on CUDA (`reduce-overhead`) into one CUDA-graph replay per frame.
-- **This round: the cache steps of a layer run once per batch, not once per session** (`cache/batching.py`:
-  the packed windows and commits as one `torch.func.vmap` pass over the sessions' stacked state, the
-  policies' selection as one batched top-k). Against the previous round, INT4 kernel ops per step fall
-  3273 -> 2501 at 2 sessions and 11313 -> 2861 at 8 (tiny), 22073 -> 5193 at 8 (mid); the count now
-  grows little with the number of sessions.
-- **Against before: >= 3x fewer kernel ops with 8 sessions at the mid size** (INT4 3.50x, 16-bit 3.37x;
-  aten ops 2.77x and 2.10x), 2.06x / 2.86x at the tiny size. With 2 sessions: 16-bit 2.1-2.5x, INT4
-  about even (0.96-1.32x): per session, the INT4 cache's fixed-shape bookkeeping (masks, gathers, one merge
-  pass per update that is a no-op unless needed) costs about as many ops as the old data-dependent,
-  host-synchronising code, and with 2 sessions batching halves it at most.
-- **Not met everywhere: the issue's >= 3x** holds only for the mid size with 8 sessions. What is left per
-  step is mostly the model itself (its ops do not grow with the sessions) and, for INT4, the per-layer
-  bookkeeping; in eager mode it is launch-bound on a GPU, and `--compile` fuses it."""
+- **This round: a layer's cache steps run once per batch, not once per session** (`cache/batching.py`).
+  From 4 sessions on (`VMAP_MIN_BATCH`), the packed windows and commits are one `torch.func.vmap` pass over
+  the sessions' stacked state; from 2 on, the policies select with one batched top-k. Against the previous
+  round, INT4 kernel ops with 8 sessions fall 11313 -> 2857 (tiny) and 22073 -> 5185 (mid), and the
+  count now grows little with the number of sessions.
+- **Against before: >= 3x fewer kernel ops for INT4 with 8 sessions at the mid size (3.50x)**; 16-bit
+  2.90x there, tiny 2.07x (INT4) and 2.56x (16-bit); aten ops 1.8-2.8x. With 2 sessions: 16-bit 2.0-2.4x,
+  INT4 0.73-0.98x. Two sessions run the plain per-session passes, because one vmapped pass costs more
+  host time than two plain ones (bench/results/cache_batching.md). Per session, the INT4 cache's
+  fixed-shape bookkeeping (masks, gathers, one merge pass per update that is a no-op unless needed) costs
+  about as many ops as the old data-dependent, host-synchronising code did.
+- **Not met everywhere: the issue's >= 3x** holds only for INT4 at the mid size with 8 sessions. What is
+  left per step is mostly the model itself (its ops do not grow with the sessions) and, for INT4 with
+  few sessions, the per-layer bookkeeping. In eager mode that is launch-bound on a GPU; `--compile`
+  fuses it."""
 
 
 def export(rev: str, into: str) -> Path:

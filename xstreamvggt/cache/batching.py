@@ -40,7 +40,7 @@ from .base import LayerCache
 
 # Fewest streams a vmapped pass is used for. vmap dispatches each op with more overhead than a plain op,
 # so for 2 or 3 streams their plain passes one after another cost less (bench/results/cache_batching.md:
-# on a CPU, vmapped from 2 INT4 sessions on: 0.82x the speed at 2, 1.01x at 4, 1.20x at 8).
+# on a CPU, vmapped from 2 INT4 sessions on: 0.82-0.86x the speed at 2, 1.01x at 4, 1.10-1.20x at 8).
 VMAP_MIN_BATCH = 4
 
 T = TypeVar("T")
