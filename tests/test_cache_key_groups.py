@@ -79,6 +79,7 @@ def test_nothing_needed_changes_nothing():
     plan = run_plan(sizes, gens, 8, 0, 8)
     assert int(plan.ng) == 5 and plan.table[0, :5].tolist() == sizes and not plan.merged.any()
     assert plan.new_id[:5].tolist() == [0, 1, 2, 3, 4] and int(plan.top_generation) == 0
+    assert plan.src.tolist() == list(range(8))  # moves nothing, unused entries included: skipping it is the same
 
 
 def test_cheapest_run_goes_first():

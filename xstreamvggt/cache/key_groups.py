@@ -41,7 +41,8 @@ class MergePlan:
     merged: the group belongs to a run that is merged now (its tokens are re-quantized).
     run: index of the group's run (its runs are in token order; only meaningful for live groups).
     new_id: the group's index after the merge (a merged run's groups share one).
-    src: for each new entry, the old group it comes from (a merged run: its first group).
+    src: for each new entry, the old group it comes from (a merged run: its first group); past `ng`,
+        the entry's own index, so that a plan that merges nothing moves nothing (skipping it is the same).
     table: `[2, M]` the new sizes and generations (0 past `ng`).
     ng: 0-d, live groups after the merge.
     top_generation: 0-d, the largest generation a merged run gets now (0: no merge).
@@ -106,7 +107,7 @@ def merge_plan(table: Tensor, ng: Tensor, need: Tensor, group_size: int) -> Merg
     new_id = torch.cumsum(keeps_entry, 0) - 1
     ng_new = keeps_entry.sum()
     slot = torch.where(keeps_entry, new_id, M)
-    src = torch.zeros(M + 1, dtype=torch.long, device=dev).scatter(0, slot, a)[:M]
+    src = torch.arange(M + 1, device=dev).scatter(0, slot, a)[:M]
     new_size = torch.where(merged, run_size.index_select(0, run), sizes)
     new_gen = torch.where(merged, run_gen.index_select(0, run) + 1, gens)
     new_table = torch.where(a < ng_new, torch.stack([new_size, new_gen]).index_select(1, src), 0)

@@ -29,6 +29,7 @@ from torch import Tensor
 
 from . import batching, key_groups, quant
 from .batching import batched_read, batched_update
+from .lagged import LaggedCopy
 from .sizing import check_packable, max_key_groups, special_capacity, value_group
 from .specs import grown_capacity
 from .state import Stateful
@@ -347,6 +348,7 @@ class PackedStorage(Storage):
         self._win: tuple[Tensor, Tensor] | None = None
         self._c: list[Tensor] = []  # the counters during commit
         self._ranges: dict[int, Tensor] = {}  # n -> arange(n) on the device (constants, not cache state)
+        self._ctr_seen = LaggedCopy()  # `ctr` after the last update, on the host (see `_may_need_merge`)
 
     def load_state_dict(self, state):
         super().load_state_dict(state)
@@ -528,8 +530,31 @@ class PackedStorage(Storage):
 
     def commit(self, keep):
         k, v = self._new_tokens()
-        self._store(keep, k, v)  # reads the window: release it only afterwards
+        self._store(keep, k, v, self._may_need_merge())  # reads the window: release it only afterwards
+        self._publish_counters()
         self._release()
+
+    def _may_need_merge(self) -> bool:
+        """False only when this update's new key groups surely fit the table without a merge pass: the group
+        count after the previous update (`ctr`, copied to the host then, no sync now) plus the most groups
+        one update can add is at most the table's size. Eviction only removes groups, so that count bounds
+        this update's. True whenever the copy is not there (first update, restored snapshot, compiled step,
+        copy still in flight) and under `torch.compile` (one graph for every update)."""
+        if torch.compiler.is_compiling():
+            self._ctr_seen.forget()  # a compiled step changes the counters unseen
+            return True
+        if self.gtab is None or self.kres is None or self.ctr is None:
+            return True
+        seen = self._ctr_seen.read(self.ctr)
+        if seen is None:
+            return True
+        most_new = (self.kres.shape[1] + self._n) // self.G  # `_append`'s fmax
+        return int(seen[1]) + most_new > self.gtab.shape[1]
+
+    def _publish_counters(self) -> None:
+        """Start the host copy of the counters this update left, for the next one's `_may_need_merge`."""
+        if not torch.compiler.is_compiling() and self.ctr is not None:
+            self._ctr_seen.publish(self.ctr)
 
     def _new_tokens(self) -> tuple[Tensor, Tensor]:
         """The current update's K, V `[H, N, D]`: the window's last N rows."""
@@ -542,8 +567,9 @@ class PackedStorage(Storage):
         self._win = None
         self.ws.release(self)
 
-    def _store(self, keep: Tensor | None, k: Tensor, v: Tensor) -> None:
-        """Evict to the stored rows of `keep` and append the update's `k`, `v` `[H, N, D]`. Touches only
+    def _store(self, keep: Tensor | None, k: Tensor, v: Tensor, merge: bool = True) -> None:
+        """Evict to the stored rows of `keep` and append the update's `k`, `v` `[H, N, D]`; `merge`: run the
+        key-group merge pass (False only where it surely merges nothing: `_may_need_merge`). Touches only
         the tensors in `TENSORS` and Python ints that depend on the frame count alone, so that
         `commit_batch` can run it for several streams at once."""
         t, n = self.num_tokens, self._n
@@ -554,7 +580,7 @@ class PackedStorage(Storage):
             old = keep.numel() - n  # the policy keeps the whole current update
             if old < t:
                 self._evict(keep[:old])
-        self._append(k, v)
+        self._append(k, v, merge)
         self.ctr = torch.stack(self._c)
 
     def batch_key(self):
@@ -577,13 +603,16 @@ class PackedStorage(Storage):
         if keeps[0] is not None:  # all or none prune (one batch key, one policy size rule)
             args.append(torch.stack([keep for keep in keeps if keep is not None]))
 
+        merge = any(s._may_need_merge() for s in storages)  # one pass for all: skipped only if no one needs it
+
         def store(s: PackedStorage, k: Tensor, v: Tensor, *keep: Tensor) -> None:
-            s._store(keep[0] if keep else None, k, v)
+            s._store(keep[0] if keep else None, k, v, merge)
 
         done = batched_update(storages, names, store, args)
         for s in storages:
             s.num_tokens = done.num_tokens
             s.tokens_stored += first._n
+            s._publish_counters()  # `ctr` was written in place
             s._release()
 
     # ---- eviction: drop rows, keep everyone else's codes and scales as they are
@@ -662,7 +691,7 @@ class PackedStorage(Storage):
         self.spflag[t:t + ns] = self._range(ns) < C - used
 
     # ---- append: values now, keys in whole groups of G (the rest waits in the residual)
-    def _append(self, k: Tensor, v: Tensor) -> None:
+    def _append(self, k: Tensor, v: Tensor, merge: bool = True) -> None:
         assert self.kcodes is not None and self.kscale is not None and self.kzero is not None
         assert self.kres is not None and self.gid is not None and self.gtab is not None and self.ctr is not None
         assert self.vcodes is not None and self.vscale is not None and self.vzero is not None
@@ -693,7 +722,8 @@ class PackedStorage(Storage):
         first: Tensor | int = 0  # pending rows quantized now
         if fmax:
             M = self.gtab.shape[1]
-            self._merge_to_fit(f)
+            if merge:
+                self._merge_to_fit(f)
             ng = self._c[1]
             blocks = pending[:, :fmax * G].reshape(h, fmax, G, d)
             if self.spcap:
