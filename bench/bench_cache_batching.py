@@ -109,9 +109,10 @@ def main() -> None:
         "Reading it: at these sizes an op costs about its dispatch, as small ops do on a GPU in eager mode. A vmapped "
         "op dispatches with more host overhead than a plain one, so one vmapped pass for 2 sessions costs more than "
         "2 plain passes ('vmap from 2'), and pays from about 4 sessions on: hence the threshold. Fewer sessions run "
-        "the plain passes (with the policies' batched selection). One session dispatches the same ops as before (the "
-        "same count): its differences here are noise, about +-10% on this machine. bench/results/step_ops.md counts "
-        "the ops.",
+        "the plain passes (with the policies' batched selection). INT4 also skips its key-group merge pass here (the "
+        "table is far from full at these sizes), which 'before' ran on every update: INT4 is 1.1-1.3x faster at every "
+        "session count. 16-bit dispatches the same ops as before with 1 session, so its differences there (0.76x in "
+        "this run) are this machine's noise, up to +-25% between runs. bench/results/step_ops.md counts the ops.",
         "",
     ])
     write("cache_batching", text)

@@ -99,21 +99,30 @@ Reading it:
 - **Host syncs: 0** in every case (before: 136-1088 per step). `torch._dynamo.explain` finds 0 graph breaks
   (tests/test_cache_graph.py): the whole steady-state step is one graph, which `--compile` turns into fused
   kernels, and on CUDA (`reduce-overhead`) into one CUDA-graph replay per frame.
-- **This round: a layer's cache steps run once per batch, not once per session** (`cache/batching.py`).
+- **This round, 1: a layer's cache steps run once per batch, not once per session** (`cache/batching.py`).
   From 4 sessions on (`VMAP_MIN_BATCH`), the packed windows and commits are one `torch.func.vmap` pass over
-  the sessions' stacked state; from 2 on, the policies select with one batched top-k. Against the previous
-  round, INT4 kernel ops with 8 sessions fall 11313 -> 2857 (tiny) and 22073 -> 5185 (mid), and the
-  count now grows little with the number of sessions.
-- **Against before: >= 3x fewer kernel ops for INT4 with 8 sessions at the mid size (3.50x)**; 16-bit
-  2.90x there, tiny 2.07x (INT4) and 2.56x (16-bit); aten ops 1.8-2.8x. With 2 sessions: 16-bit 2.0-2.4x,
-  INT4 0.73-0.98x. Two sessions run the plain per-session passes, because one vmapped pass costs more
-  host time than two plain ones (bench/results/cache_batching.md). Per session, the INT4 cache's
-  fixed-shape bookkeeping (masks, gathers, one merge pass per update that is a no-op unless needed) costs
-  about as many ops as the old data-dependent, host-synchronising code did.
+  the sessions' stacked state; from 2 on, the policies select with one batched top-k.
+- **This round, 2: the key-group merge pass is skipped when it surely merges nothing** (the previous
+  update's group count, copied to the host asynchronously, plus the most groups an update adds fits the
+  table; `cache/lagged.py`). That is about half of an INT4 layer's bookkeeping. It is skipped on every update
+  at the tiny and full-size-token rows (tables far from full). At the mid rows (G = 64 against 122-token
+  frames: 14-15 of 15 groups) it runs on about 70% of the steady-state updates, the profiled one included.
+- Against the previous round, INT4 kernel ops with 8 sessions fall 11313 -> 2133 (tiny) and 22073 -> 5249
+  (mid); with 2 sessions, 3273 -> 2113 (tiny) and 3081 -> 2001 (full-size tokens).
+- **Against before: >= 3x fewer kernel ops for INT4 with 8 sessions at the mid size (3.46x)**. Elsewhere:
+  - 8 sessions: 16-bit 2.90x at the mid size; tiny 2.77x (INT4) and 2.56x (16-bit); aten ops 1.8-2.7x.
+  - 2 sessions: 16-bit 2.0-2.4x; INT4 1.14x (tiny), 1.26x (full-size tokens) and 0.98x (mid).
+
+  Two sessions run the plain per-session passes, because one vmapped pass costs more host time than two
+  plain ones (bench/results/cache_batching.md). Where the merge pass runs, the INT4 cache's fixed-shape
+  bookkeeping (masks, gathers, the merge plan) costs about as many ops per session as the old
+  data-dependent, host-synchronising code did.
 - **Not met everywhere: the issue's >= 3x** holds only for INT4 at the mid size with 8 sessions. What is
   left per step is mostly the model itself (its ops do not grow with the sessions) and, for INT4 with
   few sessions, the per-layer bookkeeping. In eager mode that is launch-bound on a GPU; `--compile`
-  fuses it."""
+  fuses it.
+- ms: one unprofiled step each, not a timing benchmark (single steps on this shared machine vary by
+  +-30%); bench/results/cache_batching.md times steps."""
 
 
 def export(rev: str, into: str) -> Path:
