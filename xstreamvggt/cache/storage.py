@@ -287,7 +287,8 @@ class PackedStorage(Storage):
     `gtab` `[2, M]` the size and generation of each group, `ctr` = (quantized tokens, groups,
     re-quantized tokens, max generation). Eviction and merges are fixed-shape gathers, scatters
     and masks; the merges of an update are one fixed-shape pass (a no-op when none is needed), whatever
-    their number. `requant_events`, `tokens_stored`, `max_generation`, `groups`,
+    their number, skipped when the previous update's counters (copied to the host without a sync,
+    `lagged.LaggedCopy`) show that none can be needed. `requant_events`, `tokens_stored`, `max_generation`, `groups`,
     `nres` and `num_quantized` report the state (reading them syncs; they are for tests).
 
     Special tokens (`num_special` > 0, global layers): the first `num_special` tokens of each
