@@ -521,6 +521,11 @@ class PackedStorage(Storage):
         """Storages of equal window keys (not None) can `window_batch` an update of `n` tokens together."""
         if self.ctr is None or self._win is not None:
             return None
+        return self._layout_key(n)
+
+    def _layout_key(self, n: int) -> Hashable:
+        """What streams must share to run an update of `n` tokens as one batched pass: settings, lengths
+        and every state tensor's shape."""
         shapes = tuple(None if t is None else tuple(t.shape) for t in self._tensors())
         return (self.bits, self.G, self.num_special, self.value_residual, self.dtype, self.device, self.num_tokens,
                 n, self.cap, self.spcap, shapes)
@@ -549,8 +554,13 @@ class PackedStorage(Storage):
         seen = self._ctr_seen.read(self.ctr)
         if seen is None:
             return True
-        most_new = (self.kres.shape[1] + self._n) // self.G  # `_append`'s fmax
-        return int(seen[1]) + most_new > self.gtab.shape[1]
+        return int(seen[1]) + self._most_new_groups(self._n) > self.gtab.shape[1]
+
+    def _most_new_groups(self, n: int) -> int:
+        """The most key groups an update of `n` tokens quantizes: whole groups of G among the residual's
+        rows and the `n` new ones."""
+        assert self.kres is not None
+        return (self.kres.shape[1] + n) // self.G
 
     def _publish_counters(self) -> None:
         """Start the host copy of the counters this update left, for the next one's `_may_need_merge`."""
@@ -587,9 +597,7 @@ class PackedStorage(Storage):
     def batch_key(self):
         if self._win is None or self.ctr is None:
             return None
-        shapes = tuple(None if t is None else tuple(t.shape) for t in self._tensors())
-        return (self.bits, self.G, self.num_special, self.value_residual, self.dtype, self.device, self.num_tokens,
-                self._n, self.cap, self.spcap, shapes)
+        return self._layout_key(self._n)
 
     @classmethod
     def commit_batch(cls, storages, keeps):
@@ -718,8 +726,8 @@ class PackedStorage(Storage):
         pending_v = None
         if self.vres is not None:
             pending_v = torch.cat([self.vres, v.to(self.dtype)], dim=1).index_select(1, order)
-        f = (nres + n) // G  # whole groups to quantize now (device); at most P // G
-        fmax = P // G
+        f = (nres + n) // G  # whole groups to quantize now (device); at most fmax
+        fmax = self._most_new_groups(n)
         first: Tensor | int = 0  # pending rows quantized now
         if fmax:
             M = self.gtab.shape[1]
