@@ -15,15 +15,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_step_ops import REPO, export
+from _trees import REPO, export, run_in_tree
 
 from xstreamvggt.cache.batching import VMAP_MIN_BATCH
 
@@ -67,10 +65,7 @@ print(json.dumps(out))
 
 def probe(tree: Path, vmap_from: int = 0) -> dict[str, float]:
     arg = json.dumps([list(BATCHES), [b for _, b in CACHES], WARMUP, TIMED, vmap_from])
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    out = subprocess.run([sys.executable, "-c", PROBE, arg], capture_output=True, text=True, env=env, cwd=tree,
-                         check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return run_in_tree(tree, PROBE, arg)
 
 
 def main() -> None:

@@ -13,15 +13,12 @@ Writes bench/results/key_group_merges.md.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_step_ops import REPO, export
+from _trees import REPO, export, run_in_tree
 
 from _machine import machine
 from _report import table, write
@@ -63,10 +60,7 @@ print(json.dumps({"requant": requant, "deviation": deviation}))
 
 
 def probe(tree: Path) -> dict:
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, env=env, cwd=tree,
-                         check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return run_in_tree(tree, PROBE)
 
 
 def main() -> None:

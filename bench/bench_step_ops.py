@@ -14,18 +14,16 @@ Writes bench/results/step_ops.md.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _trees import REPO, export, run_in_tree
+
 from _machine import machine
 from _report import table, write
 
-REPO = Path(__file__).resolve().parents[1]
 SYNC_OPS = ("aten::_local_scalar_dense", "aten::item", "aten::nonzero", "aten::bincount", "aten::repeat_interleave",
             "aten::masked_select", "aten::unique_consecutive", "aten::_unique2")
 CASES = [  # (name, aggregator depth, H, W, L_max, group, sessions per batch)
@@ -87,11 +85,8 @@ print(json.dumps({"ops": len(names), "top_ops": len(top), "kernels": len(kernels
 
 def probe(tree: Path, case: tuple, bits: int, frames: int) -> dict:
     _, depth, h, w, lmax, group, batch = case
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    out = subprocess.run([sys.executable, "-c", PROBE, str(depth), str(h), str(w), str(lmax), str(group), str(bits),
-                          str(frames), str(batch), ",".join(SYNC_OPS), ",".join(VIEW_OPS)],
-                         capture_output=True, text=True, env=env, cwd=tree, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return run_in_tree(tree, PROBE, str(depth), str(h), str(w), str(lmax), str(group), str(bits), str(frames),
+                       str(batch), ",".join(SYNC_OPS), ",".join(VIEW_OPS))
 
 READING = """\
 Reading it:
@@ -123,14 +118,6 @@ Reading it:
   fuses it.
 - ms: one unprofiled step each, not a timing benchmark (single steps on this shared machine vary by
   +-30%); bench/results/cache_batching.md times steps."""
-
-
-def export(rev: str, into: str) -> Path:
-    """The `xstreamvggt` package of `rev`, exported into the folder `into`."""
-    archive = subprocess.run(["git", "-C", str(REPO), "archive", rev, "xstreamvggt"], capture_output=True,
-                             check=True).stdout
-    subprocess.run(["tar", "-x", "-C", into], input=archive, check=True)
-    return Path(into)
 
 
 def main() -> None:
