@@ -49,13 +49,15 @@ SOAK_SESSIONS = 8  # batched together (one batch of 8 per step), so 10,000 frame
 WARM_UP_FRAMES = 2_000  # caches at their bound (28 frames of 9 tokens), allocator pools and gRPC buffers settled
 RSS_PERIOD_S = 0.25
 RSS_TOLERANCE = 0.05
+TEARDOWN_MARGIN = 50  # frames per session before its end at which the steady-state window closes (4 %)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_10000_frame_soak_keeps_server_memory_flat(tmp_path):
     """10,000 frames through a real `xstreamvggt serve` (8 xstream sessions of 1,250 frames at once,
-    L_max 256): every result in order, and the server's RSS after warm-up within ±5 % of its median."""
+    L_max 256): every result in order, and the server's RSS after warm-up, while all 8 still stream, within
+    ±5 % of its median."""
     from xstreamvggt_client import CacheRequest, SessionConfig
     from xstreamvggt_client.sync_client import XStreamClient
     from xstreamvggt_server.launcher import ServerProcess
@@ -72,7 +74,7 @@ def test_10000_frame_soak_keeps_server_memory_flat(tmp_path):
                                cache=CacheRequest(policy="xstream", max_tokens=256))
         seqs: dict[int, list[int]] = {k: [] for k in range(SOAK_SESSIONS)}
         errors: list[BaseException] = []
-        samples: list[tuple[int, int]] = []  # (frames done, RSS bytes)
+        samples: list[tuple[int, int, int]] = []  # (frames done, frames done by the most advanced session, RSS bytes)
         done = threading.Event()
 
         def session(k: int, client: XStreamClient) -> None:
@@ -85,7 +87,8 @@ def test_10000_frame_soak_keeps_server_memory_flat(tmp_path):
 
         def sample() -> None:
             while not done.wait(RSS_PERIOD_S):
-                samples.append((sum(len(v) for v in seqs.values()), vm_rss_bytes(server.pid)))
+                counts = [len(v) for v in seqs.values()]
+                samples.append((sum(counts), max(counts), vm_rss_bytes(server.pid)))
 
         with XStreamClient(server.address) as client:
             threads = [threading.Thread(target=session, args=(k, client)) for k in range(SOAK_SESSIONS)]
@@ -100,10 +103,14 @@ def test_10000_frame_soak_keeps_server_memory_flat(tmp_path):
         assert server.proc.poll() is None  # still serving
     assert not errors, errors[:2]
     assert all(v == list(range(per_session)) for v in seqs.values())
-    after = np.array([rss for n, rss in samples if WARM_UP_FRAMES < n < SOAK_FRAMES], dtype=np.float64)
+    # The steady state: past warm-up, and while every session still streams. Once the first session has its
+    # last results it ends and the server frees its cache and buffers, so RSS then falls: the teardown, not
+    # the soak. Results in flight reach the client after the server has sent them, hence the margin.
+    steady = [(n, rss) for n, most, rss in samples if n > WARM_UP_FRAMES and most < per_session - TEARDOWN_MARGIN]
+    after = np.array([rss for _, rss in steady], dtype=np.float64)
     assert len(after) >= 20
     mid = float(np.median(after))
-    spread = [(n, round(rss / mid - 1, 4)) for n, rss in samples if WARM_UP_FRAMES < n < SOAK_FRAMES]
+    spread = [(n, round(rss / mid - 1, 4)) for n, rss in steady]
     assert after.max() <= mid * (1 + RSS_TOLERANCE) and after.min() >= mid * (1 - RSS_TOLERANCE), spread
     # and no slow leak hides inside the band: the last quarter is not above the first by the tolerance
     q = len(after) // 4
