@@ -1,0 +1,156 @@
+"""Kernels per steady-state step, eager vs `--compile` (torch.profiler, CPU inductor), against the 'before' tree.
+
+    python bench/bench_compiled_ops.py [--before GIT_REV] [--cases 0,1,...] [--frames N]
+
+`bench_step_ops.py` counts the eager step's kernel ops. The compiled step (`compile_step`, what
+`xstreamvggt serve --compile` runs) fuses them: here each case's sessions are streamed eagerly past their
+first prune, then the step is compiled (its first calls compile; that time is reported) and one step is
+profiled (the eager count is bench_step_ops.py's probe of this tree, same case; a deep copy of the caches
+runs the same step eagerly, to compare outputs). Compiled kernels =
+inductor's fused C++ kernels (recorded with `TORCHINDUCTOR_CPP_ENABLE_KERNEL_PROFILE`) + the kernel ops of
+the extern calls it makes (GEMMs, attention, convolutions, top-k, the copies back into the cache
+buffers), counted like `bench_step_ops.py` counts eager ones. On a GPU, inductor emits Triton kernels
+instead of C++ ones (a similar number: its fusion decisions are mostly the same), and in
+"reduce-overhead" mode the host launches them as one CUDA graph.
+Compiling takes minutes per case on a 2-core CPU, hence the short default list.
+Writes bench/results/compiled_ops.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _trees import REPO, export, run_in_tree
+from bench_step_ops import CASES, SYNC_OPS, VIEW_OPS, probe
+
+from _machine import machine
+from _report import table, write
+
+DEFAULT_CASES = "0,1,4,8,9"  # 2 sessions: tiny and full-size tokens, INT4 and 16-bit; mid INT4 (index: case x cache)
+BITS = (4, 16)
+
+# Runs in this tree (a fresh process per case: inductor's kernel-profile switch is read at import).
+PROBE = r"""
+import copy, dataclasses, json, os, sys, time
+os.environ["TORCHINDUCTOR_CPP_ENABLE_KERNEL_PROFILE"] = "1"
+import torch
+torch.set_num_threads(1)
+from xstreamvggt.config import ModelConfig
+from xstreamvggt.cache import CacheConfig, build_stream_cache
+from xstreamvggt.compile import compile_step
+from xstreamvggt.model.streamvggt import build_model
+depth, H, W, L, G, bits, frames, B = map(int, sys.argv[1:9])
+views = set(sys.argv[9].split(","))
+cfg = ModelConfig.preset("tiny")
+cfg = dataclasses.replace(cfg, aggregator=dataclasses.replace(cfg.aggregator, depth=depth))
+torch.manual_seed(0)
+model = build_model(cfg)
+caches = [build_stream_cache(cfg, CacheConfig("xstream", L, 16, kv_bits=bits, group_size=G)) for _ in range(B)]
+g = torch.Generator().manual_seed(0)
+
+def kernels(fn):
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        out = fn()
+    events = prof.events()
+    fused = sum(1 for e in events if "cpp_fused" in e.name)
+    ops = sum(1 for e in events if e.name.startswith("aten::") and e.name not in views
+              and not any(c.name.startswith("aten::") for c in e.cpu_children))
+    return out, fused, ops
+
+with torch.no_grad():
+    for _ in range(frames):
+        model.step(torch.rand(B, 3, H, W, generator=g), caches)
+    step = compile_step(model)
+    t0 = time.perf_counter()
+    for _ in range(2):  # the first call compiles; the second recompiles with the changing counters as symbols
+        step(torch.rand(B, 3, H, W, generator=g), caches)
+    compile_s = time.perf_counter() - t0
+    x = torch.rand(B, 3, H, W, generator=g)
+    twins = copy.deepcopy(caches)
+    eager_out = model.step(x, twins)
+    compiled_out, fused, extern_ops = kernels(lambda: step(x, caches))
+    fields = ("depth", "world_points", "pose_enc")
+    diff = max(float((getattr(eager_out, f) - getattr(compiled_out, f)).abs().max()) for f in fields)
+    t0 = time.perf_counter()
+    step(x, caches)
+    ms = (time.perf_counter() - t0) * 1e3
+print(json.dumps({"fused": fused, "extern": extern_ops, "compiled": fused + extern_ops,
+                  "compile_s": compile_s, "max_abs_diff": diff, "ms": ms}))
+"""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--before", default="76daf88", help="git revision of the 'before' tree (eager only)")
+    ap.add_argument("--cases", default=DEFAULT_CASES,
+                    help=f"comma-separated indices into bench_step_ops's cases x caches (0-{2 * len(CASES) - 1})")
+    ap.add_argument("--frames", type=int, default=8, help="eager warm-up frames (past the first prune)")
+    args = ap.parse_args()
+    picked = [(CASES[i // 2], BITS[i % 2]) for i in map(int, args.cases.split(","))]
+    rows, ratios, vs_eager = [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        before_tree = export(args.before, tmp)
+        for case, bits in picked:
+            _, depth, h, w, lmax, group, batch = case
+            before = probe(before_tree, case, bits, args.frames)
+            eager = probe(REPO, case, bits, args.frames)["kernels"]
+            now = run_in_tree(REPO, PROBE, str(depth), str(h), str(w), str(lmax), str(group), str(bits),
+                              str(args.frames), str(batch), ",".join(VIEW_OPS))
+            rows.append([case[0], f"xstream {'int4' if bits == 4 else '16-bit'}", batch, before["kernels"],
+                         eager, now["compiled"], now["fused"], f"{before['kernels'] / eager:.2f}x",
+                         f"{before['kernels'] / now['compiled']:.2f}x", f"{eager / now['compiled']:.2f}x",
+                         f"{now['compile_s']:.0f}", f"{now['max_abs_diff']:.1e}", f"{now['ms']:.0f}"])
+            ratios.append(before["kernels"] / now["compiled"])
+            vs_eager.append(eager / now["compiled"])
+            print(rows[-1], flush=True)
+    header = ["model", "cache", "sessions", "kernel ops before (eager)", "eager now", "compiled now",
+              "of which fused C++ kernels", "before / eager", "before / compiled", "eager / compiled",
+              "compile s (2 graphs, cache-warm if run before)", "max abs diff eager vs compiled", "compiled ms/step"]
+    text = "\n".join([
+        "# Kernels per steady-state step: eager vs compiled",
+        "",
+        f"Machine: {machine()}; one thread; random weights; `python bench/bench_compiled_ops.py --cases "
+        f"{args.cases}` (before = `{args.before}`, eager, the tree before issue 11; now = this tree). One step of "
+        f"all sessions after {args.frames} eager warm-up frames and the 2 compiling calls. Kernel ops: `aten::` "
+        "ops with no aten op below them that are not views (bench_step_ops.py's count; syncs there: 0 now). "
+        f"Compiled = fused C++ kernels + the kernel ops of inductor's extern calls. Sync ops counted: "
+        f"{len(SYNC_OPS)} kinds, see step_ops.md.",
+        "",
+        table(header, rows),
+        "",
+        f"Over these cases: before / compiled {min(ratios):.2f}-{max(ratios):.2f}x, eager / compiled "
+        f"{min(vs_eager):.2f}-{max(vs_eager):.2f}x.",
+        "",
+        READING,
+        "",
+    ])
+    write("compiled_ops", text)
+
+
+READING = """\
+Reading it:
+
+- The compiled step is what `--compile` serves; eager is the fallback (and what a GPU runs without it).
+- "max abs diff": depth, points and the pose encoding of the same step from the same cache state, eager vs
+  compiled: float32 reassociation in fused kernels, far inside the 1e-4 (of the largest value) that
+  tests/test_session.py allows a compiled stream.
+- The compiled step runs the key-group merge pass on every update (one graph serves every update, so it
+  cannot skip it as eager does), and still has the fewest kernels: inductor fuses the pass's elementwise
+  and indexing ops.
+- Compile s: inductor keeps compiled kernels in an on-disk cache, so a second run of a case compiles in
+  a fraction of the first's time (this machine, cold: 515 s for tiny INT4, 325 s for tiny 16-bit, 734 s
+  for mid INT4).
+- Compiled ms/step: one step, noisy. At the full-size tokens the compiled INT4 step is slower on this CPU
+  than the eager one (about 1.1 s in step_ops.md): it re-quantizes the 2048-token key arena in the merge
+  pass on every update, which eager skips there. Kernel counts are what this table is for; time on a GPU
+  is bench/gpu/run.sh's.
+- On CUDA the mode is "reduce-overhead": the compiled kernels are captured once as a CUDA graph, so the host
+  issues one replay per step instead of one launch per kernel (not measurable on this CPU machine)."""
+
+
+if __name__ == "__main__":
+    main()
