@@ -7,7 +7,9 @@ sessions stream through the real gRPC server (`XsvServer` on 127.0.0.1, batching
 model. Per run: frames/s per session and aggregate, p50/p99 frame latency (one `step_sessions` call, or
 one frame's send-to-result time over gRPC), and memory: the peak allocated during the measured frames
 against the prediction weights + sum of the sessions' cache budgets (closed form) + the activation
-workspace measured for that batch size (peak minus allocated, around one steady-state step).
+workspace measured for that batch size (peak minus allocated, around one steady-state step); and the
+work the host issues for one more profiled steady-state step (`launches_per_step`: what issue 11's
+kernel-count target is about, measured on the GPU itself).
 
 A time budget (default 450 s, for the 8-minute limit on one H100) is shared out: each row gets an equal
 share of what is left when it starts and stops between frames when that runs out (a long compile or a
@@ -31,6 +33,8 @@ import torch
 
 BENCH = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(BENCH))
+from bench_step_ops import VIEW_OPS  # noqa: E402
+
 from xstreamvggt.cache import CacheConfig, cache_budget  # noqa: E402
 from xstreamvggt.compile import compile_step, steady_state_frames  # noqa: E402
 from xstreamvggt.config import ModelConfig  # noqa: E402
@@ -40,6 +44,10 @@ from xstreamvggt.weights import ModelSource  # noqa: E402
 
 from _machine import machine  # noqa: E402
 from _report import RESULTS, mib, table, write  # noqa: E402
+
+# CUDA runtime/driver calls that put work on the GPU from the host: what an eager step is bound by
+LAUNCH_CALLS = ("cudaLaunchKernel", "cuLaunchKernel", "cudaLaunchKernelExC", "cuLaunchKernelEx", "cudaGraphLaunch",
+                "cudaMemcpyAsync", "cudaMemsetAsync")
 
 
 @dataclass(frozen=True)
@@ -79,6 +87,7 @@ class Row:
     predicted: int | None = None
     workspace: int | None = None
     warmup_s: float | None = None
+    launches: int | None = None
     note: str = ""
 
 
@@ -98,6 +107,28 @@ def reset_peak(device: torch.device) -> None:
 
 def peak(device: torch.device) -> int | None:
     return int(torch.cuda.max_memory_allocated(device)) if device.type == "cuda" else None
+
+
+def launches_per_step(fn, device: torch.device) -> int | None:
+    """Work the host issues for one call of `fn`, by torch.profiler: on CUDA, kernel launches, memcpys and
+    memsets plus CUDA-graph launches (a replayed graph counts once); on CPU, kernel ops (`aten::` ops with no
+    aten op below them that are not views, as bench/bench_step_ops.py counts them). None if profiling fails."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    try:
+        with profile(activities=activities) as prof:
+            fn()
+            sync(device)
+    except Exception as e:  # a profiler that cannot start must not cost the row
+        print(f"bench/gpu: profiling failed: {type(e).__name__}: {e}", file=sys.stderr)
+        return None
+    events = prof.events()
+    if device.type == "cuda":
+        return sum(1 for e in events if e.name in LAUNCH_CALLS)
+    views = set(VIEW_OPS)
+    return sum(1 for e in events if e.name.startswith("aten::") and e.name not in views
+               and not any(c.name.startswith("aten::") for c in e.cpu_children))
 
 
 def budget_bytes(model_cfg: ModelConfig, plan: Plan, frames: int) -> int:
@@ -136,6 +167,7 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
         sync(device)
         if before is not None:
             row.workspace = peak(device) - before
+        row.launches = launches_per_step(lambda: step_sessions(model, sessions, list(frames[warm])), device)
         reset_peak(device)
         t_start = time.perf_counter()
         for i in range(warm, total):
@@ -149,7 +181,7 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
         row.wall_s = time.perf_counter() - t_start
         row.peak = peak(device)
         if row.workspace is not None:
-            row.predicted = weights + n * budget_bytes(model.cfg, plan, total + 1) + row.workspace
+            row.predicted = weights + n * budget_bytes(model.cfg, plan, total + 2) + row.workspace
     finally:
         for s in sessions:
             s.close()
@@ -247,7 +279,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
 
 def fmt_row(r: Row) -> list:
     if not r.latencies:
-        return [r.mode, r.path, r.sessions, *["-"] * 9, r.note or "not run"]
+        return [r.mode, r.path, r.sessions, *["-"] * 10, r.note or "not run"]
     lat = sorted(r.latencies)
     p50 = statistics.median(lat) * 1e3
     p99 = lat[min(len(lat) - 1, int(round(0.99 * (len(lat) - 1))))] * 1e3
@@ -262,8 +294,9 @@ def fmt_row(r: Row) -> list:
     dev = "-" if r.peak is None or r.predicted is None else f"{(r.peak - r.predicted) / r.predicted:+.1%}"
     ws = "-" if r.workspace is None else mib(r.workspace)
     warm = "-" if r.warmup_s is None else f"{r.warmup_s:.1f}"
+    launches = "-" if r.launches is None else str(r.launches)
     return [r.mode, r.path, r.sessions, f"{per_session:.2f}", f"{aggregate:.2f}", f"{p50:.1f}", f"{p99:.1f}",
-            mem, pred, dev, ws, warm, r.note]
+            mem, pred, dev, ws, launches, warm, r.note]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -316,8 +349,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{time.perf_counter() - t_begin:6.1f}s] {mode} {path} x{n}: {time.perf_counter() - t0:.1f}s",
                   file=sys.stderr, flush=True)
     header = ["mode", "path", "sessions", "frames/s per session", "frames/s aggregate", "p50 ms", "p99 ms",
-              "peak MiB", "predicted MiB", "peak vs predicted", "workspace MiB", "warm-up s", "note"]
+              "peak MiB", "predicted MiB", "peak vs predicted", "workspace MiB", "launches per step", "warm-up s",
+              "note"]
     tpf = model.cfg.tokens_per_frame(plan.height, plan.width)
+    launch_note = ("the host's kernel launches, memcpys, memsets and CUDA-graph launches" if device.type == "cuda"
+                   else "its kernel ops (no CUDA here)")
     mode_note = f" (mode {compile_step(model).mode})" if "compile" in modes else ""
     camera_note = "" if plan.camera_warmup else (
         " (the camera-trunk caches, 4 tokens a frame, are still filling: they reuse one graph meanwhile)")
@@ -333,7 +369,8 @@ Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)}
 (lockstep: every session sends its next frame when its previous result is back). In process: one
 `step_sessions` call per frame for all sessions; gRPC: `XsvServer` on 127.0.0.1 with the batching worker.
 Predicted memory = weights + sessions x cache budget (closed form) + the workspace measured around one
-steady-state step at that batch size (GPU only; peak is since the run's start, gRPC included). Warm-up =
+steady-state step at that batch size (GPU only; peak is since the run's start, gRPC included). Launches per
+step: one profiled steady-state `step_sessions` call, {launch_note}. Warm-up =
 {warmup_frames(model, plan)} frames, unmeasured: until the global caches are at L_max and have pruned
 twice{camera_note}; in compile mode it includes compiling the bucket (batch size, H, W) and its cache
 fill levels. The gRPC compile run reuses the model's compiled step (buckets 1 and 8 at this size are
