@@ -25,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _trees import REPO, export, run_in_tree
-from bench_step_ops import CASES, SYNC_OPS, VIEW_OPS, probe
+from bench_step_ops import CASES, PROBE_SETUP, SYNC_OPS, probe, probe_args
 
 from _machine import machine
 from _report import table, write
@@ -33,37 +33,18 @@ from _report import table, write
 DEFAULT_CASES = "0,1,4,8,9"  # 2 sessions: tiny and full-size tokens, INT4 and 16-bit; mid INT4 (index: case x cache)
 BITS = (4, 16)
 
-# Runs in this tree (a fresh process per case: inductor's kernel-profile switch is read at import).
-PROBE = r"""
-import copy, dataclasses, json, os, sys, time
-os.environ["TORCHINDUCTOR_CPP_ENABLE_KERNEL_PROFILE"] = "1"
-import torch
-torch.set_num_threads(1)
-from xstreamvggt.config import ModelConfig
-from xstreamvggt.cache import CacheConfig, build_stream_cache
+# Runs in this tree, a fresh process per case: inductor reads its kernel-profile switch at import.
+PROBE = 'import os\nos.environ["TORCHINDUCTOR_CPP_ENABLE_KERNEL_PROFILE"] = "1"\n' + PROBE_SETUP + r"""
+import copy
 from xstreamvggt.compile import compile_step
-from xstreamvggt.model.streamvggt import build_model
-depth, H, W, L, G, bits, frames, B = map(int, sys.argv[1:9])
-views = set(sys.argv[9].split(","))
-cfg = ModelConfig.preset("tiny")
-cfg = dataclasses.replace(cfg, aggregator=dataclasses.replace(cfg.aggregator, depth=depth))
-torch.manual_seed(0)
-model = build_model(cfg)
-caches = [build_stream_cache(cfg, CacheConfig("xstream", L, 16, kv_bits=bits, group_size=G)) for _ in range(B)]
-g = torch.Generator().manual_seed(0)
 
 def kernels(fn):
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
         out = fn()
     events = prof.events()
-    fused = sum(1 for e in events if "cpp_fused" in e.name)
-    ops = sum(1 for e in events if e.name.startswith("aten::") and e.name not in views
-              and not any(c.name.startswith("aten::") for c in e.cpu_children))
-    return out, fused, ops
+    return out, sum(1 for e in events if "cpp_fused" in e.name), sum(1 for e in events if is_kernel(e, views))
 
 with torch.no_grad():
-    for _ in range(frames):
-        model.step(torch.rand(B, 3, H, W, generator=g), caches)
     step = compile_step(model)
     t0 = time.perf_counter()
     for _ in range(2):  # the first call compiles; the second recompiles with the changing counters as symbols
@@ -95,11 +76,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         before_tree = export(args.before, tmp)
         for case, bits in picked:
-            _, depth, h, w, lmax, group, batch = case
+            batch = case[-1]
             before = probe(before_tree, case, bits, args.frames)
             eager = probe(REPO, case, bits, args.frames)["kernels"]
-            now = run_in_tree(REPO, PROBE, str(depth), str(h), str(w), str(lmax), str(group), str(bits),
-                              str(args.frames), str(batch), ",".join(VIEW_OPS))
+            now = run_in_tree(REPO, PROBE, *probe_args(case, bits, args.frames))
             rows.append([case[0], f"xstream {'int4' if bits == 4 else '16-bit'}", batch, before["kernels"],
                          eager, now["compiled"], now["fused"], f"{before['kernels'] / eager:.2f}x",
                          f"{before['kernels'] / now['compiled']:.2f}x", f"{eager / now['compiled']:.2f}x",

@@ -14,6 +14,7 @@ Writes bench/results/step_ops.md.
 from __future__ import annotations
 
 import argparse
+import inspect
 import sys
 import tempfile
 from pathlib import Path
@@ -43,26 +44,46 @@ VIEW_OPS = ("aten::view", "aten::slice", "aten::select", "aten::unsqueeze", "ate
             "aten::empty", "aten::scalar_tensor")
 CACHES = [("xstream int4", 4), ("xstream 16-bit", 16)]
 
-# Runs inside the tree under test (its own `xstreamvggt`), prints one JSON line.
-PROBE = r"""
+
+def is_kernel(event, views) -> bool:
+    """A profiler event that launches work itself: an `aten::` op with no aten op below it that is not a
+    view (`views`: the names of VIEW_OPS). Its source is also pasted into the probes below."""
+    return (event.name.startswith("aten::") and event.name not in views
+            and not any(c.name.startswith("aten::") for c in event.cpu_children))
+
+
+# The probes' common start (runs in the tree under test, with its own `xstreamvggt`): the tiny preset at
+# argv's depth, B sessions' xstream caches streamed for `frames` frames, `views` from argv[9], `is_kernel`.
+PROBE_SETUP = r"""
 import json, sys, time, dataclasses, torch
 torch.set_num_threads(1)
 from xstreamvggt.config import ModelConfig
 from xstreamvggt.cache import CacheConfig, build_stream_cache
 from xstreamvggt.model.streamvggt import build_model
 depth, H, W, L, G, bits, frames, B = map(int, sys.argv[1:9])
-sync = tuple(sys.argv[9].split(","))
-views = set(sys.argv[10].split(","))
+views = set(sys.argv[9].split(","))
 cfg = ModelConfig.preset("tiny")
 cfg = dataclasses.replace(cfg, aggregator=dataclasses.replace(cfg.aggregator, depth=depth))
 torch.manual_seed(0)
 model = build_model(cfg)
-cc = CacheConfig("xstream", L, 16, kv_bits=bits, group_size=G)
-caches = [build_stream_cache(cfg, cc) for _ in range(B)]
+caches = [build_stream_cache(cfg, CacheConfig("xstream", L, 16, kv_bits=bits, group_size=G)) for _ in range(B)]
 g = torch.Generator().manual_seed(0)
 with torch.no_grad():
     for _ in range(frames):
         model.step(torch.rand(B, 3, H, W, generator=g), caches)
+""" + inspect.getsource(is_kernel)
+
+
+def probe_args(case: tuple, bits: int, frames: int) -> list[str]:
+    """PROBE_SETUP's argv for one case of CASES."""
+    _, depth, h, w, lmax, group, batch = case
+    return [str(v) for v in (depth, h, w, lmax, group, bits, frames, batch)] + [",".join(VIEW_OPS)]
+
+
+# Prints one JSON line; argv[10]: the syncing ops.
+PROBE = PROBE_SETUP + r"""
+sync = tuple(sys.argv[10].split(","))
+with torch.no_grad():
     x = torch.rand(B, 3, H, W, generator=g)
     t0 = time.perf_counter()
     model.step(x, caches)
@@ -73,9 +94,7 @@ names = [e.name for e in prof.events() if e.name.startswith("aten::")]
 def is_top(e):
     return e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")
 top = [e.name for e in prof.events() if e.name.startswith("aten::") and is_top(e)]
-# kernels: the aten ops that do work themselves (no aten op below them) and are not views
-kernels = [e.name for e in prof.events() if e.name.startswith("aten::") and e.name not in views
-           and not any(c.name.startswith("aten::") for c in e.cpu_children)]
+kernels = [e.name for e in prof.events() if is_kernel(e, views)]
 print(json.dumps({"ops": len(names), "top_ops": len(top), "kernels": len(kernels),
                   "syncs": sum(names.count(s) for s in sync),
                   "sync_kinds": sorted({s for s in sync if s in names}), "ms": wall * 1e3,
@@ -84,9 +103,7 @@ print(json.dumps({"ops": len(names), "top_ops": len(top), "kernels": len(kernels
 
 
 def probe(tree: Path, case: tuple, bits: int, frames: int) -> dict:
-    _, depth, h, w, lmax, group, batch = case
-    return run_in_tree(tree, PROBE, str(depth), str(h), str(w), str(lmax), str(group), str(bits), str(frames),
-                       str(batch), ",".join(SYNC_OPS), ",".join(VIEW_OPS))
+    return run_in_tree(tree, PROBE, *probe_args(case, bits, frames), ",".join(SYNC_OPS))
 
 READING = """\
 Reading it:

@@ -33,7 +33,7 @@ import torch
 
 BENCH = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(BENCH))
-from bench_step_ops import VIEW_OPS  # noqa: E402
+from bench_step_ops import VIEW_OPS, is_kernel  # noqa: E402
 
 from xstreamvggt.cache import CacheConfig, cache_budget  # noqa: E402
 from xstreamvggt.compile import compile_step, steady_state_frames  # noqa: E402
@@ -127,8 +127,7 @@ def launches_per_step(fn, device: torch.device) -> int | None:
     if device.type == "cuda":
         return sum(1 for e in events if e.name in LAUNCH_CALLS)
     views = set(VIEW_OPS)
-    return sum(1 for e in events if e.name.startswith("aten::") and e.name not in views
-               and not any(c.name.startswith("aten::") for c in e.cpu_children))
+    return sum(1 for e in events if is_kernel(e, views))
 
 
 def budget_bytes(model_cfg: ModelConfig, plan: Plan, frames: int) -> int:
