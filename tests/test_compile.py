@@ -84,3 +84,145 @@ def test_cache_buffers_are_marked_static_once(bits):
     assert mark_cache_buffers_static(caches) == len(found)
     assert all(getattr(t, "_dynamo_static_input_type", None) is not None for t in found)
     assert mark_cache_buffers_static(caches) == 0
+
+
+@pytest.mark.slow  # a bucket's warm-up traces ~4 graphs
+@pytest.mark.parametrize("bits,batch", [(4, 2), (16, 1)], ids=["int4-b2", "16bit-b1"])
+def test_steady_state_graph_is_fit_for_cuda_graphs(bits, batch):
+    """What CUDA graphs (mode "reduce-overhead") need from the steady state, checked on the CPU in the graph
+    dynamo hands its backend:
+
+    - its int inputs keep their values from frame to frame: cudagraph trees record one graph per distinct
+      tuple of int inputs, so a count that changes every frame (frames seen, prunes, tokens stored) among
+      them would record a new CUDA graph every frame;
+    - the step changes the caches in place: every tensor they hold is the same object at the same address
+      afterwards (a tensor rebound to a graph output would be overwritten by the next replay);
+    - the host counters it no longer touches still count, as in eager mode.
+    """
+    from xstreamvggt.compile import cache_buffers, compile_step, steady_state_frames
+
+    model = _model()
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=bits, group_size=16, pool_size=4)
+    warm = steady_state_frames(model.cfg, cache, H, W)
+    compiled = [build_stream_cache(model.cfg, cache) for _ in range(batch)]
+    eager = [build_stream_cache(model.cfg, cache) for _ in range(batch)]
+    images = torch.rand(warm + STEADY, batch, 3, H, W, generator=torch.Generator().manual_seed(0))
+    graphs: list = []
+    calls: list[tuple[int, tuple[int, ...]]] = []  # (graph, its int inputs) per call
+
+    def recording_backend(gm, example_inputs):
+        graph = len(graphs)
+        graphs.append(gm)
+
+        def run(*args):
+            calls.append((graph, tuple(a for a in args if isinstance(a, int))))
+            return gm.forward(*args)
+        return run
+
+    def held(caches):
+        return {id(t): t.data_ptr() for t in cache_buffers(caches)}
+
+    torch._dynamo.reset()
+    step = compile_step(model, backend=recording_backend)
+    try:
+        for i in range(warm):
+            step(images[i], compiled)
+            model.step(images[i], eager)
+        before, steady = held(compiled), len(calls)
+        for i in range(warm, warm + STEADY):
+            step(images[i], compiled)
+            model.step(images[i], eager)
+            assert held(compiled) == before  # nothing rebound or reallocated
+        frames = calls[steady:]
+        assert len(frames) == STEADY and len({g for g, _ in frames}) == 1  # one graph, no break
+        assert len({ints for _, ints in frames}) == 1, frames  # one int key: one CUDA graph recording
+        assert frames[0][1], "the graph has int inputs (token counts): the check above checks something"
+        for c, e in zip(compiled, eager, strict=True):
+            assert c.frames_seen == e.frames_seen == warm + STEADY
+            for lc, le in zip((*c.global_layers, *c.camera_layers), (*e.global_layers, *e.camera_layers),
+                              strict=True):
+                assert lc.prune_count == le.prune_count >= STEADY
+                assert getattr(lc.storage, "tokens_stored", 0) == getattr(le.storage, "tokens_stored", 0)
+        if bits == 4:
+            assert compiled[0].global_layers[0].storage.tokens_stored == (warm + STEADY) * 11
+    finally:
+        torch._dynamo.reset()
+
+
+def _state(cache):
+    """Every state tensor and count of a stream cache, for comparing two of them."""
+    out = [cache.frames_seen]
+    for layer in (*cache.global_layers, *cache.camera_layers):
+        out += [layer.prune_count, getattr(layer.storage, "tokens_stored", None)]
+        out += [getattr(layer.storage, name) for name in type(layer.storage).STATE]
+    return out
+
+
+def _assert_same(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y) if isinstance(x, torch.Tensor) else x == y
+
+
+@pytest.mark.slow  # two graphs traced (the slots' and the fill path's)
+def test_graph_slots_replay_the_same_tensors_whichever_sessions_form_the_batch():
+    """The CUDA-graph path (`graph_slots`, on by default in mode "reduce-overhead"; checked on the CPU with
+    graph_slots=False): three steady INT4 sessions stream in batches of two that change every frame. Every
+    batch runs the one graph on the same tensors (the bucket's 2 slots, whatever the pair), so a CUDA graph
+    would replay without recording again; outputs, cache state and counts are exactly eager's. A batch with
+    a session still filling takes the path without slots, also exactly eager."""
+    from xstreamvggt.compile import compile_step, steady_state_frames
+
+    model = _model()
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    warm = steady_state_frames(model.cfg, cache, H, W)
+    mine = [build_stream_cache(model.cfg, cache) for _ in range(4)]
+    ref = [build_stream_cache(model.cfg, cache) for _ in range(4)]
+    g = torch.Generator().manual_seed(0)
+    for _ in range(warm):  # sessions 0-2 to the steady state (eagerly), session 3 stays new
+        frames = torch.rand(3, 3, H, W, generator=g)
+        model.step(frames, mine[:3])
+        model.step(frames, ref[:3])
+    assert all(c.steady for c in mine[:3]) and not mine[3].steady
+
+    graphs: list = []
+    calls: list[tuple[int, tuple[int, ...], tuple[int, ...]]] = []  # (graph, int inputs, tensor addresses)
+
+    def recording_backend(gm, example_inputs):
+        graph = len(graphs)
+        graphs.append(gm)
+
+        def run(*args):
+            frame = [a for a in args if isinstance(a, torch.Tensor) and a.shape == (2, 3, H, W)]
+            calls.append((graph, tuple(a for a in args if isinstance(a, int)),
+                          tuple(a.data_ptr() for a in args if isinstance(a, torch.Tensor) and a is not frame[0])))
+            return gm.forward(*args)
+        return run
+
+    torch._dynamo.reset()
+    step = compile_step(model, backend=recording_backend, graph_slots=True)
+    try:
+        pairs = [(0, 1), (1, 2), (2, 0), (0, 1), (1, 2), (2, 0)]
+        for pair in pairs:
+            frames = torch.rand(2, 3, H, W, generator=g)
+            got = step(frames, [mine[i] for i in pair])
+            want = model.step(frames, [ref[i] for i in pair])
+            for name in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc"):
+                assert torch.equal(getattr(got, name), getattr(want, name)), (pair, name)
+        assert step.buckets[(2, H, W)].graph_frames == len(pairs)
+        assert step.slots is not None and step.slots.created == 2  # one per batch row, not one per pair
+        assert len({c[0] for c in calls}) == 1 and len(calls) == len(pairs)
+        assert len({c[1] for c in calls}) == 1  # one int key
+        assert len({c[2] for c in calls}) == 1  # the same tensors every time: the slots'
+        for m, r in zip(mine[:3], ref[:3], strict=True):
+            _assert_same(_state(m), _state(r))  # the state came back, counts included
+
+        frames = torch.rand(2, 3, H, W, generator=g)  # a new session beside a steady one: no slots
+        got = step(frames, [mine[0], mine[3]])
+        want = model.step(frames, [ref[0], ref[3]])
+        assert torch.equal(got.world_points, want.world_points) and torch.equal(got.pose_enc, want.pose_enc)
+        assert step.buckets[(2, H, W)].graph_frames == len(pairs) and len(graphs) == 2
+        for m, r in zip((mine[0], mine[3]), (ref[0], ref[3]), strict=True):
+            _assert_same(_state(m), _state(r))
+    finally:
+        torch._dynamo.reset()

@@ -1,19 +1,28 @@
-"""Graph capture of the streaming step: `torch.compile(StreamVGGT.step)`, one graph per bucket and fill level.
+"""Graph capture of the streaming step: `torch.compile(StreamVGGT.forward_frame)`, one graph per bucket and
+fill level.
 
 A bucket is (batch size, frame height, frame width): the input's dimensions are marked static, so every
 bucket gets graphs of its own. The steady-state step of a bounded cache has no graph break (the whole
 step is one graph: tests/test_cache_graph.py), and its buffers are allocated once, at their bound. While
 a bucket's caches fill, a few frames recompile: the first (the buffers are allocated inside it), the
 second (token counts turn from constants into symbols: dynamo's automatic dynamic shapes), and each
-layer kind's first two prunes (global layers fill at `tokens_per_frame` tokens a frame, camera-trunk
+layer kind's first prune (global layers fill at `tokens_per_frame` tokens a frame, camera-trunk
 layers at 4); after `steady_state_frames` frames a bucket runs without recompiling
-(tests/test_compile.py). On CUDA the mode is "reduce-overhead" (inductor kernels replayed as CUDA
-graphs, the cache buffers marked as static addresses); on CPU inductor's "default" (fused C++ kernels).
+(tests/test_compile.py). On CUDA the mode is "reduce-overhead": batches of steady caches replay as CUDA
+graphs on bucket-owned slots whose tensors are static addresses (`graph_slots`), the frames before that
+run inductor's kernels without CUDA graphs; on CPU the mode is inductor's "default" (fused C++ kernels).
 `warm_up` pays the compiles once, e.g. at server start, with throw-away sessions.
+
+What CUDA graphs need from the steady state, and tests/test_compile.py checks on the CPU: the graph reads
+no count that changes every frame (cudagraph trees record a graph per distinct set of int inputs), so the
+host counters (frames seen, prunes, tokens stored) advance outside it (`stream_step`,
+`cache.base.FrameCounter`); and the step writes every cache tensor in place (one rebound to a graph
+output would be overwritten by the next replay).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Iterable, Sequence
@@ -23,6 +32,8 @@ from typing import Any
 import torch
 
 from .cache import CacheConfig
+from .graph_slots import GraphSlots, fits_slots
+from .model.streamvggt import stream_step
 
 # Attribute of the model under which its CompiledStep lives (one per model, shared by its sessions).
 _ATTR = "_xsv_compiled_step"
@@ -30,8 +41,9 @@ _ATTR = "_xsv_compiled_step"
 # before the steady state (about 5 per bucket) is one entry. Beyond the limit dynamo runs the step
 # eagerly.
 RECOMPILE_LIMIT = 32
-# Frames of a stream during which `mark_cache_buffers_static` looks for new cache buffers (CUDA graphs).
-MARK_STATIC_FRAMES = 16
+# Steady frames a bucket's slots take to reach CUDA-graph replay: cudagraph trees run a graph's first
+# call as a warm-up and record it on the second; the third replays.
+GRAPH_WARM_UP_FRAMES = 3
 
 
 def default_mode(device: torch.device) -> str:
@@ -47,6 +59,7 @@ class Bucket:
     height: int
     width: int
     frames: int = 0
+    graph_frames: int = 0  # of `frames`, those replayed on the bucket's slots (`graph_slots`)
     warmup_s: float | None = None
 
 
@@ -54,15 +67,32 @@ class CompiledStep:
     """`model.step` through `torch.compile`, with the buckets it has seen.
 
     Call it like `StreamVGGT.step(images [B, 3, H, W], caches, dtype=...)`; `return_tokens` runs eagerly
-    (debug outputs are not worth a graph of their own)."""
+    (debug outputs are not worth a graph of their own).
 
-    def __init__(self, model: Any, mode: str | None = None, backend: str = "inductor") -> None:
+    graph_slots (default: on in mode "reduce-overhead"): batches of steady caches run on the bucket's
+    slots (`graph_slots`), so that CUDA graphs replay fixed addresses whichever sessions make up the batch;
+    the other frames run through a second compiled step without CUDA graphs (mode "default"), so that no
+    graph is recorded for a fill level, or for tensors the sessions keep.
+    """
+
+    def __init__(self, model: Any, mode: str | None = None, backend: str = "inductor",
+                 graph_slots: bool | None = None) -> None:
         self.model = model
         self.backend = backend
         self.mode = (mode or default_mode(model.device)) if backend == "inductor" else "-"
         _raise_recompile_limit(RECOMPILE_LIMIT)
-        self._fn = torch.compile(model.step, backend=backend, dynamic=None,
-                                 mode=self.mode if backend == "inductor" else None)
+
+        def compiled(mode: str) -> Any:
+            # the device work only: `stream_step` runs the host part (frame-0 flags, counters) around it
+            return torch.compile(model.forward_frame, backend=backend, dynamic=None,
+                                 mode=mode if backend == "inductor" else None)
+
+        self._fn = compiled("default" if self.mode == "reduce-overhead" else self.mode)
+        self.slots: GraphSlots | None = None
+        self._graphed: Any = None
+        if self.mode == "reduce-overhead" if graph_slots is None else graph_slots:
+            self.slots = GraphSlots(on_new_slot=lambda slot: mark_cache_buffers_static([slot]))
+            self._graphed = compiled(self.mode)
         self.buckets: dict[tuple[int, int, int], Bucket] = {}
 
     def __call__(self, images: torch.Tensor, caches: Sequence[Any], return_tokens: bool = False,
@@ -76,22 +106,29 @@ class CompiledStep:
         if bucket.frames == 0:
             self.model.aggregator.prepare(h, w)  # RoPE tables built here, not inside the graph
         bucket.frames += 1
-        if self.mode == "reduce-overhead":
-            # buffers are allocated in a stream's first frames (at their bound); later frames skip the walk
-            mark_cache_buffers_static([c for c in caches if c.frames_seen < MARK_STATIC_FRAMES])
         torch._dynamo.mark_static(images)  # the bucket's shape stays a constant of its graphs
-        return self._fn(images, caches, dtype=dtype)
+        forward = self._fn
+        if self.slots is not None and fits_slots(caches):
+            bucket.graph_frames += 1
+            forward = functools.partial(self.slots.run, self._graphed)
+        return stream_step(forward, images, caches, False, dtype)
+
+    def warm_up_frames(self, cache_config: CacheConfig, height: int, width: int) -> int:
+        """Frames `warm_up` streams through a bucket: to the steady state, and with slots
+        `GRAPH_WARM_UP_FRAMES` more on them."""
+        n = steady_state_frames(self.model.cfg, cache_config, height, width)
+        return n + GRAPH_WARM_UP_FRAMES if self.slots is not None and cache_config.bounded else n
 
     def warm_up(self, cache_config: CacheConfig, shapes: Iterable[tuple[int, int, int]],
                 frames: int | None = None) -> list[Bucket]:
         """Compile each (batch size, height, width) bucket by streaming random frames through
-        throw-away sessions until their caches reach the steady state (or `frames` frames).
-        Returns the buckets with `warmup_s` (wall seconds) set."""
+        throw-away sessions until their caches reach the steady state, plus, with slots, the frames that
+        record the CUDA graph (or `frames` frames). Returns the buckets with `warmup_s` (wall seconds) set."""
         from .session import StreamingSession, step_sessions
 
         done = []
         for b, h, w in shapes:
-            n = frames if frames is not None else steady_state_frames(self.model.cfg, cache_config, h, w)
+            n = frames if frames is not None else self.warm_up_frames(cache_config, h, w)
             sessions = [StreamingSession(self.model, cache_config) for _ in range(b)]
             images = torch.rand(n, b, 3, h, w, generator=torch.Generator().manual_seed(0))
             t0 = time.perf_counter()
@@ -116,8 +153,8 @@ def steady_state_frames(model_cfg: Any, cache_config: CacheConfig, height: int, 
 
     Two kinds of layer fill at different rates: a global layer gains `tokens_per_frame(H, W)` tokens
     a frame, a camera-trunk layer one per refinement iteration (4), so at small frames or large L_max
-    the camera cache is the last to fill. A layer's first prune and the frame after it each recompile
-    once (its token count and its prune counter turn from constants into symbols), hence the + 2.
+    the camera cache is the last to fill. A layer's first prune recompiles (its token count stops
+    growing), and the + 2 leaves one frame more of margin.
     camera=False counts the global layers only: while a camera layer fills it reuses one graph (its
     length is a symbol from its second frame), so a benchmark may measure before it is full."""
     if not cache_config.bounded:
@@ -128,14 +165,16 @@ def steady_state_frames(model_cfg: Any, cache_config: CacheConfig, height: int, 
     return max(math.ceil(cache_config.max_tokens / n) for n in per_frame) + 2
 
 
-def compile_step(model: Any, mode: str | None = None, backend: str = "inductor") -> CompiledStep:
+def compile_step(model: Any, mode: str | None = None, backend: str = "inductor",
+                 graph_slots: bool | None = None) -> CompiledStep:
     """The model's `CompiledStep` (created on first call; `step_sessions` uses it from then on).
 
     mode: torch.compile mode (default: `default_mode(model.device)`); backend: 'inductor', or a
-    tracing-only backend such as 'eager'/'aot_eager' (checks the capture without generating kernels)."""
+    tracing-only backend such as 'eager'/'aot_eager' (checks the capture without generating kernels);
+    graph_slots: see `CompiledStep`."""
     compiled = getattr(model, _ATTR, None)
     if compiled is None:
-        compiled = CompiledStep(model, mode, backend)
+        compiled = CompiledStep(model, mode, backend, graph_slots)
         object.__setattr__(model, _ATTR, compiled)  # a plain attribute, not a submodule
     elif mode is not None and mode != compiled.mode:
         raise ValueError(f"the model is already compiled with mode {compiled.mode!r}, not {mode!r}")
@@ -175,8 +214,8 @@ def mark_cache_buffers_static(caches: Sequence[Any]) -> int:
 
     CUDA graphs (mode 'reduce-overhead') replay fixed addresses: a graph input that is not static is
     copied into the graph's own buffer at every replay, and one the graph mutates in place (every
-    cache buffer) makes cudagraph trees skip the graph altogether. A bounded cache allocates its
-    buffers once, so from its first frames on they can be marked static like parameters."""
+    cache buffer) makes cudagraph trees skip the graph altogether. `graph_slots` marks its slots once,
+    when it makes them."""
     n = 0
     for t in cache_buffers(caches):
         if getattr(t, "_dynamo_static_input_type", None) is None:

@@ -21,6 +21,30 @@ if TYPE_CHECKING:
     from torch import Tensor
 
 
+class FrameCounter:
+    """A host-side count (prunes, tokens stored) that a compiled step adds to without turning it into a
+    graph input.
+
+    A step adds to `this_frame`, which is 0 whenever a step starts, so the compiler sees a constant; a
+    count that changed every frame would be a graph input whose every value CUDA graphs record anew.
+    `end_frame`, run on the host after each step (`StreamCache.end_frame`), moves it into the total.
+    """
+
+    def __init__(self, value: int = 0) -> None:
+        self.total = int(value)
+        self.this_frame = 0
+
+    @property
+    def value(self) -> int:
+        return self.total + self.this_frame
+
+    def add(self, n: int = 1) -> None:
+        self.this_frame += n
+
+    def end_frame(self) -> None:
+        self.total, self.this_frame = self.total + self.this_frame, 0
+
+
 class LayerCache(ABC):
     """KV cache of one attention layer of one stream."""
 
@@ -57,6 +81,16 @@ class LayerCache(ABC):
     def num_tokens(self) -> int:
         """Tokens stored after the last `after_attention` (what the next frame attends to)."""
 
+    @property
+    def steady(self) -> bool:
+        """Whether the layer is at its steady state: from here on every update sees the same shapes and
+        lengths (a bounded layer that has pruned twice). What CUDA-graph replay needs (`graph_slots`)."""
+        return False
+
+    def end_frame(self) -> None:  # noqa: B027 (a hook: most layers count nothing)
+        """Called on the host after each step, outside any compiled graph: fold this frame's counts
+        (`FrameCounter`)."""
+
     @abstractmethod
     def nbytes(self) -> int:
         """Bytes of the tensors that hold this layer's cache (codes, scales, residuals)."""
@@ -92,6 +126,18 @@ class StreamCache:
 
     def camera_lengths(self) -> list[int]:
         return [c.num_tokens for c in self.camera_layers]
+
+    @property
+    def steady(self) -> bool:
+        """Every layer at its steady state (`LayerCache.steady`)."""
+        return self.frames_seen > 0 and all(c.steady for c in (*self.global_layers, *self.camera_layers))
+
+    def end_frame(self) -> None:
+        """Close a step on the host (after the step, outside any compiled graph): `frames_seen` and the
+        layers' counters advance here, so that the compiled step reads none of them."""
+        self.frames_seen += 1
+        for c in (*self.global_layers, *self.camera_layers):
+            c.end_frame()
 
     def reset(self) -> None:
         for c in (*self.global_layers, *self.camera_layers):

@@ -21,8 +21,8 @@ class LaggedCopy:
     """The host value of one small tensor as of its last `publish`.
 
     A copy belongs to the tensor object it was published from: once the owner rebinds that attribute
-    (a new update, a compiled step, a restored snapshot) `read` returns None. Code that writes the
-    tensor in place must `publish` again (or `forget`) before the next `read`.
+    (a restored snapshot) `read` returns None. Code that writes the tensor in place (every update, a
+    compiled step) must `publish` again (or `forget`) before the next `read`.
     """
 
     def __init__(self) -> None:
@@ -30,6 +30,9 @@ class LaggedCopy:
         self._view: np.ndarray | None = None
         self._host: Tensor | None = None          # pinned host buffer (CUDA)
         self._event: torch.cuda.Event | None = None  # marks the copy's completion (CUDA)
+
+    def __deepcopy__(self, memo: dict) -> LaggedCopy:
+        return LaggedCopy()  # a copy of the owner starts with nothing published (no shared host buffer)
 
     def publish(self, src: Tensor) -> None:
         """Start copying `src` (any shape, a few elements) to the host; no sync on any device."""

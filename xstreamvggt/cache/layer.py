@@ -7,7 +7,7 @@ from collections.abc import Callable, Hashable
 import torch
 from torch import Tensor
 
-from .base import LayerCache
+from .base import FrameCounter, LayerCache
 from .policy import Policy, PruneRecord
 from .storage import Storage
 
@@ -17,7 +17,8 @@ class PolicyCache(LayerCache):
 
     `last_prune` holds the latest prune event (rows in, rows kept: the reference's
     `prune_T_in` / `kept_idx`), `prune_count` counts them, and `on_prune(record)` (optional)
-    is called at each one.
+    is called at each one. Under CUDA graphs `last_prune.kept` is an output of the step's graph: read it
+    before the next step, which overwrites it.
     """
 
     def __init__(self, policy: Policy, storage: Storage) -> None:
@@ -25,7 +26,12 @@ class PolicyCache(LayerCache):
         self.on_prune: Callable[[PruneRecord], None] | None = None
         self._n: int | None = None
         self.last_prune: PruneRecord | None = None
-        self.prune_count = 0
+        self.prunes = FrameCounter()
+
+    @property
+    def prune_count(self) -> int:
+        """Prune events so far."""
+        return self.prunes.value
 
     def update(self, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
         if self._n is not None:
@@ -65,7 +71,7 @@ class PolicyCache(LayerCache):
         """Note the policy's choice (None: keep all) as a prune event; returns it."""
         if keep is not None:
             self.last_prune = PruneRecord(total, keep)
-            self.prune_count += 1
+            self.prunes.add()
             if self.on_prune is not None:
                 self.on_prune(self.last_prune)
         return keep
@@ -99,6 +105,15 @@ class PolicyCache(LayerCache):
             storage_cls.commit_batch([caches[b].storage for b in rows], [keeps[b] for b in rows])
 
     @property
+    def steady(self) -> bool:
+        # the first prune brings a bounded layer to its bound; from the second on nothing changes shape
+        return self.prunes.value >= 2
+
+    def end_frame(self) -> None:
+        self.prunes.end_frame()
+        self.storage.end_frame()
+
+    @property
     def num_tokens(self) -> int:
         return self.storage.num_tokens
 
@@ -117,7 +132,7 @@ class PolicyCache(LayerCache):
     def load_state_dict(self, state: dict) -> None:
         self.policy.load_state_dict(state["policy"])
         self.storage.load_state_dict(state["storage"])
-        self.prune_count = int(state["prune_count"])
+        self.prunes = FrameCounter(state["prune_count"])
         last = state["last_prune"]
         self.last_prune = None if last is None else PruneRecord(int(last["total"]), last["kept"].clone())
         self._n = None
@@ -127,4 +142,4 @@ class PolicyCache(LayerCache):
         self.policy.reset()
         self._n = None
         self.last_prune = None
-        self.prune_count = 0
+        self.prunes = FrameCounter()

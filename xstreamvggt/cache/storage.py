@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from . import batching, key_groups, quant
+from .base import FrameCounter
 from .batching import batched_read, batched_update
 from .lagged import LaggedCopy
 from .sizing import check_packable, max_key_groups, special_capacity, value_group
@@ -133,6 +134,13 @@ class Storage(Stateful):
         as one batched pass with the same result."""
         for storage, keep in zip(storages, keeps, strict=True):
             storage.commit(keep)
+
+    def end_frame(self) -> None:
+        """Fold this frame's host counts (see `LayerCache.end_frame`); most storages keep none."""
+
+    def state_written(self) -> None:
+        """Called after the state tensors were written in place from outside this storage's own steps
+        (`graph_slots`): drop anything derived from their old values."""
 
     def nbytes(self) -> int:
         raise NotImplementedError
@@ -344,7 +352,7 @@ class PackedStorage(Storage):
         self.cap = 0                     # token capacity of the arenas
         self._wcap = 0                   # window rows the workspace is sized for
         self.num_tokens = 0              # stored tokens (quantized keys + residual)
-        self.tokens_stored = 0
+        self._stored_count = FrameCounter()  # tokens ever stored (`tokens_stored`)
         self._h = self._d = self._n = 0
         self._win: tuple[Tensor, Tensor] | None = None
         self._c: list[Tensor] = []  # the counters during commit
@@ -355,6 +363,21 @@ class PackedStorage(Storage):
         super().load_state_dict(state)
         self._win, self._c = None, []  # scratch of a step in flight
         self.ws.release(self)
+
+    @property
+    def tokens_stored(self) -> int:
+        """Tokens stored since the stream began (evicted ones included)."""
+        return self._stored_count.value
+
+    @tokens_stored.setter
+    def tokens_stored(self, n: int) -> None:  # a restored snapshot
+        self._stored_count = FrameCounter(n)
+
+    def end_frame(self) -> None:
+        self._stored_count.end_frame()
+
+    def state_written(self) -> None:
+        self._ctr_seen.forget()
 
     def _range(self, n: int) -> Tensor:
         r = self._ranges.get(n)
@@ -537,6 +560,7 @@ class PackedStorage(Storage):
     def commit(self, keep):
         k, v = self._new_tokens()
         self._store(keep, k, v, self._may_need_merge())  # reads the window: release it only afterwards
+        self._stored_count.add(self._n)
         self._publish_counters()
         self._release()
 
@@ -592,7 +616,10 @@ class PackedStorage(Storage):
             if old < t:
                 self._evict(keep[:old])
         self._append(k, v, merge)
-        self.ctr = torch.stack(self._c)
+        # in place, like every cache tensor a step changes: under CUDA graphs a buffer the step rebound to
+        # a new tensor would be an output of its graph, overwritten by the next replay
+        self.ctr.copy_(torch.stack(self._c))
+        self._c = []
 
     def batch_key(self):
         if self._win is None or self.ctr is None:
@@ -620,7 +647,7 @@ class PackedStorage(Storage):
         done = batched_update(storages, names, store, args)
         for s in storages:
             s.num_tokens = done.num_tokens
-            s.tokens_stored += first._n
+            s._stored_count.add(first._n)
             s._publish_counters()  # `ctr` was written in place
             s._release()
 
@@ -661,7 +688,7 @@ class PackedStorage(Storage):
         self.kscale.copy_(self.kscale.index_select(1, order))
         self.kzero.copy_(self.kzero.index_select(1, order))
         live = self._range(M) < ng2
-        self.gtab = torch.where(live, torch.stack([count, self.gtab[1]]).index_select(1, order), 0)
+        self.gtab.copy_(torch.where(live, torch.stack([count, self.gtab[1]]).index_select(1, order), 0))
         new_id = torch.cumsum(alive, 0) - 1
         self.gid[:m] = torch.where(is_q, new_id.index_select(0, g_old), 0)
         self.vcodes[:, :m] = self.vcodes.index_select(1, old)
@@ -751,7 +778,7 @@ class PackedStorage(Storage):
             pos = pos.clamp(0, fmax - 1)
             self.kscale.copy_(torch.where(new[None, :, None], scale[:, :, 0].index_select(1, pos), self.kscale))
             self.kzero.copy_(torch.where(new[None, :, None], zero[:, :, 0].index_select(1, pos), self.kzero))
-            self.gtab = torch.stack([torch.where(new, G, self.gtab[0]), torch.where(new, 0, self.gtab[1])])
+            self.gtab.copy_(torch.stack([torch.where(new, G, self.gtab[0]), torch.where(new, 0, self.gtab[1])]))
             first = f * G
             nq, ng = nq + first, ng + f
         rest = (first + self._range(R)).clamp(max=P - 1)
@@ -760,7 +787,6 @@ class PackedStorage(Storage):
             self.vres.copy_(pending_v.index_select(1, rest))
         self._c[0], self._c[1] = nq, ng
         self.num_tokens = t + n
-        self.tokens_stored += n
 
     def _merge_to_fit(self, f: Tensor) -> None:
         """Merge key groups so that `f` (0-d) new ones fit the table, re-quantizing the merged tokens with
@@ -796,7 +822,7 @@ class PackedStorage(Storage):
         run_of = plan.run.index_select(0, src)
         self.kscale.copy_(torch.where(fresh, scale.index_select(1, run_of), self.kscale.index_select(1, src)))
         self.kzero.copy_(torch.where(fresh, zero.index_select(1, run_of), self.kzero.index_select(1, src)))
-        self.gtab = plan.table
+        self.gtab.copy_(plan.table)
         self.gid.copy_(torch.where(quantized, plan.new_id.index_select(0, gid), gid))
         self._c[1] = plan.ng
         self._c[2] = self._c[2] + redo.sum()

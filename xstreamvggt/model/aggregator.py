@@ -77,13 +77,13 @@ class Aggregator(nn.Module):
         if num_caches != images.shape[0]:
             raise ValueError(f"got {num_caches} stream caches for a batch of {images.shape[0]} frames")
 
-    def _special_tokens(self, caches: Sequence[StreamCache], dtype: torch.dtype) -> Tensor:
+    def _special_tokens(self, first_frame: Sequence[bool], dtype: torch.dtype) -> Tensor:
         """Camera + register tokens `[B, 1 + R, C]`, variant 0 for streams at their first frame."""
-        variants = [0 if c.frames_seen == 0 else 1 for c in caches]
+        variants = [0 if first else 1 for first in first_frame]
         if len(set(variants)) == 1:  # the usual case: one slice for the batch, no index tensor to upload
             v = variants[0]
-            cam = self.camera_token[:, v].expand(len(caches), -1, -1)  # [B, 1, C]
-            reg = self.register_token[:, v].expand(len(caches), -1, -1)  # [B, R, C]
+            cam = self.camera_token[:, v].expand(len(variants), -1, -1)  # [B, 1, C]
+            reg = self.register_token[:, v].expand(len(variants), -1, -1)  # [B, R, C]
         else:
             cam = torch.cat([self.camera_token[:, v] for v in variants])
             reg = torch.cat([self.register_token[:, v] for v in variants])
@@ -99,14 +99,14 @@ class Aggregator(nn.Module):
         self.rope.prepare(grid, head_dim, self.camera_token.device, self.camera_token.dtype)
 
     def forward_step(self, images: Tensor, caches: Sequence[StreamCache],
-                     return_patch_tokens: bool = False):
+                     return_patch_tokens: bool = False, first_frame: Sequence[bool] | None = None):
         """One new frame for each of B streams.
 
         images: `[B, 3, H, W]` RGB in [0, 1]; H, W multiples of 14 (else ValueError).
         caches: B `StreamCache`; global layer l of element b attends over
             `caches[b].global_layers[l]` (which this call extends by P tokens). The frame-0
-            token variant is used where `caches[b].frames_seen == 0`; `frames_seen` is not
-            changed here (the caller advances it).
+            token variant is used where `first_frame[b]` (default: `caches[b].frames_seen == 0`);
+            `frames_seen` is not changed here (the caller advances it).
         Returns `(tokens, patch_start_idx)`, or `(tokens, patch_start_idx, patch_tokens)`
         with `return_patch_tokens`: `tokens` is a list of L tensors `[B, P, 2C]` (frame-block
         output || global-block output of each layer), P = 1 + R + (H/14)*(W/14) tokens
@@ -119,7 +119,9 @@ class Aggregator(nn.Module):
         compute_dtype = self.patch_embed.patch_embed.proj.weight.dtype
         x = (images.float() - self._resnet_mean.float()) / self._resnet_std.float()
         patch_tokens = self.patch_embed(x.to(compute_dtype))
-        tokens = torch.cat([self._special_tokens(caches, patch_tokens.dtype), patch_tokens], dim=1)
+        if first_frame is None:
+            first_frame = [c.frames_seen == 0 for c in caches]
+        tokens = torch.cat([self._special_tokens(first_frame, patch_tokens.dtype), patch_tokens], dim=1)
         pos = GridPositions(rows, cols, self.patch_start_idx)  # RoPE caches its tables per grid
 
         frame_out: list[Tensor] = []

@@ -7,7 +7,7 @@ their registration order follow the official state_dict, so checkpoints load unc
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -83,6 +83,13 @@ class StreamVGGT(nn.Module):
             always run in float32, as the official inference does). Half precision is meant for
             CUDA; on CPU it works (autocast) but is slow, so sessions refuse it there.
         """
+        return stream_step(self.forward_frame, images, caches, return_tokens, dtype)
+
+    @torch.no_grad()
+    def forward_frame(self, images: Tensor, caches: Sequence[StreamCache], first_frame: Sequence[bool],
+                      return_tokens: bool = False, dtype: torch.dtype = torch.float32) -> StepOutput:
+        """The device work of `step` (what `xstreamvggt.compile` compiles): the caches' tensors change, their
+        host counters do not (`stream_step` advances them). `first_frame[b]`: stream b is at its first frame."""
         if len(caches) != images.shape[0]:
             raise ValueError(f"got {len(caches)} stream caches for a batch of {images.shape[0]} frames")
         if dtype not in HALF_DTYPES and dtype != torch.float32:
@@ -91,7 +98,8 @@ class StreamVGGT(nn.Module):
         height, width = images.shape[-2:]
 
         with _autocast(images.device, dtype):
-            tokens, patch_start, dino_patches = self.aggregator.forward_step(images, caches, return_patch_tokens=True)
+            tokens, patch_start, dino_patches = self.aggregator.forward_step(images, caches, return_patch_tokens=True,
+                                                                             first_frame=first_frame)
         tokens = [t.float() for t in tokens]
 
         pose_iters = None
@@ -104,8 +112,6 @@ class StreamVGGT(nn.Module):
         if self.point_head is not None:
             points, points_conf = self.point_head(tokens, (height, width), patch_start)
 
-        for c in caches:
-            c.frames_seen += 1
         out = StepOutput(
             depth=depth, depth_conf=depth_conf, world_points=points, world_points_conf=points_conf,
             pose_enc=None if pose_iters is None else pose_iters[:, -1], pose_enc_iters=pose_iters,
@@ -114,6 +120,18 @@ class StreamVGGT(nn.Module):
             out.agg_tokens = torch.stack(tokens, dim=1)
             out.dino_patch_tokens = dino_patches.float()
         return out
+
+
+def stream_step(forward: Callable[..., StepOutput], images: Tensor, caches: Sequence[StreamCache],
+                return_tokens: bool, dtype: torch.dtype) -> StepOutput:
+    """One streaming step through `forward` (`StreamVGGT.forward_frame`, or its compiled graph): the
+    frame-0 flags read before it, the caches' host counters advanced after it (`StreamCache.end_frame`),
+    so that a compiled `forward` reads no count that changes every frame."""
+    first_frame = tuple(c.frames_seen == 0 for c in caches)
+    out = forward(images, caches, first_frame, return_tokens=return_tokens, dtype=dtype)
+    for c in caches:
+        c.end_frame()
+    return out
 
 
 def _autocast(device: torch.device, dtype: torch.dtype):
