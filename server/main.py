@@ -37,7 +37,7 @@ from .metrics import GRPC_CONCURRENCY, Metrics, start_metrics_http
 from .reflection import enable_reflection
 from .service import ReconstructionService
 from .sessions import SessionRegistry
-from .sizing import BatchWorkspace, Sizer, estimate_batch_workspace, slot_size
+from .sizing import BatchWorkspace, Sizer, estimate_batch_workspace, graph_slot_bytes, slot_size
 from .worker import BatchingWorker
 
 log = logging.getLogger("xstreamvggt.server")
@@ -200,7 +200,10 @@ class XsvServer:
         # The decode pool works in host memory: counted in the device memory when the device is the host.
         self.decode_pool = DecodePool(decode_reservation(cfg, cuda=self.device.type == "cuda"))
         self.decode_bytes = self.decode_pool.reservation.total_bytes if self.device.type != "cuda" else 0
-        fixed = self.workspace.total_bytes + self.decode_bytes
+        # --compile on CUDA: the CUDA graphs replay on a copy of one cache per batch row (graph slots)
+        self.graph_slot_bytes = (graph_slot_bytes(self.model.cfg, cfg) if cfg.compile and self.device.type == "cuda"
+                                 else 0)
+        fixed = self.workspace.total_bytes + self.decode_bytes + self.graph_slot_bytes
         self.device_bytes = measure_capacity(cfg, self.device, self.weights_bytes, fixed)
         self.capacity = self.device_bytes - self.weights_bytes - fixed
         if self.capacity <= 0:
@@ -210,8 +213,10 @@ class XsvServer:
                              f"{self.workspace.slot_bytes} at {self.workspace.slot_hw[1]}x{self.workspace.slot_hw[0]}) "
                              f"{self.workspace.total_bytes} bytes and the decode pool "
                              f"({pool.slots} x {pool.slot_bytes}) "
-                             f"{self.decode_bytes}; give more, or lower "
-                             f"--max-batch-size / --size / --decode-threads / --max-frame-pixels")
+                             f"{self.decode_bytes}"
+                             + (f", and the CUDA-graph slots {self.graph_slot_bytes}" if self.graph_slot_bytes else "")
+                             + "; give more, or lower "
+                             "--max-batch-size / --size / --decode-threads / --max-frame-pixels")
         self.sizer = Sizer(self.model.cfg, cfg.dtype_bytes, cfg.max_pending_frames, self.workspace,
                            host_buffers=self.device.type != "cuda")
         self.metrics = Metrics()
@@ -277,7 +282,8 @@ class XsvServer:
         from xstreamvggt.compile import warm_up_server
 
         event("compile_warmup", **warm_up_server(self.model, self.cfg.default_cache, self._default_hw(),
-                                                 self.cfg.max_batch_size if self.cfg.batching else 1))
+                                                 self.cfg.max_batch_size if self.cfg.batching else 1,
+                                                 max_slot_bytes=self.graph_slot_bytes or None))
 
     def _default_hw(self) -> tuple[int, int]:
         h = w = self.cfg.default_target_size
@@ -360,6 +366,7 @@ class XsvServer:
               dtype=cfg.dtype, capacity_bytes=self.capacity, device_bytes=self.device_bytes,
               weights_bytes=self.weights_bytes, batch_workspace_bytes=self.workspace.total_bytes,
               batch_workspace_measured=self.workspace.measured, decode_pool_bytes=self.decode_bytes,
+              graph_slot_bytes=self.graph_slot_bytes,
               decode_threads=self.decode_pool.reservation.slots, max_session_bytes=self.admission.max_session_bytes,
               max_sessions=cfg.max_sessions,
               session_limit=self.admission.session_limit, measured_fps=round(self.measured_fps, 2),

@@ -12,8 +12,13 @@
   activation workspace that exceeds a batch slot (a session asking for a larger input or a longer
   cache than the default; 0 for the default configuration).
 
+- The **CUDA-graph slots** (`--compile` on CUDA only): the compiled step replays its CUDA graphs on one
+  copy of a steady session cache per batch row (`xstreamvggt.graph_slots`), so `max_batch_size` x the
+  default session's cache budget at the slot size is reserved once, at start (`graph_slot_bytes`), and
+  the slots never hold more (a batch that would need more runs without CUDA graphs).
+
 Invariant: a batch of n frames needs at most n slots + the excess its sessions reserved, so
-weights + batch workspace + reserved bytes bound the device memory at every instant.
+weights + batch workspace + graph slots + reserved bytes bound the device memory at every instant.
 """
 
 from __future__ import annotations
@@ -167,6 +172,14 @@ def session_reservation(model_cfg: ModelConfig, cache_cfg: CacheConfig, input_hw
     return Reservation(cache_bytes=int(budget.total_bytes), buffer_bytes=buffers, excess_workspace_bytes=excess,
                        tokens_per_frame=tpf, input_hw=(h, w),
                        cache_parts={k: int(v) for k, v in budget.parts.items()})
+
+
+def graph_slot_bytes(model_cfg: ModelConfig, cfg: ServerConfig) -> int:
+    """Bytes the CUDA-graph slots may hold (`--compile` on CUDA): one default session's cache budget at
+    the slot size per batch row."""
+    rows = cfg.max_batch_size if cfg.batching else 1
+    one = session_reservation(model_cfg, cfg.default_cache, slot_size(cfg), cfg.dtype_bytes, host_buffers=False)
+    return rows * one.cache_bytes
 
 
 def sessions_fit(capacity_bytes: int, weights_bytes: int, workspace: BatchWorkspace | int,

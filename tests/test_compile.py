@@ -6,6 +6,7 @@ inductor does, at a fraction of the compile time."""
 
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 
 import pytest
@@ -13,6 +14,7 @@ import torch
 
 from xstreamvggt.cache import CacheConfig, build_stream_cache
 from xstreamvggt.config import ModelConfig
+from xstreamvggt.model.streamvggt import stream_step
 
 H, W = 28, 42     # 2 x 3 patches -> 11 tokens per frame
 STEADY = 3        # frames checked after the warm-up
@@ -97,8 +99,13 @@ def test_steady_state_graph_is_fit_for_cuda_graphs(bits, batch):
       them would record a new CUDA graph every frame;
     - the step changes the caches in place: every tensor they hold is the same object at the same address
       afterwards (a tensor rebound to a graph output would be overwritten by the next replay);
-    - the host counters it no longer touches still count, as in eager mode.
+    - the host counters it no longer touches still count, as in eager mode;
+    - no node of its AOT forward graph is one inductor would refuse to capture (cudagraph-unsafe ops,
+      data-dependent sizes).
     """
+    from torch._functorch.aot_autograd import aot_module_simplified
+    from torch._inductor.utils import get_first_incompatible_cudagraph_node
+
     from xstreamvggt.compile import cache_buffers, compile_step, steady_state_frames
 
     model = _model()
@@ -110,13 +117,20 @@ def test_steady_state_graph_is_fit_for_cuda_graphs(bits, batch):
     graphs: list = []
     calls: list[tuple[int, tuple[int, ...]]] = []  # (graph, its int inputs) per call
 
+    unsafe: list = []  # per AOT forward graph: its first node CUDA graphs cannot capture, or None
+
+    def fw_compiler(fx, inputs):
+        unsafe.append(get_first_incompatible_cudagraph_node(fx))
+        return fx
+
     def recording_backend(gm, example_inputs):
         graph = len(graphs)
         graphs.append(gm)
+        compiled = aot_module_simplified(gm, example_inputs, fw_compiler=fw_compiler)
 
         def run(*args):
             calls.append((graph, tuple(a for a in args if isinstance(a, int))))
-            return gm.forward(*args)
+            return compiled(*args)
         return run
 
     def held(caches):
@@ -137,6 +151,7 @@ def test_steady_state_graph_is_fit_for_cuda_graphs(bits, batch):
         assert len(frames) == STEADY and len({g for g, _ in frames}) == 1  # one graph, no break
         assert len({ints for _, ints in frames}) == 1, frames  # one int key: one CUDA graph recording
         assert frames[0][1], "the graph has int inputs (token counts): the check above checks something"
+        assert len(unsafe) == len(graphs) and unsafe[-1] is None, unsafe
         for c, e in zip(compiled, eager, strict=True):
             assert c.frames_seen == e.frames_seen == warm + STEADY
             for lc, le in zip((*c.global_layers, *c.camera_layers), (*e.global_layers, *e.camera_layers),
@@ -150,10 +165,11 @@ def test_steady_state_graph_is_fit_for_cuda_graphs(bits, batch):
 
 
 def _state(cache):
-    """Every state tensor and count of a stream cache, for comparing two of them."""
+    """Every state tensor and count of a stream cache and its last prunes, for comparing two of them."""
     out = [cache.frames_seen]
     for layer in (*cache.global_layers, *cache.camera_layers):
         out += [layer.prune_count, getattr(layer.storage, "tokens_stored", None)]
+        out += [None, None] if layer.last_prune is None else [layer.last_prune.total, layer.last_prune.kept]
         out += [getattr(layer.storage, name) for name in type(layer.storage).STATE]
     return out
 
@@ -226,3 +242,32 @@ def test_graph_slots_replay_the_same_tensors_whichever_sessions_form_the_batch()
             _assert_same(_state(m), _state(r))
     finally:
         torch._dynamo.reset()
+
+
+def test_graph_slots_hold_at_most_max_bytes_and_leave_caches_as_eager_would():
+    """`GraphSlots` without a compiler (its forward: the eager `forward_frame`): a steady batch is accepted
+    while its slots fit `max_bytes` (here one cache), the state comes back exactly as `model.step` leaves
+    it, and a batch that would need a second slot, or a cache not yet steady, is refused."""
+    from xstreamvggt.graph_slots import GraphSlots
+
+    model = _model()
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    mine = [build_stream_cache(model.cfg, cache) for _ in range(2)]
+    ref = [build_stream_cache(model.cfg, cache) for _ in range(2)]
+    g = torch.Generator().manual_seed(0)
+    assert not GraphSlots().accepts((H, W), mine[:1])  # new caches are not steady
+    for _ in range(8):
+        frames = torch.rand(2, 3, H, W, generator=g)
+        model.step(frames, mine)
+        model.step(frames, ref)
+    slots = GraphSlots(max_bytes=mine[0].nbytes())
+    assert slots.accepts((H, W), mine[:1]) and not slots.accepts((H, W), mine)
+    for _ in range(3):
+        frames = torch.rand(1, 3, H, W, generator=g)
+        got = stream_step(functools.partial(slots.run, model.forward_frame), frames, mine[:1], False, torch.float32)
+        want = model.step(frames, ref[:1])
+        assert torch.equal(got.world_points, want.world_points) and torch.equal(got.pose_enc, want.pose_enc)
+        _assert_same(_state(mine[0]), _state(ref[0]))
+    assert slots.created == 1 and slots.nbytes == mine[0].nbytes()
+    assert not slots.accepts((H, W), mine)  # a second row would pass max_bytes
+    assert not slots.accepts((H + 14, W), mine[:1])  # another frame size: a slot of its own, no room

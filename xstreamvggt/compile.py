@@ -32,7 +32,7 @@ from typing import Any
 import torch
 
 from .cache import CacheConfig
-from .graph_slots import GraphSlots, fits_slots
+from .graph_slots import GraphSlots
 from .model.streamvggt import stream_step
 
 # Attribute of the model under which its CompiledStep lives (one per model, shared by its sessions).
@@ -69,14 +69,15 @@ class CompiledStep:
     Call it like `StreamVGGT.step(images [B, 3, H, W], caches, dtype=...)`; `return_tokens` runs eagerly
     (debug outputs are not worth a graph of their own).
 
-    graph_slots (default: on in mode "reduce-overhead"): batches of steady caches run on the bucket's
-    slots (`graph_slots`), so that CUDA graphs replay fixed addresses whichever sessions make up the batch;
-    the other frames run through a second compiled step without CUDA graphs (mode "default"), so that no
-    graph is recorded for a fill level, or for tensors the sessions keep.
+    graph_slots (default: on in mode "reduce-overhead"): batches of steady caches run on the slots of
+    `graph_slots` (at most `max_slot_bytes` of them, None: no limit), so that CUDA graphs replay fixed
+    addresses whichever sessions make up the batch; the other frames run through a second compiled step
+    without CUDA graphs (mode "default"), so that no graph is recorded for a fill level, or for tensors the
+    sessions keep.
     """
 
     def __init__(self, model: Any, mode: str | None = None, backend: str = "inductor",
-                 graph_slots: bool | None = None) -> None:
+                 graph_slots: bool | None = None, max_slot_bytes: int | None = None) -> None:
         self.model = model
         self.backend = backend
         self.mode = (mode or default_mode(model.device)) if backend == "inductor" else "-"
@@ -91,7 +92,7 @@ class CompiledStep:
         self.slots: GraphSlots | None = None
         self._graphed: Any = None
         if self.mode == "reduce-overhead" if graph_slots is None else graph_slots:
-            self.slots = GraphSlots(on_new_slot=lambda slot: mark_cache_buffers_static([slot]))
+            self.slots = GraphSlots(lambda slot: mark_cache_buffers_static([slot]), max_slot_bytes)
             self._graphed = compiled(self.mode)
         self.buckets: dict[tuple[int, int, int], Bucket] = {}
 
@@ -108,7 +109,7 @@ class CompiledStep:
         bucket.frames += 1
         torch._dynamo.mark_static(images)  # the bucket's shape stays a constant of its graphs
         forward = self._fn
-        if self.slots is not None and fits_slots(caches):
+        if self.slots is not None and self.slots.accepts((h, w), caches):
             bucket.graph_frames += 1
             forward = functools.partial(self.slots.run, self._graphed)
         return stream_step(forward, images, caches, False, dtype)
@@ -166,15 +167,15 @@ def steady_state_frames(model_cfg: Any, cache_config: CacheConfig, height: int, 
 
 
 def compile_step(model: Any, mode: str | None = None, backend: str = "inductor",
-                 graph_slots: bool | None = None) -> CompiledStep:
+                 graph_slots: bool | None = None, max_slot_bytes: int | None = None) -> CompiledStep:
     """The model's `CompiledStep` (created on first call; `step_sessions` uses it from then on).
 
     mode: torch.compile mode (default: `default_mode(model.device)`); backend: 'inductor', or a
     tracing-only backend such as 'eager'/'aot_eager' (checks the capture without generating kernels);
-    graph_slots: see `CompiledStep`."""
+    graph_slots, max_slot_bytes: see `CompiledStep` (they apply when the step is created)."""
     compiled = getattr(model, _ATTR, None)
     if compiled is None:
-        compiled = CompiledStep(model, mode, backend, graph_slots)
+        compiled = CompiledStep(model, mode, backend, graph_slots, max_slot_bytes)
         object.__setattr__(model, _ATTR, compiled)  # a plain attribute, not a submodule
     elif mode is not None and mode != compiled.mode:
         raise ValueError(f"the model is already compiled with mode {compiled.mode!r}, not {mode!r}")
@@ -237,10 +238,11 @@ def _synchronize(device: torch.device) -> None:
 
 
 def warm_up_server(model: Any, cache_config: CacheConfig, frame_hw: tuple[int, int],
-                   max_batch_size: int) -> dict[str, Any]:
+                   max_batch_size: int, max_slot_bytes: int | None = None) -> dict[str, Any]:
     """Compile `model`'s step for batch sizes 1 and `max_batch_size` at `frame_hw` (H, W); returns the
-    fields of the server's `compile_warmup` log event (mode, per-bucket and total seconds)."""
-    compiled = compile_step(model)
+    fields of the server's `compile_warmup` log event (mode, per-bucket and total seconds).
+    max_slot_bytes: what the server reserved for the CUDA-graph slots (`graph_slots`)."""
+    compiled = compile_step(model, max_slot_bytes=max_slot_bytes)
     h, w = frame_hw
     shapes = sorted({(1, h, w), (max(1, max_batch_size), h, w)})
     t0 = time.perf_counter()

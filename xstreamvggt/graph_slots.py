@@ -2,76 +2,94 @@
 
 A CUDA graph replays fixed addresses. If the compiled step ran on each session's own cache tensors, every
 new set of sessions in a bucket (sessions join and leave, and a batch is whichever of them have a frame
-ready) would have cudagraph trees record the graph again, and keep every recording. Instead a bucket
-(batch size, height, width) owns one slot per batch row: a copy of a steady stream cache, made once, its
-tensors marked as static addresses. A step copies its sessions' cache state into the slots (one
-multi-tensor copy), runs the graph on the slots and copies the state back, so the graph only ever sees
-the slots' tensors, and each session keeps its own memory (what its budget counts). The two copies move a
-session's cache bytes twice per frame: on a GPU, microseconds against a frame's milliseconds.
+ready) would have cudagraph trees record the graph again, and keep every recording. Instead each frame
+size has one slot per batch row: a copy of a steady stream cache, made once, its tensors marked as
+static addresses; a batch of B frames uses rows 0..B-1. A step copies its sessions' cache state into the
+slots (one multi-tensor copy), runs the graph on the slots and copies the state back, so the graph only
+ever sees the slots' tensors, and each session keeps its own memory (what its budget counts). The two
+copies move a session's cache bytes twice per frame: on a GPU, microseconds against a frame's
+milliseconds. The slots themselves hold one cache per row (the server reserves
+`max_batch_size` x the default session's cache budget for them and passes it as `max_bytes`).
 
 Only steady caches go through slots (`StreamCache.steady`: every layer has pruned twice, so their shapes
-and lengths no longer change and the graph's int inputs stay the same); `CompiledStep` runs the frames
-before that through the compiled step without CUDA graphs.
+and lengths no longer change and the graph's int inputs stay the same), and only where a row's slot has
+the cache's layout (or can be made within `max_bytes`); `CompiledStep` runs the other batches through
+the compiled step without CUDA graphs.
 """
 
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
 from torch import Tensor
 
 from .cache.base import FrameCounter, StreamCache
-
-
-def fits_slots(caches: Sequence[StreamCache]) -> bool:
-    """Whether a batch can run on slots: every cache steady, and no layer calling back on a prune (the graph
-    prunes the slot's layer, not the session's)."""
-    return all(c.steady and all(getattr(layer, "on_prune", None) is None for layer in _layers(c)) for c in caches)
+from .cache.policy import PruneRecord
+from .cache.state import Stateful
 
 
 class GraphSlots:
-    """The slots of every bucket seen; `run` is a `forward` for `stream_step`."""
+    """The slots of every frame size seen; `run` is a `forward` for `stream_step`.
 
-    def __init__(self, on_new_slot: Callable[[StreamCache], Any] | None = None) -> None:
-        self._slots: dict[tuple[int, int, int], list[StreamCache]] = {}
-        self._on_new_slot = on_new_slot  # e.g. mark its tensors as static addresses
-        self.created = 0  # slots made so far (each one is a CUDA-graph recording)
+    on_new_slot: called with each new slot (to mark its tensors as static addresses); max_bytes: most bytes
+    all slots may hold (None: no limit)."""
+
+    def __init__(self, on_new_slot: Callable[[StreamCache], Any] | None = None,
+                 max_bytes: int | None = None) -> None:
+        self._rows: dict[tuple[int, int], list[StreamCache]] = {}  # (H, W) -> the slot of each batch row
+        self._on_new_slot = on_new_slot
+        self.max_bytes = max_bytes
+        self.nbytes = 0   # held by all slots
+        self.created = 0  # slots made so far
+
+    def accepts(self, frame_hw: tuple[int, int], caches: Sequence[StreamCache]) -> bool:
+        """Whether a batch of `frame_hw` (H, W) frames can run on slots: every cache steady, none calling back
+        on a prune (the graph prunes the slot's layer, not the session's), and for every row a slot of the
+        cache's layout, or room to make one within `max_bytes`."""
+        if not all(c.steady and all(getattr(layer, "on_prune", None) is None for layer in _layers(c))
+                   for c in caches):
+            return False
+        rows = self._rows.get(frame_hw, [])
+        if not all(_same_layout(slot, cache) for slot, cache in zip(rows, caches, strict=False)):
+            return False
+        more = sum(c.nbytes() for c in caches[len(rows):])
+        return self.max_bytes is None or self.nbytes + more <= self.max_bytes
 
     def run(self, forward: Callable[..., Any], images: Tensor, caches: Sequence[StreamCache],
             first_frame: Sequence[bool], **kwargs: Any) -> Any:
-        """`forward(images, slots, first_frame, **kwargs)` with the caches' state moved into the bucket's
-        slots before and back after; the caches end up exactly as if `forward` had run on them."""
-        b, _, h, w = images.shape
-        slots = self._bucket((b, h, w), caches)
+        """`forward(images, slots, first_frame, **kwargs)` with the caches' state moved into the slots of
+        rows 0..B-1 before and back after (the batch must be `accepts`ed); the caches end up exactly as if
+        `forward` had run on them."""
+        frame_hw = (int(images.shape[-2]), int(images.shape[-1]))
+        rows = self._rows.setdefault(frame_hw, [])
+        for cache in caches[len(rows):]:
+            rows.append(self._new_slot(cache))
+        slots = rows[:len(caches)]
         _copy_state(slots, caches)
         try:
             out = forward(images, slots, first_frame, **kwargs)
         except BaseException:
-            # the slots hold part of a frame: drop them, the caller fails the sessions
-            self._slots.pop((b, h, w), None)
+            # the slots hold part of a frame; the next batch copies its own state in, and the caller fails
+            # these sessions
+            for slot in slots:
+                _drop_frame_counts(slot)
             raise
         _copy_state(caches, slots)
+        records: list[PruneRecord] = []
         for slot, cache in zip(slots, caches, strict=True):
-            _hand_over(slot, cache)
+            records += _hand_over(slot, cache)
+        _own_rows(records)
         return out
-
-    def _bucket(self, key: tuple[int, int, int], caches: Sequence[StreamCache]) -> list[StreamCache]:
-        slots = self._slots.get(key)
-        if slots is None:
-            slots = self._slots[key] = [self._new_slot(c) for c in caches]
-        for i, cache in enumerate(caches):
-            if not _same_layout(slots[i], cache):  # another cache config in this row: a slot of its own
-                slots[i] = self._new_slot(cache)
-        return slots
 
     def _new_slot(self, cache: StreamCache) -> StreamCache:
         slot = copy.deepcopy(cache)
         for layer in _layers(slot):
             layer.last_prune = None
         self.created += 1
+        self.nbytes += slot.nbytes()
         if self._on_new_slot is not None:
             self._on_new_slot(slot)
         return slot
@@ -81,25 +99,35 @@ def _layers(cache: StreamCache) -> list[Any]:
     return [*cache.global_layers, *cache.camera_layers]
 
 
-def _state_tensors(cache: StreamCache) -> Iterator[tuple[Any, str, Any]]:
-    """(object, name, value) for every `STATE` entry of the cache's storages, tokens_stored (a host count,
-    see `_hand_over`) left out."""
-    for layer in _layers(cache):
-        storage = layer.storage
-        for name in type(storage).STATE:
-            if not isinstance(getattr(type(storage), name, None), property):
-                yield storage, name, getattr(storage, name)
+_STATE_NAMES: dict[type[Stateful], tuple[str, ...]] = {}
+
+
+def _state_names(cls: type[Stateful]) -> tuple[str, ...]:
+    """A storage class's `STATE` names that slots copy: all but properties (tokens_stored, a host count:
+    see `_hand_over`)."""
+    names = _STATE_NAMES.get(cls)
+    if names is None:
+        names = _STATE_NAMES[cls] = tuple(n for n in cls.STATE if not isinstance(getattr(cls, n, None), property))
+    return names
 
 
 def _same_layout(slot: StreamCache, cache: StreamCache) -> bool:
-    """Same layers, and the same shape and dtype of every state tensor (None where the other has None)."""
-    if len(_layers(slot)) != len(_layers(cache)):
+    """Same layers and storage kinds, and the same shape and dtype of every state tensor (None where the
+    other has None)."""
+    a_layers, b_layers = _layers(slot), _layers(cache)
+    if len(a_layers) != len(b_layers):
         return False
-    for (_, _, a), (_, _, b) in zip(_state_tensors(slot), _state_tensors(cache), strict=False):
-        if isinstance(a, Tensor) != isinstance(b, Tensor) or (a is None) != (b is None):
+    for la, lb in zip(a_layers, b_layers, strict=True):
+        sa, sb = la.storage, lb.storage
+        if type(sa) is not type(sb):
             return False
-        if isinstance(a, Tensor) and (a.shape != b.shape or a.dtype != b.dtype or a.device != b.device):
-            return False
+        for name in _state_names(type(sa)):
+            a, b = getattr(sa, name), getattr(sb, name)
+            if isinstance(a, Tensor):
+                if not isinstance(b, Tensor) or a.shape != b.shape or a.dtype != b.dtype:
+                    return False
+            elif (a is None) != (b is None) or isinstance(b, Tensor):
+                return False
     return True
 
 
@@ -109,21 +137,45 @@ def _copy_state(dst: Sequence[StreamCache], src: Sequence[StreamCache]) -> None:
     to: list[Tensor] = []
     frm: list[Tensor] = []
     for d, s in zip(dst, src, strict=True):
-        for (obj, name, mine), (_, _, theirs) in zip(_state_tensors(d), _state_tensors(s), strict=True):
-            if isinstance(theirs, Tensor):
-                to.append(mine)
-                frm.append(theirs)
-            else:
-                setattr(obj, name, theirs)
         for ld, ls in zip(_layers(d), _layers(s), strict=True):
-            ld.policy.load_state_dict(ls.policy.state_dict())
+            sd, ss = ld.storage, ls.storage
+            for name in _state_names(type(ss)):
+                theirs = getattr(ss, name)
+                if isinstance(theirs, Tensor):
+                    to.append(getattr(sd, name))
+                    frm.append(theirs)
+                else:
+                    setattr(sd, name, theirs)
+            state = ls.policy.state_dict()
+            if state:
+                ld.policy.load_state_dict(state)
     if to:
         torch._foreach_copy_(to, frm)
 
 
-def _hand_over(slot: StreamCache, cache: StreamCache) -> None:
+def _own_rows(records: list[PruneRecord]) -> None:
+    """Give prune records made by the graph tensors of their own: their `kept` rows are outputs of the
+    graph, which its next replay overwrites, whichever sessions it runs. One copy for the batch."""
+    if records:
+        rows = torch.cat([r.kept for r in records]).split([r.kept.numel() for r in records])
+        for r, kept in zip(records, rows, strict=True):
+            r.kept = kept
+
+
+def _drop_frame_counts(slot: StreamCache) -> None:
+    for layer in _layers(slot):
+        layer.last_prune = None
+        for obj in (layer, layer.storage):
+            for counter in vars(obj).values():
+                if isinstance(counter, FrameCounter):
+                    counter.this_frame = 0
+
+
+def _hand_over(slot: StreamCache, cache: StreamCache) -> list[PruneRecord]:
     """What the step did on the host side of the slot, handed to the session's cache: this frame's counts
-    (`FrameCounter`), the prune records, and the end of any host copy of the tensors just overwritten."""
+    (`FrameCounter`), the prune records (returned), and the end of any host copy of the tensors just
+    overwritten."""
+    records = []
     for ls, lc in zip(_layers(slot), _layers(cache), strict=True):
         for a, b in ((ls, lc), (ls.storage, lc.storage)):
             for name, counter in vars(a).items():
@@ -132,4 +184,6 @@ def _hand_over(slot: StreamCache, cache: StreamCache) -> None:
                     counter.this_frame = 0
         if ls.last_prune is not None:
             lc.last_prune, ls.last_prune = ls.last_prune, None
+            records.append(lc.last_prune)
         lc.storage.state_written()
+    return records

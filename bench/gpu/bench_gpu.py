@@ -36,10 +36,16 @@ sys.path.insert(0, str(BENCH))
 from bench_step_ops import VIEW_OPS, is_kernel  # noqa: E402
 
 from xstreamvggt.cache import CacheConfig, cache_budget  # noqa: E402
-from xstreamvggt.compile import compile_step, steady_state_frames  # noqa: E402
+from xstreamvggt.compile import (  # noqa: E402
+    GRAPH_WARM_UP_FRAMES,
+    compile_step,
+    compiled_step_of,
+    steady_state_frames,
+)
 from xstreamvggt.config import ModelConfig  # noqa: E402
 from xstreamvggt.precision import weight_bytes  # noqa: E402
 from xstreamvggt.session import StreamingSession, step_sessions  # noqa: E402
+from xstreamvggt.snapshot import restore, snapshot  # noqa: E402
 from xstreamvggt.weights import ModelSource  # noqa: E402
 
 from _machine import machine  # noqa: E402
@@ -62,14 +68,14 @@ class Plan:
     frames: int  # measured frames per session after the cache reached its steady state
     budget_s: float
     out: str
-    # warm up until the camera-trunk caches are full too (4 tokens a frame: 514 frames at L_max 2048; while
-    # they fill the compiled step reuses one graph, so the full run measures before they are full)
-    camera_warmup: bool = True
+    # in-process rows start from one session streamed to the full steady state (camera-trunk caches full
+    # too: 4 tokens a frame, 514 frames at L_max 2048), restored into every session: the compiled step's
+    # CUDA graphs replay only steady caches (xstreamvggt/graph_slots.py)
+    prefill: bool = True
 
 
 FULL_PLAN = Plan("streamvggt-1b", "bfloat16", 392, 518, CacheConfig(policy="xstream", max_tokens=2048, kv_bits=4),
-                 sessions=(1, 8, 32), grpc_sessions=8, frames=16, budget_s=450.0, out="gpu",
-                 camera_warmup=False)
+                 sessions=(1, 8, 32), grpc_sessions=8, frames=16, budget_s=450.0, out="gpu")
 SMOKE_PLAN = Plan("tiny", "bfloat16", 28, 42, CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16,
                                                           pool_size=4),
                   sessions=(1, 2), grpc_sessions=2, frames=2, budget_s=1500.0, out="gpu_smoke")
@@ -136,17 +142,49 @@ def budget_bytes(model_cfg: ModelConfig, plan: Plan, frames: int) -> int:
     return cache_budget(model_cfg, plan.cache, tpf, dtype_bytes=dtype_bytes, max_frames=frames).total_bytes
 
 
-def warmup_frames(model, plan: Plan) -> int:
-    return steady_state_frames(model.cfg, plan.cache, plan.height, plan.width, camera=plan.camera_warmup)
+def warmup_frames(model, plan: Plan, prefilled: bool) -> int:
+    """Unmeasured frames before a row measures: from a prefilled snapshot, the slots' CUDA-graph warm-up;
+    else until the global caches are at L_max and have pruned twice (the camera-trunk caches still fill)."""
+    if prefilled:
+        return GRAPH_WARM_UP_FRAMES
+    return steady_state_frames(model.cfg, plan.cache, plan.height, plan.width, camera=False)
 
 
-def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline: float) -> Row:
-    """n sessions in lockstep through step_sessions: warm-up to the steady state, then plan.frames steps.
-    Past `deadline` (perf_counter seconds) the row stops between frames and says so in its note."""
+def graph_frames(model, n: int, plan: Plan) -> int | None:
+    """Frames the compiled step has run on its CUDA-graph slots for this row's bucket (None: no slots)."""
+    compiled = compiled_step_of(model)
+    if compiled is None or compiled.slots is None:
+        return None
+    bucket = compiled.buckets.get((n, plan.height, plan.width))
+    return 0 if bucket is None else bucket.graph_frames
+
+
+def prefill(model, plan: Plan) -> tuple[bytes, int]:
+    """A snapshot of one session streamed eagerly to the full steady state (every cache layer, the camera
+    trunk's included, has pruned twice), and the frames that took."""
+    n = steady_state_frames(model.cfg, plan.cache, plan.height, plan.width)
+    session = StreamingSession(model, plan.cache)
+    frames = torch.rand(n, 3, plan.height, plan.width, generator=torch.Generator().manual_seed(1))
+    try:
+        for i in range(n):
+            session.step(frames[i])
+        assert session._live_cache().steady, "the prefill did not reach the steady state"
+        return snapshot(session), n
+    finally:
+        session.close()
+
+
+def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline: float,
+                   seed: tuple[bytes, int] | None = None) -> Row:
+    """n sessions in lockstep through step_sessions, new or restored from `seed` (`prefill`): warm-up, then
+    plan.frames steps. Past `deadline` (perf_counter seconds) the row stops between frames and says so in
+    its note."""
     device = model.device
-    warm = warmup_frames(model, plan)
+    warm = warmup_frames(model, plan, seed is not None)
     total = warm + plan.frames
-    sessions = [StreamingSession(model, plan.cache) for _ in range(n)]
+    sessions = ([restore(model, seed[0]) for _ in range(n)] if seed is not None
+                else [StreamingSession(model, plan.cache) for _ in range(n)])
+    seen = seed[1] if seed is not None else 0
     gen = torch.Generator().manual_seed(n)
     frames = torch.rand(total, n, 3, plan.height, plan.width, generator=gen)
     row = Row(mode, "in-process", n, frames_per_session=plan.frames)
@@ -168,6 +206,7 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
             row.workspace = peak(device) - before
         row.launches = launches_per_step(lambda: step_sessions(model, sessions, list(frames[warm])), device)
         reset_peak(device)
+        graphed = graph_frames(model, n, plan)
         t_start = time.perf_counter()
         for i in range(warm, total):
             if time.perf_counter() > deadline:
@@ -178,9 +217,13 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
             row.latencies.append(time.perf_counter() - t0)
         row.frames_per_session = len(row.latencies)
         row.wall_s = time.perf_counter() - t_start
+        if graphed is not None:
+            replayed = graph_frames(model, n, plan) - graphed
+            row.note = "; ".join(filter(None, [row.note, f"{replayed} of {row.frames_per_session} measured frames "
+                                                         "on the CUDA-graph slots"]))
         row.peak = peak(device)
         if row.workspace is not None:
-            row.predicted = weights + n * budget_bytes(model.cfg, plan, total + 2) + row.workspace
+            row.predicted = weights + n * budget_bytes(model.cfg, plan, seen + total + 2) + row.workspace
     finally:
         for s in sessions:
             s.close()
@@ -198,7 +241,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
     from xstreamvggt_server.main import XsvServer
 
     device = model.device
-    warm = warmup_frames(model, plan)
+    warm = warmup_frames(model, plan, prefilled=False)
     total = warm + plan.frames
     cfg = ServerConfig(model=ModelSource(random_preset=plan.preset), device=str(device), dtype=plan.dtype,
                        host="127.0.0.1", port=0, metrics_port=None, max_sessions=max(16, n),
@@ -321,11 +364,15 @@ def main(argv: list[str] | None = None) -> int:
     model = ModelSource(random_preset=plan.preset).load(device, dtype=plan.dtype)
     weights = sum(weight_bytes(model).values())
     rows: list[Row] = []
+    t0 = time.perf_counter()
+    seed = prefill(model, plan) if plan.prefill else None
+    prefill_s = time.perf_counter() - t0
     modes = ["eager"] if args.no_compile else ["eager", "compile"]
     backend = args.backend or ("eager" if args.smoke else "inductor")
     for mode in modes:
         if mode == "compile":
-            compile_step(model, mode=args.compile_mode, backend=backend)
+            # the smoke run takes the CUDA-graph path's slots too (on by default in mode reduce-overhead)
+            compile_step(model, mode=args.compile_mode, backend=backend, graph_slots=True if args.smoke else None)
         runs = [("in-process", n) for n in plan.sessions] + [("gRPC", plan.grpc_sessions)]
         for j, (path, n) in enumerate(runs):
             left = budget - (time.perf_counter() - t_begin)
@@ -337,9 +384,11 @@ def main(argv: list[str] | None = None) -> int:
             rows_left = len(runs) - j + len(runs) * (len(modes) - 1 - modes.index(mode))
             deadline = time.perf_counter() + left / rows_left
             t0 = time.perf_counter()
-            fn = run_in_process if path == "in-process" else run_grpc
             try:
-                rows.append(fn(model, plan, mode, n, weights, deadline))
+                if path == "in-process":
+                    rows.append(run_in_process(model, plan, mode, n, weights, deadline, seed))
+                else:
+                    rows.append(run_grpc(model, plan, mode, n, weights, deadline))
             except torch.OutOfMemoryError:
                 torch.cuda.empty_cache()
                 rows.append(Row(mode, path, n, note="out of GPU memory"))
@@ -354,8 +403,14 @@ def main(argv: list[str] | None = None) -> int:
     launch_note = ("the host's kernel launches, memcpys, memsets and CUDA-graph launches" if device.type == "cuda"
                    else "its kernel ops (no CUDA here)")
     mode_note = f" (mode {compile_step(model).mode})" if "compile" in modes else ""
-    camera_note = "" if plan.camera_warmup else (
-        " (the camera-trunk caches, 4 tokens a frame, are still filling: they reuse one graph meanwhile)")
+    if seed is not None:
+        warm_note = (f"in process, every session is restored from one snapshot of a session streamed eagerly "
+                     f"to the full steady state before the rows ({seed[1]} frames, {prefill_s:.0f} s: every cache "
+                     f"layer, the camera trunk's included, has pruned twice), then streams "
+                     f"{warmup_frames(model, plan, True)} frames (in compile mode: compiling the bucket's "
+                     f"steady-state graph and recording its CUDA graph on the bucket's slots)")
+    else:
+        warm_note = f"in process as over gRPC, {warmup_frames(model, plan, False)} frames from new sessions"
     text = f"""# GPU benchmark{' (smoke run: tiny preset, NOT the GPU numbers)' if args.smoke else ''}
 
 Machine: {machine() if device.type != 'cuda' else torch.cuda.get_device_name(device)}; device {device};
@@ -369,13 +424,13 @@ Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)}
 `step_sessions` call per frame for all sessions; gRPC: `XsvServer` on 127.0.0.1 with the batching worker.
 Predicted memory = weights + sessions x cache budget (closed form) + the workspace measured around one
 steady-state step at that batch size (GPU only; peak is since the run's start, gRPC included). Launches per
-step: one profiled steady-state `step_sessions` call, {launch_note}. Warm-up =
-{warmup_frames(model, plan)} frames, unmeasured: until the global caches are at L_max and have pruned
-twice{camera_note}; in compile mode it includes compiling the bucket (batch size, H, W) and its cache
-fill levels. The gRPC compile run reuses the model's compiled step (buckets 1 and 8 at this size are
-compiled by the in-process runs; batch sizes the worker forms in between compile on first use, inside the
-measured frames); only the smoke run goes through the server's own `--compile` warm-up (at its default
-frame size).
+step: one profiled steady-state `step_sessions` call, {launch_note}. Warm-up, unmeasured: {warm_note}.
+Over gRPC the sessions are new: {warmup_frames(model, plan, False)} frames, until the global caches are at
+L_max and have pruned twice; their camera-trunk caches (4 tokens a frame) are still filling, so in compile
+mode they run the compiled step without CUDA graphs, which replay steady caches only. The gRPC compile run
+reuses the model's compiled step; its fill-level graphs compile in its warm-up, batch sizes the worker forms
+in between on first use, inside the measured frames. Only the smoke run goes through the server's own
+`--compile` warm-up (at its default frame size).
 
 {table(header, [fmt_row(r) for r in rows])}
 """
