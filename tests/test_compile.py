@@ -271,3 +271,39 @@ def test_graph_slots_hold_at_most_max_bytes_and_leave_caches_as_eager_would():
     assert slots.created == 1 and slots.nbytes == mine[0].nbytes()
     assert not slots.accepts((H, W), mine)  # a second row would pass max_bytes
     assert not slots.accepts((H + 14, W), mine[:1])  # another frame size: a slot of its own, no room
+
+
+@pytest.mark.slow  # one graph traced (the path without slots)
+def test_a_failing_cuda_graph_step_falls_back_without_touching_the_sessions(caplog):
+    """When the step on the slots fails (say a CUDA-graph capture error on some GPU), the frame runs again
+    without slots, from the sessions' untouched caches, and the model serves on without CUDA graphs."""
+    from xstreamvggt.compile import compile_step
+
+    model = _model()
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    mine = [build_stream_cache(model.cfg, cache) for _ in range(2)]
+    ref = [build_stream_cache(model.cfg, cache) for _ in range(2)]
+    g = torch.Generator().manual_seed(0)
+    for _ in range(8):
+        frames = torch.rand(2, 3, H, W, generator=g)
+        model.step(frames, mine)
+        model.step(frames, ref)
+    torch._dynamo.reset()
+    step = compile_step(model, backend="eager", graph_slots=True)
+    try:
+        def broken(*args, **kwargs):
+            raise RuntimeError("capture failed")
+
+        step._graphed = broken
+        for _ in range(2):
+            frames = torch.rand(2, 3, H, W, generator=g)
+            got = step(frames, mine)
+            want = model.step(frames, ref)
+            assert torch.equal(got.world_points, want.world_points) and torch.equal(got.pose_enc, want.pose_enc)
+            for m, r in zip(mine, ref, strict=True):
+                _assert_same(_state(m), _state(r))
+        assert step.slots is None and "capture failed" in (step.slots_error or "")
+        assert step.buckets[(2, H, W)].graph_frames == 0
+        assert "without CUDA graphs" in caplog.text
+    finally:
+        torch._dynamo.reset()

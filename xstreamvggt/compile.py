@@ -23,6 +23,7 @@ output would be overwritten by the next replay).
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import time
 from collections.abc import Iterable, Sequence
@@ -32,8 +33,10 @@ from typing import Any
 import torch
 
 from .cache import CacheConfig
-from .graph_slots import GraphSlots
+from .graph_slots import GraphReplayError, GraphSlots
 from .model.streamvggt import stream_step
+
+log = logging.getLogger(__name__)
 
 # Attribute of the model under which its CompiledStep lives (one per model, shared by its sessions).
 _ATTR = "_xsv_compiled_step"
@@ -90,6 +93,7 @@ class CompiledStep:
 
         self._fn = compiled("default" if self.mode == "reduce-overhead" else self.mode)
         self.slots: GraphSlots | None = None
+        self.slots_error: str | None = None  # why the slots were turned off, if they were
         self._graphed: Any = None
         if self.mode == "reduce-overhead" if graph_slots is None else graph_slots:
             self.slots = GraphSlots(lambda slot: mark_cache_buffers_static([slot]), max_slot_bytes)
@@ -108,11 +112,15 @@ class CompiledStep:
             self.model.aggregator.prepare(h, w)  # RoPE tables built here, not inside the graph
         bucket.frames += 1
         torch._dynamo.mark_static(images)  # the bucket's shape stays a constant of its graphs
-        forward = self._fn
         if self.slots is not None and self.slots.accepts((h, w), caches):
-            bucket.graph_frames += 1
-            forward = functools.partial(self.slots.run, self._graphed)
-        return stream_step(forward, images, caches, False, dtype)
+            try:
+                out = stream_step(functools.partial(self.slots.run, self._graphed), images, caches, False, dtype)
+                bucket.graph_frames += 1
+                return out
+            except GraphReplayError as e:  # the caches are untouched: serve on without CUDA graphs
+                log.error("the CUDA-graph step failed (%s); this model runs without CUDA graphs from now on", e)
+                self.slots, self.slots_error = None, str(e)
+        return stream_step(self._fn, images, caches, False, dtype)
 
     def warm_up_frames(self, cache_config: CacheConfig, height: int, width: int) -> int:
         """Frames `warm_up` streams through a bucket: to the steady state, and with slots

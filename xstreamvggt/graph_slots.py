@@ -31,6 +31,11 @@ from .cache.policy import PruneRecord
 from .cache.state import Stateful
 
 
+class GraphReplayError(RuntimeError):
+    """The step failed on the slots (a compile or capture error): the sessions' caches are untouched, so
+    the caller may run the frame again without slots."""
+
+
 class GraphSlots:
     """The slots of every frame size seen; `run` is a `forward` for `stream_step`.
 
@@ -71,12 +76,11 @@ class GraphSlots:
         _copy_state(slots, caches)
         try:
             out = forward(images, slots, first_frame, **kwargs)
-        except BaseException:
-            # the slots hold part of a frame; the next batch copies its own state in, and the caller fails
-            # these sessions
+        except Exception as e:
+            # the slots hold part of a frame, the caches nothing of it (the next batch copies its own in)
             for slot in slots:
                 _drop_frame_counts(slot)
-            raise
+            raise GraphReplayError(f"{type(e).__name__}: {e}") from e
         _copy_state(caches, slots)
         records: list[PruneRecord] = []
         for slot, cache in zip(slots, caches, strict=True):
