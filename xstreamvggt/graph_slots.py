@@ -1,4 +1,4 @@
-"""Bucket-owned cache slots that the CUDA-graph step replays on.
+"""Cache slots that the CUDA-graph step replays on: one per batch row and frame size.
 
 A CUDA graph replays fixed addresses. If the compiled step ran on each session's own cache tensors, every
 new set of sessions in a bucket (sessions join and leave, and a batch is whichever of them have a frame
@@ -14,7 +14,8 @@ milliseconds. The slots themselves hold one cache per row (the server reserves
 Only steady caches go through slots (`StreamCache.steady`: every layer has pruned twice, so their shapes
 and lengths no longer change and the graph's int inputs stay the same), and only where a row's slot has
 the cache's layout (or can be made within `max_bytes`); `CompiledStep` runs the other batches through
-the compiled step without CUDA graphs.
+the compiled step without CUDA graphs, and so every batch once a step on the slots has failed
+(`GraphReplayError`: the sessions' caches are untouched until the step is done).
 """
 
 from __future__ import annotations
