@@ -150,6 +150,12 @@ def warmup_frames(model, plan: Plan, prefilled: bool) -> int:
     return steady_state_frames(model.cfg, plan.cache, plan.height, plan.width, camera=False)
 
 
+def slot_bytes(model) -> int:
+    """Bytes the compiled step's CUDA-graph slots hold (each a copy of one session's cache; 0 without)."""
+    compiled = compiled_step_of(model)
+    return 0 if compiled is None or compiled.slots is None else compiled.slots.nbytes
+
+
 def graph_frames(model, n: int, plan: Plan) -> int | None:
     """Frames the compiled step has run on its CUDA-graph slots for this row's bucket (None: no slots)."""
     compiled = compiled_step_of(model)
@@ -223,7 +229,8 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
                                                          "on the CUDA-graph slots"]))
         row.peak = peak(device)
         if row.workspace is not None:
-            row.predicted = weights + n * budget_bytes(model.cfg, plan, seen + total + 2) + row.workspace
+            row.predicted = (weights + n * budget_bytes(model.cfg, plan, seen + total + 2) + row.workspace
+                             + slot_bytes(model))
     finally:
         for s in sessions:
             s.close()
@@ -422,7 +429,8 @@ Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)}
 {plan.cache.max_tokens}; {plan.frames} measured frames per session after the caches reach their steady state
 (lockstep: every session sends its next frame when its previous result is back). In process: one
 `step_sessions` call per frame for all sessions; gRPC: `XsvServer` on 127.0.0.1 with the batching worker.
-Predicted memory = weights + sessions x cache budget (closed form) + the workspace measured around one
+Predicted memory = weights + sessions x cache budget (closed form) + the CUDA-graph slots made so far
+(compile rows: one cache copy per batch row, `graph_slots`) + the workspace measured around one
 steady-state step at that batch size (GPU only; peak is since the run's start, gRPC included). Launches per
 step: one profiled steady-state `step_sessions` call, {launch_note}. Warm-up, unmeasured: {warm_note}.
 Over gRPC the sessions are new: {warmup_frames(model, plan, False)} frames, until the global caches are at
