@@ -6,8 +6,9 @@ model is built once (random weights: speed and memory only), then for each mode 
 sessions stream through the real gRPC server (`XsvServer` on 127.0.0.1, batching worker) sharing the
 model. Per run: frames/s per session and aggregate, p50/p99 frame latency (one `step_sessions` call, or
 one frame's send-to-result time over gRPC), and memory: the peak allocated during the measured frames
-against the prediction weights + sum of the sessions' cache budgets (closed form) + the activation
-workspace measured for that batch size (peak minus allocated, around one steady-state step); and the
+against the prediction weights + sum of the sessions' cache budgets (closed form) + the CUDA-graph slots +
+the workspace measured for that batch size (the peak of one steady-state step above weights, caches and
+slots); and the
 work the host issues for one more profiled steady-state step (`launches_per_step`: what issue 11's
 kernel-count target is about, measured on the GPU itself).
 
@@ -100,10 +101,6 @@ class Row:
 def sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def allocated(device: torch.device) -> int | None:
-    return int(torch.cuda.memory_allocated(device)) if device.type == "cuda" else None
 
 
 def reset_peak(device: torch.device) -> None:
@@ -203,13 +200,14 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
             step_sessions(model, sessions, list(frames[i]))
         sync(device)
         row.warmup_s = time.perf_counter() - t0
-        # the activation workspace of one steady-state step (weights and caches are already allocated)
-        before = allocated(device)
+        # the workspace of one steady-state step: its peak above the weights, the sessions' caches and the
+        # CUDA-graph slots (compile rows: the CUDA graphs' memory pool, which holds their activations, is in it)
         reset_peak(device)
         step_sessions(model, sessions, list(frames[warm]))
         sync(device)
-        if before is not None:
-            row.workspace = peak(device) - before
+        top = peak(device)
+        if top is not None:
+            row.workspace = top - weights - sum(s.cache_bytes() for s in sessions) - slot_bytes(model)
         row.launches = launches_per_step(lambda: step_sessions(model, sessions, list(frames[warm])), device)
         reset_peak(device)
         graphed = graph_frames(model, n, plan)
@@ -430,8 +428,9 @@ Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)}
 (lockstep: every session sends its next frame when its previous result is back). In process: one
 `step_sessions` call per frame for all sessions; gRPC: `XsvServer` on 127.0.0.1 with the batching worker.
 Predicted memory = weights + sessions x cache budget (closed form) + the CUDA-graph slots made so far
-(compile rows: one cache copy per batch row, `graph_slots`) + the workspace measured around one
-steady-state step at that batch size (GPU only; peak is since the run's start, gRPC included). Launches per
+(compile rows: one cache copy per batch row, `graph_slots`) + the workspace: the peak of one steady-state
+step at that batch size above the weights, the caches and the slots (GPU only; compile rows: the CUDA graphs'
+memory pool included). Peak: over the measured frames (gRPC: over the whole row). Launches per
 step: one profiled steady-state `step_sessions` call, {launch_note}. Warm-up, unmeasured: {warm_note}.
 Over gRPC the sessions are new: {warmup_frames(model, plan, False)} frames, until the global caches are at
 L_max and have pruned twice; their camera-trunk caches (4 tokens a frame) are still filling, so in compile
