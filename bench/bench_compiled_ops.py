@@ -121,15 +121,16 @@ Reading it:
 - The compiled step runs the key-group merge pass on every update (one graph serves every update, so it
   cannot skip it as eager does), and still has the fewest kernels: inductor fuses the pass's elementwise
   and indexing ops.
-- Compile s: inductor keeps compiled kernels in an on-disk cache, so a second run of a case compiles in
-  a fraction of the first's time (this machine, cold: 515 s for tiny INT4, 325 s for tiny 16-bit, 734 s
-  for mid INT4).
+- Compile s: inductor keeps compiled kernels in an on-disk cache, so a case whose kernels were compiled
+  before compiles in a fraction of the time. This run compiled after the cache code changed: 383-591 s for
+  the INT4 cases, 96-100 s for the 16-bit ones, which share most of their kernels.
 - Compiled ms/step: one step, noisy. At the full-size tokens the compiled INT4 step is slower on this CPU
   than the eager one (about 1.1 s in step_ops.md): it re-quantizes the 2048-token key arena in the merge
   pass on every update, which eager skips there. Kernel counts are what this table is for; time on a GPU
   is bench/gpu/run.sh's.
-- On CUDA the mode is "reduce-overhead": the compiled kernels are captured once as a CUDA graph, so the host
-  issues one replay per step instead of one launch per kernel (not measurable on this CPU machine)."""
+- On CUDA the mode is "reduce-overhead": steady batches replay the compiled kernels as one CUDA graph on the
+  graph slots (xstreamvggt/graph_slots.py), so the host issues one replay per step (and the slots' two
+  multi-tensor copies) instead of one launch per kernel (not measurable on this CPU machine)."""
 
 
 if __name__ == "__main__":
