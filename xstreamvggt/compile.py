@@ -209,7 +209,7 @@ def cache_buffers(caches: Sequence[Any]) -> list[torch.Tensor]:
                     found.setdefault(id(t), t)
 
     for cache in caches:
-        for layer in [*cache.global_layers, *cache.camera_layers]:
+        for layer in cache.layers:
             visit(layer.storage)
             visit(layer.policy)
             ws = getattr(layer.storage, "ws", None)

@@ -21,15 +21,21 @@ the compiled step without CUDA graphs, and so every batch once a step on the slo
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, cast
 
 import torch
 from torch import Tensor
 
 from .cache.base import FrameCounter, StreamCache
+from .cache.layer import PolicyCache
 from .cache.policy import PruneRecord
 from .cache.state import Stateful
+
+
+def _layers(cache: StreamCache) -> list[PolicyCache]:
+    # slots only take steady caches, and only a PolicyCache layer is ever steady (`LayerCache.steady`)
+    return cast("list[PolicyCache]", cache.layers)
 
 
 class GraphReplayError(RuntimeError):
@@ -55,7 +61,7 @@ class GraphSlots:
         """Whether a batch of `frame_hw` (H, W) frames can run on slots: every cache steady, none calling back
         on a prune (the graph prunes the slot's layer, not the session's), and for every row a slot of the
         cache's layout, or room to make one within `max_bytes`."""
-        if not all(c.steady and all(getattr(layer, "on_prune", None) is None for layer in _layers(c))
+        if not all(c.steady and all(layer.on_prune is None for layer in _layers(c))
                    for c in caches):
             return False
         rows = self._rows.get(frame_hw, [])
@@ -98,10 +104,6 @@ class GraphSlots:
         if self._on_new_slot is not None:
             self._on_new_slot(slot)
         return slot
-
-
-def _layers(cache: StreamCache) -> list[Any]:
-    return [*cache.global_layers, *cache.camera_layers]
 
 
 _STATE_NAMES: dict[type[Stateful], tuple[str, ...]] = {}
@@ -167,13 +169,19 @@ def _own_rows(records: list[PruneRecord]) -> None:
             r.kept = kept
 
 
+def _frame_counters(layer: PolicyCache) -> Iterator[tuple[Any, str, FrameCounter]]:
+    """(owner, name, counter) of every `FrameCounter` of a layer and its storage."""
+    for obj in (layer, layer.storage):
+        for name, value in vars(obj).items():
+            if isinstance(value, FrameCounter):
+                yield obj, name, value
+
+
 def _drop_frame_counts(slot: StreamCache) -> None:
     for layer in _layers(slot):
         layer.last_prune = None
-        for obj in (layer, layer.storage):
-            for counter in vars(obj).values():
-                if isinstance(counter, FrameCounter):
-                    counter.this_frame = 0
+        for _, _, counter in _frame_counters(layer):
+            counter.this_frame = 0
 
 
 def _hand_over(slot: StreamCache, cache: StreamCache) -> list[PruneRecord]:
@@ -182,11 +190,9 @@ def _hand_over(slot: StreamCache, cache: StreamCache) -> list[PruneRecord]:
     overwritten."""
     records = []
     for ls, lc in zip(_layers(slot), _layers(cache), strict=True):
-        for a, b in ((ls, lc), (ls.storage, lc.storage)):
-            for name, counter in vars(a).items():
-                if isinstance(counter, FrameCounter):
-                    getattr(b, name).add(counter.this_frame)
-                    counter.this_frame = 0
+        for owner, name, counter in _frame_counters(ls):
+            getattr(lc if owner is ls else lc.storage, name).add(counter.this_frame)
+            counter.this_frame = 0
         if ls.last_prune is not None:
             lc.last_prune, ls.last_prune = ls.last_prune, None
             records.append(lc.last_prune)

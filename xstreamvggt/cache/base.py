@@ -128,19 +128,29 @@ class StreamCache:
         return [c.num_tokens for c in self.camera_layers]
 
     @property
+    def layers(self) -> list[LayerCache]:
+        """The global layers, then the camera-trunk ones."""
+        return [*self.global_layers, *self.camera_layers]
+
+    @property
+    def at_first_frame(self) -> bool:
+        """The next step is the stream's first (it takes the frame-0 token variant)."""
+        return self.frames_seen == 0
+
+    @property
     def steady(self) -> bool:
         """Every layer at its steady state (`LayerCache.steady`)."""
-        return self.frames_seen > 0 and all(c.steady for c in (*self.global_layers, *self.camera_layers))
+        return self.frames_seen > 0 and all(c.steady for c in self.layers)
 
     def end_frame(self) -> None:
         """Close a step on the host (after the step, outside any compiled graph): `frames_seen` and the
         layers' counters advance here, so that the compiled step reads none of them."""
         self.frames_seen += 1
-        for c in (*self.global_layers, *self.camera_layers):
+        for c in self.layers:
             c.end_frame()
 
     def reset(self) -> None:
-        for c in (*self.global_layers, *self.camera_layers):
+        for c in self.layers:
             c.reset()
         self.frames_seen = 0
 

@@ -105,7 +105,7 @@ class Aggregator(nn.Module):
         images: `[B, 3, H, W]` RGB in [0, 1]; H, W multiples of 14 (else ValueError).
         caches: B `StreamCache`; global layer l of element b attends over
             `caches[b].global_layers[l]` (which this call extends by P tokens). The frame-0
-            token variant is used where `first_frame[b]` (default: `caches[b].frames_seen == 0`);
+            token variant is used where `first_frame[b]` (default: `caches[b].at_first_frame`);
             `frames_seen` is not changed here (the caller advances it).
         Returns `(tokens, patch_start_idx)`, or `(tokens, patch_start_idx, patch_tokens)`
         with `return_patch_tokens`: `tokens` is a list of L tensors `[B, P, 2C]` (frame-block
@@ -120,7 +120,7 @@ class Aggregator(nn.Module):
         x = (images.float() - self._resnet_mean.float()) / self._resnet_std.float()
         patch_tokens = self.patch_embed(x.to(compute_dtype))
         if first_frame is None:
-            first_frame = [c.frames_seen == 0 for c in caches]
+            first_frame = [c.at_first_frame for c in caches]
         tokens = torch.cat([self._special_tokens(first_frame, patch_tokens.dtype), patch_tokens], dim=1)
         pos = GridPositions(rows, cols, self.patch_start_idx)  # RoPE caches its tables per grid
 

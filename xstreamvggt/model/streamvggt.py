@@ -127,7 +127,7 @@ def stream_step(forward: Callable[..., StepOutput], images: Tensor, caches: Sequ
     """One streaming step through `forward` (`StreamVGGT.forward_frame`, or its compiled graph): the
     frame-0 flags read before it, the caches' host counters advanced after it (`StreamCache.end_frame`),
     so that a compiled `forward` reads no count that changes every frame."""
-    first_frame = tuple(c.frames_seen == 0 for c in caches)
+    first_frame = tuple(c.at_first_frame for c in caches)
     out = forward(images, caches, first_frame, return_tokens=return_tokens, dtype=dtype)
     for c in caches:
         c.end_frame()
