@@ -307,3 +307,41 @@ def test_a_failing_cuda_graph_step_falls_back_without_touching_the_sessions(capl
         assert "without CUDA graphs" in caplog.text
     finally:
         torch._dynamo.reset()
+
+
+@pytest.mark.slow  # one graph traced
+def test_a_bucket_compiles_its_slot_graph_once_from_restored_sessions():
+    """Sessions restored from a snapshot (as a resumed stream, or bench/gpu's in-process rows) and the new
+    slots they are copied into hold none of the cache's lazily made constants (index ranges). The step
+    must not fill such a cache inside the graph: dynamo would guard on it, and the second frame would
+    compile the whole step again (on the 1B model a minute or more). One graph serves every frame."""
+    from xstreamvggt.compile import compile_step
+    from xstreamvggt.session import StreamingSession, step_sessions
+    from xstreamvggt.snapshot import restore, snapshot
+
+    model = _model()
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    g = torch.Generator().manual_seed(0)
+    seed = StreamingSession(model, cache)
+    for _ in range(8):
+        seed.step(torch.rand(3, H, W, generator=g))
+    blob = snapshot(seed)
+    seed.close()
+    graphs: list = []
+
+    def counting_backend(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
+    torch._dynamo.reset()
+    step = compile_step(model, backend=counting_backend, graph_slots=True)
+    sessions = [restore(model, blob) for _ in range(2)]
+    try:
+        for _ in range(4):
+            step_sessions(model, sessions, list(torch.rand(2, 3, H, W, generator=g)))
+        assert step.buckets[(2, H, W)].graph_frames == 4  # all on the slots
+        assert len(graphs) == 1
+    finally:
+        for s in sessions:
+            s.close()
+        torch._dynamo.reset()

@@ -380,6 +380,10 @@ class PackedStorage(Storage):
         self._ctr_seen.forget()
 
     def _range(self, n: int) -> Tensor:
+        if torch.compiler.is_compiling():
+            # a constant of the graph; filling the dict inside it would guard on the dict, and a cache
+            # whose dict was empty when traced (a new CUDA-graph slot, a restored session) would recompile
+            return torch.arange(n, device=self.device)
         r = self._ranges.get(n)
         if r is None:
             r = self._ranges[n] = torch.arange(n, device=self.device)
