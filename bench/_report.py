@@ -18,12 +18,16 @@ def table(header: list[str], rows: list[list]) -> str:
     return "\n".join(out)
 
 
-def write(name: str | Path, text: str) -> Path:
-    """Print `text` and write it to bench/results/<name>.md (or to `name` when it is a Path)."""
+def write(name: str | Path, text: str, echo: bool = True) -> Path:
+    """Write `text` to bench/results/<name>.md (or to `name` when it is a Path), whole or not at all (a
+    file rewritten while a run goes on may be read, or the run killed, at any moment); print it if `echo`."""
     path = name if isinstance(name, Path) else RESULTS / f"{name}.md"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-    print(text)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+    if echo:
+        print(text)
     return path
 
 

@@ -13,8 +13,11 @@ work the host issues for one more profiled steady-state step (`launches_per_step
 kernel-count target is about, measured on the GPU itself).
 
 A time budget (default 450 s, for the 8-minute limit on one H100) is shared out: each row gets an equal
-share of what is left when it starts and stops between frames when that runs out (a long compile or a
-slow batch cannot eat the other rows' time); the table says which rows were cut or skipped.
+share of what is left when it starts, and its measured frames stop when that runs out (after at least
+`MIN_MEASURED` of them); a warm-up (a compile) is not cut by the share, only by the whole budget, since
+the compile is paid before anything can be measured. Rows after the budget are skipped; the table says
+which rows were cut or skipped. The results file is rewritten after every row, so a run that is killed
+keeps the rows it finished.
 `--smoke` runs the same code on the tiny preset at a small size (CPU when there is no GPU) and
 writes bench/results/gpu_smoke.md instead of bench/results/gpu.md.
 """
@@ -26,7 +29,7 @@ import statistics
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +55,8 @@ from xstreamvggt.weights import ModelSource  # noqa: E402
 from _machine import machine  # noqa: E402
 from _report import RESULTS, mib, table, write  # noqa: E402
 
+# measured frames a row takes even past its share of the budget (p50/p99 of fewer say little)
+MIN_MEASURED = 4
 # CUDA runtime/driver calls that put work on the GPU from the host: what an eager step is bound by
 LAUNCH_CALLS = ("cudaLaunchKernel", "cuLaunchKernel", "cudaLaunchKernelExC", "cuLaunchKernelEx", "cudaGraphLaunch",
                 "cudaMemcpyAsync", "cudaMemsetAsync")
@@ -177,11 +182,12 @@ def prefill(model, plan: Plan) -> tuple[bytes, int]:
         session.close()
 
 
-def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline: float,
+def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline: float, end: float,
                    seed: tuple[bytes, int] | None = None) -> Row:
     """n sessions in lockstep through step_sessions, new or restored from `seed` (`prefill`): warm-up, then
-    plan.frames steps. Past `deadline` (perf_counter seconds) the row stops between frames and says so in
-    its note."""
+    plan.frames steps. The warm-up stops between frames past `end` (the whole budget's end), the measured
+    frames past `deadline` (this row's share; after `MIN_MEASURED` of them), both perf_counter seconds; the
+    row's note says so."""
     device = model.device
     warm = warmup_frames(model, plan, seed is not None)
     total = warm + plan.frames
@@ -194,8 +200,8 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
     try:
         t0 = time.perf_counter()
         for i in range(warm):  # in compile mode this compiles the bucket
-            if time.perf_counter() > deadline:
-                row.note = f"row time limit hit in the warm-up (frame {i} of {warm})"
+            if time.perf_counter() > end:
+                row.note = f"time budget spent in the warm-up (frame {i} of {warm})"
                 return row
             step_sessions(model, sessions, list(frames[i]))
         sync(device)
@@ -213,7 +219,7 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
         graphed = graph_frames(model, n, plan)
         t_start = time.perf_counter()
         for i in range(warm, total):
-            if time.perf_counter() > deadline:
+            if i - warm >= MIN_MEASURED and time.perf_counter() > deadline:
                 row.note = f"row time limit: {i - warm} of {plan.frames} frames measured"
                 break
             t0 = time.perf_counter()
@@ -235,9 +241,10 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
     return row
 
 
-def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float) -> Row:
+def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float, end: float) -> Row:
     """n clients, one thread each, lockstep (next frame after the previous result) through XsvServer;
-    the clients stop sending at `deadline` (perf_counter seconds)."""
+    the clients stop sending warm-up frames at `end`, measured ones at `deadline` (after `MIN_MEASURED`),
+    both perf_counter seconds."""
     import grpc
 
     from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
@@ -275,7 +282,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
                 yield pb.ClientMessage(open=pb.SessionOpen(frame_width=plan.width, frame_height=plan.height,
                                                            resize_mode=pb.RESIZE_MODE_NONE))
                 for i in range(total):
-                    if time.perf_counter() > deadline:
+                    if time.perf_counter() > (end if i < warm + MIN_MEASURED else deadline):
                         with lock:
                             cut.append(i)
                         break
@@ -309,7 +316,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
         for t in threads:
             t.start()
         for t in threads:
-            t.join(timeout=max(1.0, deadline - time.perf_counter()) + 60.0)
+            t.join(timeout=max(1.0, end - time.perf_counter()) + 60.0)
         passes = f"{server.worker.frames / max(1, server.worker.batches):.2f} frames per pass"
     finally:
         server.stop()
@@ -346,68 +353,42 @@ def fmt_row(r: Row) -> list:
             mem, pred, dev, ws, launches, warm, r.note]
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--smoke", action="store_true", help="tiny preset at 28x42, writes gpu_smoke.md")
-    p.add_argument("--device", default="auto", help="auto (CUDA when available), cuda, cpu")
-    p.add_argument("--budget-s", type=float, default=None, help="skip what is left after this many seconds")
-    p.add_argument("--no-compile", action="store_true", help="eager only")
-    p.add_argument("--compile-mode", default=None,
-                   help="torch.compile mode (default: reduce-overhead on CUDA, default on CPU)")
-    p.add_argument("--backend", default=None,
-                   help="torch.compile backend (default inductor; --smoke: eager, i.e. dynamo capture without "
-                        "kernel generation, since inductor needs minutes per recompile on a small CPU)")
-    args = p.parse_args(argv)
-    plan = SMOKE_PLAN if args.smoke else FULL_PLAN
-    budget = args.budget_s if args.budget_s is not None else plan.budget_s
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          ("cpu" if args.device == "auto" else args.device))
-    if device.type != "cuda" and not args.smoke:
-        print("bench/gpu: no CUDA device; run with --smoke for the CPU check", file=sys.stderr)
-        return 2
-    t_begin = time.perf_counter()
-    model = ModelSource(random_preset=plan.preset).load(device, dtype=plan.dtype)
-    weights = sum(weight_bytes(model).values())
-    rows: list[Row] = []
-    t0 = time.perf_counter()
-    seed = prefill(model, plan) if plan.prefill else None
-    prefill_s = time.perf_counter() - t0
-    modes = ["eager"] if args.no_compile else ["eager", "compile"]
-    backend = args.backend or ("eager" if args.smoke else "inductor")
-    for mode in modes:
-        if mode == "compile":
-            # the smoke run takes the CUDA-graph path's slots too (on by default in mode reduce-overhead)
-            compile_step(model, mode=args.compile_mode, backend=backend, graph_slots=True if args.smoke else None)
-        runs = [("in-process", n) for n in plan.sessions] + [("gRPC", plan.grpc_sessions)]
-        for j, (path, n) in enumerate(runs):
-            left = budget - (time.perf_counter() - t_begin)
-            if left <= 0:
-                rows.append(Row(mode, path, n, note=f"skipped: {budget:.0f} s time budget spent"))
-                continue
-            # each row gets an equal share of what is left (rows of later modes included), so one slow
-            # row (a long compile, a big batch) cannot eat the budget of the others
-            rows_left = len(runs) - j + len(runs) * (len(modes) - 1 - modes.index(mode))
-            deadline = time.perf_counter() + left / rows_left
-            t0 = time.perf_counter()
-            try:
-                if path == "in-process":
-                    rows.append(run_in_process(model, plan, mode, n, weights, deadline, seed))
-                else:
-                    rows.append(run_grpc(model, plan, mode, n, weights, deadline))
-            except torch.OutOfMemoryError:
-                torch.cuda.empty_cache()
-                rows.append(Row(mode, path, n, note="out of GPU memory"))
-            except Exception as e:
-                rows.append(Row(mode, path, n, note=f"failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}"))
-            print(f"[{time.perf_counter() - t_begin:6.1f}s] {mode} {path} x{n}: {time.perf_counter() - t0:.1f}s",
-                  file=sys.stderr, flush=True)
+def software(device: torch.device) -> str:
+    """The versions the run depends on (on CUDA: Python, torch and CUDA too; `machine()` names them on a
+    CPU), and whether the gRPC server imports (its stubs need a protobuf and grpcio at least as new as the
+    ones that generated them: bench/gpu/wheels.sh carries them)."""
+    import importlib.metadata as metadata
+
+    parts = []
+    if device.type == "cuda":
+        parts = [f"Python {sys.version.split()[0]}", f"torch {torch.__version__}", f"CUDA {torch.version.cuda}"]
+    for name in ("triton", "grpcio", "protobuf"):
+        try:
+            parts.append(f"{name} {metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            parts.append(f"no {name}")
+    try:
+        import xstreamvggt_server.main  # noqa: F401
+    except Exception as e:
+        parts.append(f"the gRPC server does not import ({type(e).__name__}: {str(e).splitlines()[0][:120]}; "
+                     f"carry wheels: bench/gpu/wheels.sh)")
+    return ", ".join(parts)
+
+
+def report(plan: Plan, args: argparse.Namespace, device: torch.device, model, weights: int, rows: list[Row],
+           planned: int, backend: str, modes: list[str], seed: tuple[bytes, int] | None, prefill_s: float,
+           elapsed_s: float, env: str) -> str:
+    """The results page: how the run was made, and the table of `rows` (of `planned`)."""
     header = ["mode", "path", "sessions", "frames/s per session", "frames/s aggregate", "p50 ms", "p99 ms",
               "peak MiB", "predicted MiB", "peak vs predicted", "workspace MiB", "launches per step", "warm-up s",
               "note"]
     tpf = model.cfg.tokens_per_frame(plan.height, plan.width)
     launch_note = ("the host's kernel launches, memcpys, memsets and CUDA-graph launches" if device.type == "cuda"
                    else "its kernel ops (no CUDA here)")
-    mode_note = f" (mode {compile_step(model).mode})" if "compile" in modes else ""
+    compiled = compiled_step_of(model)
+    compile_line = ("eager only (--no-compile)" if "compile" not in modes else
+                    f"compile = `compile_step` with backend {backend}"
+                    + (f" (mode {compiled.mode})" if compiled is not None else ""))
     if seed is not None:
         warm_note = (f"in process, every session is restored from one snapshot of a session streamed eagerly "
                      f"to the full steady state before the rows ({seed[1]} frames, {prefill_s:.0f} s: every cache "
@@ -416,16 +397,20 @@ def main(argv: list[str] | None = None) -> int:
                      f"steady-state graph and recording its CUDA graph on the bucket's slots)")
     else:
         warm_note = f"in process as over gRPC, {warmup_frames(model, plan, False)} frames from new sessions"
-    text = f"""# GPU benchmark{' (smoke run: tiny preset, NOT the GPU numbers)' if args.smoke else ''}
-
-Machine: {machine() if device.type != 'cuda' else torch.cuda.get_device_name(device)}; device {device};
-torch {torch.__version__}. `bench/gpu/run.sh{' --smoke' if args.smoke else ''}`, {time.perf_counter() - t_begin:.0f} s;
-compile = `compile_step` with backend {backend}{mode_note}.
+    title = "GPU benchmark" + (" (smoke run: tiny preset, NOT the GPU numbers)" if args.smoke else "")
+    progress = "" if len(rows) == planned else f"\n**Incomplete: {len(rows)} of {planned} rows so far.**\n"
+    machine_line = machine() if device.type != "cuda" else torch.cuda.get_device_name(device)
+    return f"""# {title}
+{progress}
+Machine: {machine_line}; device {device}; {env}.
+`bench/gpu/run.sh{' ' + ' '.join(sys.argv[1:]) if sys.argv[1:] else ''}`, {elapsed_s:.0f} s;
+{compile_line}.
 
 Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)} MiB of parameters), frames
 {plan.height}x{plan.width} ({tpf} tokens), cache {plan.cache.policy} INT{plan.cache.kv_bits} L_max
 {plan.cache.max_tokens}; {plan.frames} measured frames per session after the caches reach their steady state
-(lockstep: every session sends its next frame when its previous result is back). In process: one
+(at least {MIN_MEASURED} where a row runs out of its share of the time budget; lockstep: every session sends
+its next frame when its previous result is back). In process: one
 `step_sessions` call per frame for all sessions; gRPC: `XsvServer` on 127.0.0.1 with the batching worker.
 Predicted memory = weights + sessions x cache budget (closed form) + the CUDA-graph slots made so far
 (compile rows: one cache copy per batch row, `graph_slots`) + the workspace: the peak of one steady-state
@@ -437,12 +422,98 @@ L_max and have pruned twice; their camera-trunk caches (4 tokens a frame) are st
 mode they run the compiled step without CUDA graphs, which replay steady caches only. The gRPC compile run
 reuses the model's compiled step; its fill-level graphs compile in its warm-up, batch sizes the worker forms
 in between on first use, inside the measured frames. Only the smoke run goes through the server's own
-`--compile` warm-up (at its default frame size).
+`--compile` warm-up (at its default frame size). Modes run in the order {', '.join(modes)}.
 
 {table(header, [fmt_row(r) for r in rows])}
 """
+
+
+def _counts(text: str) -> tuple[int, ...]:
+    try:
+        counts = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected session counts like 1,8,32, got {text!r}") from None
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(f"session counts must be >= 1, got {text!r}")
+    return counts
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--smoke", action="store_true", help="tiny preset at 28x42, writes gpu_smoke.md")
+    p.add_argument("--device", default="auto", help="auto (CUDA when available), cuda, cpu")
+    p.add_argument("--budget-s", type=float, default=None, help="skip what is left after this many seconds")
+    p.add_argument("--no-compile", action="store_true", help="eager only")
+    p.add_argument("--sessions", type=_counts, default=None,
+                   help="in-process session counts, e.g. 1,8 (default: 1,8,32; --smoke: 1,2)")
+    p.add_argument("--grpc-sessions", type=int, default=None, help="sessions of the gRPC rows (0: no gRPC rows)")
+    p.add_argument("--compile-mode", default=None,
+                   help="torch.compile mode (default: reduce-overhead on CUDA, default on CPU)")
+    p.add_argument("--backend", default=None,
+                   help="torch.compile backend (default inductor; --smoke: eager, i.e. dynamo capture without "
+                        "kernel generation, since inductor needs minutes per recompile on a small CPU)")
+    args = p.parse_args(argv)
+    plan = SMOKE_PLAN if args.smoke else FULL_PLAN
+    if args.sessions is not None:
+        plan = replace(plan, sessions=args.sessions)
+    if args.grpc_sessions is not None:
+        if args.grpc_sessions < 0:
+            p.error(f"--grpc-sessions must be >= 0, got {args.grpc_sessions}")
+        plan = replace(plan, grpc_sessions=args.grpc_sessions)
+    budget = args.budget_s if args.budget_s is not None else plan.budget_s
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))
+    if device.type != "cuda" and not args.smoke:
+        print("bench/gpu: no CUDA device; run with --smoke for the CPU check", file=sys.stderr)
+        return 2
+    env = software(device)
+    print(f"bench/gpu: {env}", file=sys.stderr, flush=True)
+    t_begin = time.perf_counter()
+    end = t_begin + budget
+    model = ModelSource(random_preset=plan.preset).load(device, dtype=plan.dtype)
+    weights = sum(weight_bytes(model).values())
+    rows: list[Row] = []
+    t0 = time.perf_counter()
+    seed = prefill(model, plan) if plan.prefill else None
+    prefill_s = time.perf_counter() - t0
+    print(f"[{time.perf_counter() - t_begin:6.1f}s] prefill: {prefill_s:.1f}s", file=sys.stderr, flush=True)
+    modes = ["eager"] if args.no_compile else ["eager", "compile"]
+    backend = args.backend or ("eager" if args.smoke else "inductor")
+    runs = [("in-process", n) for n in plan.sessions] + ([("gRPC", plan.grpc_sessions)] if plan.grpc_sessions else [])
     out = RESULTS / f"{plan.out}.md"
-    write(out, text)
+
+    def save() -> None:
+        write(out, report(plan, args, device, model, weights, rows, len(runs) * len(modes), backend, modes, seed,
+                          prefill_s, time.perf_counter() - t_begin, env), echo=len(rows) == len(runs) * len(modes))
+
+    for mode in modes:
+        if mode == "compile":
+            # the smoke run takes the CUDA-graph path's slots too (on by default in mode reduce-overhead)
+            compile_step(model, mode=args.compile_mode, backend=backend, graph_slots=True if args.smoke else None)
+        for j, (path, n) in enumerate(runs):
+            left = end - time.perf_counter()
+            if left <= 0:
+                rows.append(Row(mode, path, n, note=f"skipped: {budget:.0f} s time budget spent"))
+                save()
+                continue
+            # each row gets an equal share of what is left (rows of later modes included), so one slow
+            # row (a big batch) cannot eat the budget of the others
+            rows_left = len(runs) - j + len(runs) * (len(modes) - 1 - modes.index(mode))
+            deadline = time.perf_counter() + left / rows_left
+            t0 = time.perf_counter()
+            try:
+                if path == "in-process":
+                    rows.append(run_in_process(model, plan, mode, n, weights, deadline, end, seed))
+                else:
+                    rows.append(run_grpc(model, plan, mode, n, weights, deadline, end))
+            except torch.OutOfMemoryError:
+                torch.cuda.empty_cache()
+                rows.append(Row(mode, path, n, note="out of GPU memory"))
+            except Exception as e:
+                rows.append(Row(mode, path, n, note=f"failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}"))
+            print(f"[{time.perf_counter() - t_begin:6.1f}s] {mode} {path} x{n}: {time.perf_counter() - t0:.1f}s",
+                  file=sys.stderr, flush=True)
+            save()
     return 0
 
 

@@ -1,0 +1,52 @@
+"""bench/gpu/run.sh, the one-shot GPU benchmark, end to end on the CPU (`--smoke`, eager rows): a session
+lent a GPU gets one try at it, so it must run as written, write its table, and say which rows it cut."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _run(out: Path, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHON": sys.executable, "XSV_BENCH_RESULTS": str(out)}
+    return subprocess.run(["bash", str(REPO / "bench/gpu/run.sh"), "--smoke", "--no-compile", *args], cwd=REPO,
+                          env=env, capture_output=True, text=True, timeout=600)
+
+
+def _rows(text: str) -> list[list[str]]:
+    return [[c.strip() for c in line.strip("|").split("|")] for line in text.splitlines()
+            if line.startswith("| eager")]
+
+
+@pytest.mark.slow  # the tiny model streams ~30 frames in all; ~10 s
+def test_gpu_benchmark_smoke_writes_every_row(tmp_path):
+    r = _run(tmp_path, "--sessions", "1,2", "--grpc-sessions", "2")
+    assert r.returncode == 0, r.stderr[-3000:]
+    text = (tmp_path / "gpu_smoke.md").read_text()
+    rows = _rows(text)
+    assert [(row[1], row[2]) for row in rows] == [("in-process", "1"), ("in-process", "2"), ("gRPC", "2")]
+    for row in rows:
+        assert float(row[3]) > 0 and float(row[4]) >= float(row[3]), row  # frames/s per session, aggregate
+        assert float(row[6]) >= float(row[5]) > 0, row  # p99 >= p50
+    assert rows[0][11].isdigit() and int(rows[0][11]) > 0  # kernel ops of one profiled step
+    assert "failed" not in text and "Incomplete" not in text
+    assert "grpcio" in text and "protobuf" in text  # the software line
+    assert not list(tmp_path.glob("*.tmp"))  # written whole
+
+
+@pytest.mark.slow
+def test_gpu_benchmark_skips_rows_past_its_budget_and_rejects_bad_counts(tmp_path):
+    r = _run(tmp_path, "--sessions", "1", "--grpc-sessions", "2", "--budget-s", "0.001")
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = _rows((tmp_path / "gpu_smoke.md").read_text())
+    assert len(rows) == 2 and all("skipped: 0 s time budget spent" in row[-1] for row in rows), rows
+
+    bad = _run(tmp_path, "--sessions", "0,8")
+    assert bad.returncode == 2 and "session counts must be >= 1" in bad.stderr
+    assert "Traceback" not in bad.stderr
