@@ -277,8 +277,8 @@ class XsvServer:
                 "device_bytes": self.device_bytes}
 
     def warm_up_compiled(self) -> None:
-        """--compile: compile the step for batch sizes 1 and max_batch_size at the default frame size
-        (other buckets compile on first use) and log the time as a `compile_warmup` event."""
+        """--compile: compile the step for batch sizes 1 and max_batch_size at the default frame size and
+        log the time as a `compile_warmup` event; other buckets then run eagerly (`warm_up_server`)."""
         from xstreamvggt.compile import warm_up_server
 
         event("compile_warmup", **warm_up_server(self.model, self.cfg.default_cache, self._default_hw(),

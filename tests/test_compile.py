@@ -345,3 +345,50 @@ def test_a_bucket_compiles_its_slot_graph_once_from_restored_sessions():
         for s in sessions:
             s.close()
         torch._dynamo.reset()
+
+
+@pytest.mark.slow  # one bucket warmed up (about 5 graphs traced)
+def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
+    """After `seal` (the server's, after its warm-up), a batch size the warm-up did not compile runs
+    eagerly, and so does a warmed bucket whose guards fail (a cache config it did not see); the warmed
+    bucket with its own cache config still runs its graphs. Outputs equal eager's exactly (backend eager)."""
+    from xstreamvggt.compile import compile_step
+
+    model = _model()
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    other = replace(cache, max_tokens=32)
+    calls: list[int] = []
+
+    def counting_backend(gm, example_inputs):
+        graph = len(calls)
+        calls.append(0)
+
+        def run(*args):
+            calls[graph] += 1
+            return gm.forward(*args)
+        return run
+
+    torch._dynamo.reset()
+    step = compile_step(model, backend=counting_backend, graph_slots=True)
+    try:
+        step.warm_up(cache, [(1, H, W)])
+        graphs = len(calls)
+        step.seal()
+        g = torch.Generator().manual_seed(0)
+        for caches_of, batch in ((cache, 2), (other, 1), (cache, 1)):
+            mine = [build_stream_cache(model.cfg, caches_of) for _ in range(batch)]
+            ref = [build_stream_cache(model.cfg, caches_of) for _ in range(batch)]
+            ran = sum(calls)
+            for _ in range(3):
+                frames = torch.rand(batch, 3, H, W, generator=g)
+                got = step(frames, mine)
+                want = model.step(frames, ref)
+                assert torch.equal(got.world_points, want.world_points) and torch.equal(got.pose_enc, want.pose_enc)
+            assert len(calls) == graphs  # nothing compiled
+            if caches_of is cache and batch == 1:
+                assert sum(calls) == ran + 3  # the warmed bucket ran its graphs
+            elif batch == 1:
+                assert sum(calls) == ran  # guards failed: eagerly
+        assert step.buckets[(2, H, W)].eager_frames == 3 and not step.buckets[(2, H, W)].ran_compiled
+    finally:
+        torch._dynamo.reset()

@@ -561,3 +561,6 @@ def test_serve_compile_flag_reaches_the_config_and_warm_up_logs_its_buckets(tiny
     assert seen == [(1, 42, 56), (4, 42, 56)]
     assert events and events[0][0] == "compile_warmup" and events[0][1]["mode"] == "default"
     assert [b["batch_size"] for b in events[0][1]["buckets"]] == [] and events[0][1]["seconds"] >= 0
+    from xstreamvggt.compile import compiled_step_of
+
+    assert compiled_step_of(server.model).sealed  # nothing compiles inside live frames

@@ -11,7 +11,9 @@ layers at 4); after `steady_state_frames` frames a bucket runs without recompili
 (tests/test_compile.py). On CUDA the mode is "reduce-overhead": batches of steady caches replay as CUDA
 graphs on bucket-owned slots whose tensors are static addresses (`graph_slots`), the frames before that
 run inductor's kernels without CUDA graphs; on CPU the mode is inductor's "default" (fused C++ kernels).
-`warm_up` pays the compiles once, e.g. at server start, with throw-away sessions.
+`warm_up` pays the compiles once, e.g. at server start, with throw-away sessions; `seal` then keeps
+compiles out of live frames (a compile of the 1B model's step takes minutes, bench/results/compile_time.md):
+what the warm-up did not compile runs eagerly.
 
 What CUDA graphs need from the steady state, and tests/test_compile.py checks on the CPU: the graph reads
 no count that changes every frame (cudagraph trees record a graph per distinct set of int inputs), so the
@@ -63,7 +65,13 @@ class Bucket:
     width: int
     frames: int = 0
     graph_frames: int = 0  # of `frames`, those replayed on the bucket's slots (`graph_slots`)
+    eager_frames: int = 0  # of `frames`, those run eagerly since the step was sealed (a bucket not warmed up)
     warmup_s: float | None = None
+
+    @property
+    def ran_compiled(self) -> bool:
+        """Whether a frame of this bucket went through the compiled step (a sealed step compiles no other)."""
+        return self.frames > self.eager_frames
 
 
 class CompiledStep:
@@ -99,6 +107,14 @@ class CompiledStep:
             self.slots = GraphSlots(lambda slot: mark_cache_buffers_static([slot]), max_slot_bytes)
             self._graphed = compiled(self.mode)
         self.buckets: dict[tuple[int, int, int], Bucket] = {}
+        self.sealed = False
+
+    def seal(self) -> None:
+        """Compile nothing more: buckets that have not run yet run eagerly (`model.step`), and the others
+        run their compiled graphs where the guards pass, else eagerly (a cache config or fill level the
+        warm-up did not see). For a server after its warm-up: a compile inside live frames would stall
+        every stream of the batch for as long as it takes."""
+        self.sealed = True
 
     def __call__(self, images: torch.Tensor, caches: Sequence[Any], return_tokens: bool = False,
                  dtype: torch.dtype = torch.float32) -> Any:
@@ -108,9 +124,23 @@ class CompiledStep:
         bucket = self.buckets.get((b, h, w))
         if bucket is None:
             bucket = self.buckets[(b, h, w)] = Bucket(b, h, w)
+            if self.sealed:
+                log.info("batch size %d at %dx%d was not warmed up: it runs eagerly (no compile in live frames)",
+                         b, h, w)
+        if self.sealed and not bucket.ran_compiled:
+            bucket.frames += 1
+            bucket.eager_frames += 1
+            return self.model.step(images, caches, dtype=dtype)
         if bucket.frames == 0:
             self.model.aggregator.prepare(h, w)  # RoPE tables built here, not inside the graph
         bucket.frames += 1
+        if self.sealed:
+            with torch.compiler.set_stance("eager_on_recompile"):
+                return self._step(bucket, images, caches, dtype)
+        return self._step(bucket, images, caches, dtype)
+
+    def _step(self, bucket: Bucket, images: torch.Tensor, caches: Sequence[Any], dtype: torch.dtype) -> Any:
+        h, w = images.shape[-2:]
         torch._dynamo.mark_static(images)  # the bucket's shape stays a constant of its graphs
         if self.slots is not None and self.slots.accepts((h, w), caches):
             try:
@@ -247,7 +277,8 @@ def _synchronize(device: torch.device) -> None:
 
 def warm_up_server(model: Any, cache_config: CacheConfig, frame_hw: tuple[int, int],
                    max_batch_size: int, max_slot_bytes: int | None = None) -> dict[str, Any]:
-    """Compile `model`'s step for batch sizes 1 and `max_batch_size` at `frame_hw` (H, W); returns the
+    """Compile `model`'s step for batch sizes 1 and `max_batch_size` at `frame_hw` (H, W), then seal it
+    (`CompiledStep.seal`: nothing compiles inside live frames, other buckets run eagerly); returns the
     fields of the server's `compile_warmup` log event (mode, per-bucket and total seconds).
     max_slot_bytes: what the server reserved for the CUDA-graph slots (`graph_slots`)."""
     compiled = compile_step(model, max_slot_bytes=max_slot_bytes)
@@ -255,6 +286,7 @@ def warm_up_server(model: Any, cache_config: CacheConfig, frame_hw: tuple[int, i
     shapes = sorted({(1, h, w), (max(1, max_batch_size), h, w)})
     t0 = time.perf_counter()
     buckets = compiled.warm_up(cache_config, shapes)
+    compiled.seal()
     return {"mode": compiled.mode, "seconds": round(time.perf_counter() - t0, 3),
             "buckets": [{"batch_size": b.batch_size, "height": b.height, "width": b.width,
                          "seconds": round(b.warmup_s or 0.0, 3)} for b in buckets]}
