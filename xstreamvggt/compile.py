@@ -24,6 +24,7 @@ output would be overwritten by the next replay).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
@@ -134,10 +135,8 @@ class CompiledStep:
         if bucket.frames == 0:
             self.model.aggregator.prepare(h, w)  # RoPE tables built here, not inside the graph
         bucket.frames += 1
-        if self.sealed:
-            with torch.compiler.set_stance("eager_on_recompile"):
-                return self._step(bucket, images, caches, dtype)
-        return self._step(bucket, images, caches, dtype)
+        with _eager_on_recompile() if self.sealed else contextlib.nullcontext():
+            return self._step(bucket, images, caches, dtype)
 
     def _step(self, bucket: Bucket, images: torch.Tensor, caches: Sequence[Any], dtype: torch.dtype) -> Any:
         h, w = images.shape[-2:]
@@ -261,6 +260,13 @@ def mark_cache_buffers_static(caches: Sequence[Any]) -> int:
             torch._dynamo.mark_static_address(t, guard=False)
             n += 1
     return n
+
+
+def _eager_on_recompile() -> contextlib.AbstractContextManager:
+    """torch's "eager_on_recompile" stance (torch >= 2.6; before, a nullcontext: a warmed bucket whose guards
+    fail may still compile)."""
+    set_stance = getattr(torch.compiler, "set_stance", None)
+    return contextlib.nullcontext() if set_stance is None else set_stance("eager_on_recompile")
 
 
 def _raise_recompile_limit(limit: int) -> None:
