@@ -89,7 +89,7 @@ def test_cache_buffers_are_marked_static_once(bits):
 
 
 @pytest.mark.slow  # a bucket's warm-up traces ~4 graphs
-@pytest.mark.parametrize("bits,batch", [(4, 2), (16, 1)], ids=["int4-b2", "16bit-b1"])
+@pytest.mark.parametrize("bits,batch", [(4, 2), (16, 1), (4, 4)], ids=["int4-b2", "16bit-b1", "int4-b4-vmapped"])
 def test_steady_state_graph_is_fit_for_cuda_graphs(bits, batch):
     """What CUDA graphs (mode "reduce-overhead") need from the steady state, checked on the CPU in the graph
     dynamo hands its backend:
@@ -390,5 +390,54 @@ def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
             elif batch == 1:
                 assert sum(calls) == ran  # guards failed: eagerly
         assert step.buckets[(2, H, W)].eager_frames == 3 and not step.buckets[(2, H, W)].ran_compiled
+    finally:
+        torch._dynamo.reset()
+
+
+@pytest.mark.slow  # three graphs traced
+def test_a_batch_of_four_runs_its_cache_code_once_in_the_graph():
+    """From `VMAP_MIN_BATCH` (4) streams the compiled step runs each layer's cache code as one vmapped pass,
+    as eager does, instead of once per stream: the graph of 4 steady sessions is smaller than the graph of
+    2 (which still runs them one by one), so big buckets compile in a fraction of the time. On the
+    CUDA-graph slots, outputs, cache state and counts equal eager's exactly (dynamo's graph run as it is;
+    AOT autograd's decompositions move the heads' outputs by an ulp at any batch size, and the INT4-b4
+    case of the CUDA-graph check above runs it)."""
+    from xstreamvggt.cache.batching import VMAP_MIN_BATCH
+    from xstreamvggt.compile import compile_step
+    from xstreamvggt.session import StreamingSession
+    from xstreamvggt.snapshot import restore, snapshot
+
+    assert VMAP_MIN_BATCH == 4
+    model = _model()
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    g = torch.Generator().manual_seed(0)
+    seed = StreamingSession(model, cache)
+    for _ in range(8):
+        seed.step(torch.rand(3, H, W, generator=g))
+    blob = snapshot(seed)
+    seed.close()
+    nodes: list[int] = []
+
+    def measuring_backend(gm, example_inputs):
+        nodes.append(len(gm.graph.nodes))
+        return gm.forward
+
+    torch._dynamo.reset()
+    step = compile_step(model, backend=measuring_backend, graph_slots=True)
+    try:
+        for b in (1, 2):
+            step(torch.rand(b, 3, H, W, generator=g), [restore(model, blob)._live_cache() for _ in range(b)])
+        mine = [restore(model, blob)._live_cache() for _ in range(4)]
+        ref = [restore(model, blob)._live_cache() for _ in range(4)]
+        for _ in range(3):
+            frames = torch.rand(4, 3, H, W, generator=g)
+            got = step(frames, mine)
+            want = model.step(frames, ref)
+            for name in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc"):
+                assert torch.equal(getattr(got, name), getattr(want, name)), name
+        assert step.buckets[(4, H, W)].graph_frames == 3 and len(nodes) == 3  # on the slots, one graph
+        assert nodes[2] < nodes[1], nodes  # 4 sessions' graph smaller than 2 sessions' (one by one)
+        for m, r in zip(mine, ref, strict=True):
+            _assert_same(_state(m), _state(r))
     finally:
         torch._dynamo.reset()

@@ -23,7 +23,9 @@ The result is bit-identical to B separate updates: the cache ops are gathers, sc
 bookkeeping and elementwise quantization, and none of them changes with a batch dim. The per-stream code
 must therefore use out-of-place ops on tensors it creates (`torch.zeros(M).scatter_add(...)`, not
 `scatter_add_`): vmap cannot write a batched result into an unbatched tensor. Under `torch.compile`
-the streams run one by one (the compiler fuses their ops anyway).
+the same pass is traced into the graph (from `VMAP_MIN_BATCH` streams: `layer._batched`), so the graph
+holds the cache code once for the batch, not once per stream; step 3 writes every stream's tensors in
+place, as CUDA graphs need.
 """
 
 from __future__ import annotations

@@ -7,9 +7,19 @@ from collections.abc import Callable, Hashable
 import torch
 from torch import Tensor
 
+from . import batching
 from .base import FrameCounter, LayerCache
 from .policy import Policy, PruneRecord
 from .storage import Storage
+
+
+def _batched(streams: int) -> bool:
+    """Whether a layer's streams run their cache steps as one batched pass. Eagerly from 2 on (fewer ops to
+    launch). Under torch.compile from `batching.VMAP_MIN_BATCH` on, where the storages' vmapped pass puts
+    the cache code into the graph once for the batch instead of once per stream: the graph, and its
+    compile time, then grow far less with the batch (bench/results/compile_time.md). Below that the
+    streams run one by one, which the compiler fuses anyway."""
+    return streams >= (batching.VMAP_MIN_BATCH if torch.compiler.is_compiling() else 2)
 
 
 class PolicyCache(LayerCache):
@@ -43,10 +53,10 @@ class PolicyCache(LayerCache):
 
     @classmethod
     def update_batch(cls, caches, k, v):
-        """In eager mode, streams whose storages have one `window_key` and whose policies one bound read
-        their windows as one batched pass (`Storage.window_batch`); otherwise one by one."""
+        """Streams whose storages have one `window_key` and whose policies one bound read their windows as
+        one batched pass (`Storage.window_batch`), where `_batched`; otherwise one by one."""
         n = k.shape[2]
-        if len(caches) >= 2 and not torch.compiler.is_compiling():
+        if _batched(len(caches)):
             keys = {c.storage.window_key(n) for c in caches}
             bounds = {c.policy.max_stored(n) for c in caches}
             if len(keys) == 1 and None not in keys and len(bounds) == 1 and all(c._n is None for c in caches):
@@ -78,11 +88,10 @@ class PolicyCache(LayerCache):
 
     @classmethod
     def after_attention_batch(cls, caches, qs):
-        """In eager mode: policies of one `batch_key` select as one pass (`Policy.select_batch`), then
+        """Where `_batched`: policies of one `batch_key` select as one pass (`Policy.select_batch`), then
         storages of equal `batch_key` that keep the same number of rows commit as one batched pass
-        (`Storage.commit_batch`). Under `torch.compile` the streams run one by one: the compiler fuses
-        them anyway."""
-        if len(caches) < 2 or torch.compiler.is_compiling():
+        (`Storage.commit_batch`); otherwise the streams run one by one."""
+        if not _batched(len(caches)):
             return super().after_attention_batch(caches, qs)
         sizes = [c._finish_update() for c in caches]
         keeps: list[Tensor | None] = [None] * len(caches)
