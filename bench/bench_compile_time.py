@@ -9,7 +9,7 @@ dynamo hands its backend (FX nodes, inputs). The backend is `aot_eager` (dynamo 
 capture, without inductor's kernel generation, which on a GPU comes on top, with Triton's compiles).
 Writes bench/results/compile_time.md.
 
-    .venv/bin/python bench/bench_compile_time.py [--preset streamvggt-1b] [--batch 1,2,4] [--backend aot_eager]
+    .venv/bin/python bench/bench_compile_time.py [--preset streamvggt-1b] [--batch 1,2,4,8] [--backend aot_eager]
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ sys.path.insert(0, str(BENCH))
 sys.path.insert(0, str(BENCH / "gpu"))
 from bench_gpu import SMOKE_PLAN, prefill  # noqa: E402
 
+from xstreamvggt.cache.batching import VMAP_MIN_BATCH  # noqa: E402
 from xstreamvggt.compile import compile_step  # noqa: E402
 from xstreamvggt.session import step_sessions  # noqa: E402
 from xstreamvggt.snapshot import restore  # noqa: E402
@@ -37,31 +38,46 @@ from _report import table, write  # noqa: E402
 STEADY = 2  # frames after the compiling one
 
 
+def _growth(rows: list[tuple[int, int]]) -> float | None:
+    """FX nodes per further session between the first and last of `rows` ((sessions, nodes)), if two."""
+    if len(rows) < 2:
+        return None
+    (b0, n0), (b1, n1) = rows[0], rows[-1]
+    return (n1 - n0) / (b1 - b0)
+
+
 def reading(rows: list[list], model) -> str:
-    """What the table says: the graph's growth per session, and what it means for bigger batches."""
+    """What the table says: how the graph grows per session, one by one and vmapped, and what it means for
+    bigger batches."""
     sized = [(r[0], r[4]) for r in rows if isinstance(r[4], int)]
-    if len(sized) < 2:
-        return ""
-    (b0, n0), (b1, n1) = sized[0], sized[-1]
-    per_session = (n1 - n0) / (b1 - b0)
+    one_by_one = _growth([r for r in sized if r[0] < VMAP_MIN_BATCH])
+    vmapped_rows = [r for r in sized if r[0] >= VMAP_MIN_BATCH]
+    vmapped = _growth(vmapped_rows)
     cfg = model.cfg
     layers = cfg.aggregator.depth + (cfg.camera_head.trunk_depth if cfg.camera_head is not None else 0)
-    at = {b: round(n0 + per_session * (b - b0)) for b in (8, 32)}
-    return f"""
-Reading it: the graph grows by about {per_session:,.0f} FX nodes per session of the batch: the cache code of
-its {layers} cache layers runs once per session inside the graph (`cache/batching.py`: under torch.compile
-the streams run one by one), the model's layers once for the batch. Continued in a straight line, 8
-sessions make about {at[8]:,} nodes and 32 about {at[32]:,}. Inductor's lowering and code generation come
-on top of this capture, and on a GPU Triton's kernel compiles (in parallel, and shared between identical
-kernels). So `serve --compile` pays minutes per warmed bucket on the 1B model, and seals the step after
-its warm-up (docs/model.md); `bench/gpu/run.sh` spends its budget in the compile rows (bench/gpu/README.md).
+    parts = []
+    if one_by_one is not None:
+        parts.append(f"Below {VMAP_MIN_BATCH} sessions the cache code of the {layers} cache layers runs once per "
+                     f"session inside the graph: about {one_by_one:,.0f} FX nodes per further session.")
+    if vmapped is not None:
+        b, n = vmapped_rows[-1]
+        parts.append(f"From {VMAP_MIN_BATCH} on it runs once for the batch, vmapped as in eager mode "
+                     f"(`cache/layer.py` `_batched`): about {vmapped:,.0f} nodes per further session (stacking "
+                     f"each session's state and writing it back), so 32 sessions would make about "
+                     f"{n + vmapped * (32 - b):,.0f}.")
+    if not parts:
+        return ""
+    return "\nReading it: " + " ".join(parts) + """ Inductor's lowering and code generation come on top of
+this capture, and on a GPU Triton's kernel compiles (in parallel, and shared between identical kernels).
+So `serve --compile` pays minutes per warmed bucket on the 1B model, and seals the step after its warm-up
+(docs/model.md); `bench/gpu/run.sh` spends most of its budget in the compile rows (bench/gpu/README.md).
 """
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="streamvggt-1b")
-    p.add_argument("--batch", default="1,2,4", help="batch sizes, e.g. 1,2,4")
+    p.add_argument("--batch", default="1,2,4,8", help="batch sizes, e.g. 1,2,4,8")
     p.add_argument("--backend", default="aot_eager")
     args = p.parse_args(argv)
     batches = [int(b) for b in args.batch.split(",")]
