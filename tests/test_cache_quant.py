@@ -73,6 +73,24 @@ def test_quantize_scale_rounded_up_to_fp16():
     assert float(scale) >= 1.2345678 / 15  # the range still fits the codes
 
 
+def test_next_up_is_the_next_float16_for_every_positive_normal_one():
+    """The scale's round-up in arithmetic equals the next bit pattern for all 30,720 positive normal
+    float16 values (65504 goes to inf, as the bit pattern does)."""
+    pattern = torch.arange(0x0400, 0x7C00, dtype=torch.int32).to(torch.int16)
+    got = quant.next_up(pattern.view(torch.float16))
+    assert torch.equal(got.view(torch.int16), pattern + 1)
+
+
+def test_quantize_runs_under_vmap_as_one_by_one():
+    """The vmapped cache pass quantizes (cache/batching.py): vmap must not meet an op it has no rule for
+    (torch 2.11 has none for `view(dtype)`), and the result is the per-row one."""
+    x = torch.randn(4, 3, 8, 16, generator=torch.Generator().manual_seed(0))
+    batched = torch.func.vmap(lambda t: quant.quantize(t, 4, dim=-1))(x)
+    for b in range(4):
+        for got, want in zip(batched, quant.quantize(x[b], 4, dim=-1), strict=True):
+            assert torch.equal(got[b], want)
+
+
 def test_quantize_constant_group_keeps_a_normal_scale():
     x = torch.zeros(1, 64, 4)
     codes, scale, zero = quant.quantize(x, 4, dim=1)
