@@ -57,19 +57,20 @@ def scale_zero(lo: Tensor, hi: Tensor, bits: int, clamp_zero: bool = False) -> t
     scale = ((hi - lo) / levels).clamp_min(_FP16_MIN_SCALE)
     scale16 = scale.half()
     # round up to the next representable float16 where the cast rounded down
-    low = scale16.float() < scale
-    scale16 = torch.where(low, next_up(scale16), scale16)
+    held = scale16.float()
+    scale16 = torch.where(held < scale, next_up(held), scale16)
     zero = torch.round(-lo / scale16.float())
     zero = zero.clamp(0, levels) if clamp_zero else zero.clamp(-_ZERO_LIMIT, _ZERO_LIMIT)
     return scale16, zero.half()
 
 
 def next_up(x: Tensor) -> Tensor:
-    """The next float16 above each positive normal float16 of `x` (65504: inf), as the next bit pattern
-    would be, but in arithmetic: vmap has no rule for reinterpreting bits (`view(dtype)`) in every torch
-    version (2.11: none), and the vmapped cache pass quantizes. x (1 + 3 * 2^-12) lies 0.75 to 1.5 float16
-    steps above x (the step at x is x's exponent's 2^-10), computed exactly enough in float32, so the cast
-    rounds it to the next step (also across a power of two, where the step doubles)."""
+    """The next float16 above each positive normal float16 value of `x` (float16, or float32 holding such
+    values; 65504: inf), as the next bit pattern would be, but in arithmetic: vmap has no rule for
+    reinterpreting bits (`view(dtype)`) in every torch version (2.11: none), and the vmapped cache pass
+    quantizes. x (1 + 3 * 2^-12) lies 0.75 to 1.5 float16 steps above x (the step at x is x's exponent's
+    2^-10), computed exactly enough in float32, so the cast rounds it to the next step (also across a
+    power of two, where the step doubles)."""
     return (x.float() * (1.0 + 3.0 * 2.0 ** -12)).half()
 
 
