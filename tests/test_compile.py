@@ -165,6 +165,23 @@ def test_steady_state_graph_is_fit_for_cuda_graphs(bits, batch):
         torch._dynamo.reset()
 
 
+def _steady_snapshot():
+    """The test model, a snapshot of one INT4 session streamed to its steady state (8 frames), and the
+    generator that made its frames (for the test's own)."""
+    from xstreamvggt.session import StreamingSession
+    from xstreamvggt.snapshot import snapshot
+
+    model = _model()
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    g = torch.Generator().manual_seed(0)
+    seed = StreamingSession(model, cache)
+    for _ in range(8):
+        seed.step(torch.rand(3, H, W, generator=g))
+    blob = snapshot(seed)
+    seed.close()
+    return model, blob, g
+
+
 def _state(cache):
     """Every state tensor and count of a stream cache and its last prunes, for comparing two of them."""
     out = [cache.frames_seen]
@@ -317,17 +334,10 @@ def test_a_bucket_compiles_its_slot_graph_once_from_restored_sessions():
     must not fill such a cache inside the graph: dynamo would guard on it, and the second frame would
     compile the whole step again (on the 1B model a minute or more). One graph serves every frame."""
     from xstreamvggt.compile import compile_step
-    from xstreamvggt.session import StreamingSession, step_sessions
-    from xstreamvggt.snapshot import restore, snapshot
+    from xstreamvggt.session import step_sessions
+    from xstreamvggt.snapshot import restore
 
-    model = _model()
-    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
-    g = torch.Generator().manual_seed(0)
-    seed = StreamingSession(model, cache)
-    for _ in range(8):
-        seed.step(torch.rand(3, H, W, generator=g))
-    blob = snapshot(seed)
-    seed.close()
+    model, blob, g = _steady_snapshot()
     graphs: list = []
 
     def counting_backend(gm, example_inputs):
@@ -406,18 +416,10 @@ def test_a_batch_of_four_runs_its_cache_code_once_in_the_graph():
     case of the CUDA-graph check above runs it)."""
     from xstreamvggt.cache.batching import VMAP_MIN_BATCH
     from xstreamvggt.compile import compile_step
-    from xstreamvggt.session import StreamingSession
-    from xstreamvggt.snapshot import restore, snapshot
+    from xstreamvggt.snapshot import restore
 
     assert VMAP_MIN_BATCH == 4
-    model = _model()
-    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
-    g = torch.Generator().manual_seed(0)
-    seed = StreamingSession(model, cache)
-    for _ in range(8):
-        seed.step(torch.rand(3, H, W, generator=g))
-    blob = snapshot(seed)
-    seed.close()
+    model, blob, g = _steady_snapshot()
     nodes: list[int] = []
 
     def measuring_backend(gm, example_inputs):
