@@ -13,7 +13,6 @@ import pytest
 import torch
 
 from xstreamvggt.cache import CacheConfig, build_stream_cache
-from xstreamvggt.cache.layer import VMAP_IN_GRAPH
 from xstreamvggt.config import ModelConfig
 from xstreamvggt.model.streamvggt import stream_step
 
@@ -406,7 +405,6 @@ def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
 
 
 @pytest.mark.slow  # three graphs traced
-@pytest.mark.skipif(not VMAP_IN_GRAPH, reason="this torch cannot trace the vmapped cache pass into one graph (cache/layer.py)")
 def test_a_batch_of_four_runs_its_cache_code_once_in_the_graph():
     """From `VMAP_MIN_BATCH` (4) streams the compiled step runs each layer's cache code as one vmapped pass,
     as eager does, instead of once per stream: the graph of 4 steady sessions is smaller than the graph of

@@ -11,8 +11,8 @@ same shapes and sizes (bounded caches at steady state always do) and there are a
 `VMAP_MIN_BATCH` of them, `batched_update` runs the code once for all of them:
 
 1. their state tensors are stacked along a new leading dim (one op per tensor);
-2. the update runs once, under `torch.func.vmap`, on a scratch copy of the first storage whose tensors
-   are the per-stream slices, so every op dispatches once for the batch;
+2. the update runs once, under `torch.func.vmap`, on the first storage, its tensors swapped for the
+   per-stream slices for the duration, so every op dispatches once for the batch;
 3. the results are copied back into each storage's own tensors (one multi-tensor copy), so the
    allocations, and the bytes the budget counts, stay each stream's own. The stack is scratch of one
    layer for the duration of the update.
@@ -30,7 +30,6 @@ place, as CUDA graphs need.
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
@@ -50,43 +49,50 @@ R = TypeVar("R")
 
 
 def _vmapped(objs: Sequence[T], names: Sequence[str], fn: Callable[..., R],
-             args: Sequence[Tensor]) -> tuple[T, tuple[Tensor, ...], R]:
-    """`fn(scratch, *args_b)` under vmap, the scratch's `names` being the stacked objects' tensors:
-    returns the scratch, its tensors after `fn` and `fn`'s result, both batched `[B, ...]`."""
-    scratch = copy.copy(objs[0])
+             args: Sequence[Tensor]) -> tuple[tuple[Tensor, ...], R]:
+    """`fn(objs[0], *args_b)` under vmap, `objs[0]`'s tensors `names` being, for the duration, the per-stream
+    slices of all the objects' stacked tensors: returns those tensors after `fn` and `fn`'s result, both
+    batched `[B, ...]`. `objs[0]` gets its own tensors back (also if `fn` raises); its other attributes keep
+    what `fn` set. No scratch copy of the object: dynamo does not trace `copy.copy` (torch 2.11 breaks the
+    graph there) and cannot list the attributes of an object the step has already changed."""
+    first = objs[0]
+    own = [getattr(first, n) for n in names]
 
     def one(tensors: list[Tensor], xs: list[Tensor]) -> tuple[tuple[Tensor, ...], Any]:
         for n, t in zip(names, tensors, strict=True):
-            setattr(scratch, n, t)
-        result = fn(scratch, *xs)
+            setattr(first, n, t)
+        result = fn(first, *xs)
         # vmap returns tensors only: an update's None travels as an empty tuple
-        return tuple(getattr(scratch, n) for n in names), (() if result is None else result)
+        return tuple(getattr(first, n) for n in names), (() if result is None else result)
 
-    # autocast off: the cache code casts explicitly, and autocast refuses to stack float16 scales under bfloat16
-    with torch.autocast(getattr(objs[0], names[0]).device.type, enabled=False):
-        stacked = [torch.stack([getattr(o, n) for o in objs]) for n in names]
-        state, result = torch.func.vmap(one)(stacked, list(args))
-    for n in names:
-        setattr(scratch, n, getattr(objs[0], n))  # the scratch must not keep the stack alive
-    return scratch, state, result
+    try:
+        # autocast off: the cache code casts explicitly, and autocast refuses to stack float16 scales under bfloat16
+        with torch.autocast(own[0].device.type, enabled=False):
+            stacked = [torch.stack([getattr(o, n) for o in objs]) for n in names]
+            state, result = torch.func.vmap(one)(stacked, list(args))
+    finally:
+        for n, t in zip(names, own, strict=True):
+            setattr(first, n, t)  # and the object does not keep the stack alive
+    return state, result
 
 
 def batched_read(objs: Sequence[T], names: Sequence[str], fn: Callable[[T], R]) -> R:
     """`fn(obj)` for every `obj` of `objs` as one vmapped pass; `fn` reads the tensors `names` (and must
     not change them) and returns tensors, here stacked `[B, ...]` (row b: objs[b])."""
-    return _vmapped(objs, names, fn, [])[2]
+    return _vmapped(objs, names, fn, [])[1]
 
 
 def batched_update(objs: Sequence[T], names: Sequence[str], fn: Callable[..., None],
-                   args: Sequence[Tensor]) -> T:
+                   args: Sequence[Tensor]) -> None:
     """Run `fn(obj, *args_b)` for every `obj` of `objs` as one vmapped pass.
 
     names: the tensor attributes `fn` reads and writes (it may rebind them, at the same shape and dtype).
     args: tensors `[B, ...]`, row b for objs[b]. Every object must hold tensors of the same shapes
-    under `names` and the same Python-side state (`fn` runs once, on a copy of `objs[0]`). Returns
-    that copy after the update: its non-tensor attributes are what every object's become.
+    under `names` and the same Python-side state: `fn` runs once, on `objs[0]`, so afterwards the
+    non-tensor attributes it changes are `objs[0]`'s, what every object's must become (the caller
+    copies them). Each object's tensors `names` are written in place.
     """
-    scratch, out, _ = _vmapped(objs, names, fn, args)
+    out, _ = _vmapped(objs, names, fn, args)
     dst, src = [], []
     for n, new in zip(names, out, strict=True):
         for o, row in zip(objs, new.unbind(0), strict=True):
@@ -97,7 +103,6 @@ def batched_update(objs: Sequence[T], names: Sequence[str], fn: Callable[..., No
             dst.append(old)
             src.append(row)
     torch._foreach_copy_(dst, src)
-    return scratch
 
 
 def stack_windows(windows: Sequence[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor, Tensor | None]:

@@ -12,21 +12,16 @@ from .base import FrameCounter, LayerCache
 from .policy import Policy, PruneRecord
 from .storage import Storage
 
-# Whether dynamo traces the storages' vmapped pass into one graph: torch 2.13 does; torch 2.11 (the GPU
-# image's) breaks it into many (18 graphs for one step of 4 sessions), so there the streams stay one by
-# one under torch.compile.
-VMAP_IN_GRAPH = tuple(int(p) for p in torch.__version__.split("+")[0].split(".")[:2]) >= (2, 13)
-
 
 def _batched(streams: int) -> bool:
     """Whether a layer's streams run their cache steps as one batched pass. Eagerly from 2 on (fewer ops to
-    launch). Under torch.compile from `batching.VMAP_MIN_BATCH` on (where `VMAP_IN_GRAPH`), where the
+    launch). Under torch.compile from `batching.VMAP_MIN_BATCH` on, where the
     storages' vmapped pass puts the cache code into the graph once for the batch instead of once per
     stream: the graph, and its compile time, then grow far less with the batch
     (bench/results/compile_time.md). Otherwise the streams run one by one, which the compiler fuses."""
     if not torch.compiler.is_compiling():
         return streams >= 2
-    return VMAP_IN_GRAPH and streams >= batching.VMAP_MIN_BATCH
+    return streams >= batching.VMAP_MIN_BATCH
 
 
 class PolicyCache(LayerCache):

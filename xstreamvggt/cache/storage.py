@@ -648,9 +648,9 @@ class PackedStorage(Storage):
         def store(s: PackedStorage, k: Tensor, v: Tensor, *keep: Tensor) -> None:
             s._store(keep[0] if keep else None, k, v, merge)
 
-        done = batched_update(storages, names, store, args)
+        batched_update(storages, names, store, args)
         for s in storages:
-            s.num_tokens = done.num_tokens
+            s.num_tokens = first.num_tokens  # `_store` ran once, on the first
             s._stored_count.add(first._n)
             s._publish_counters()  # `ctr` was written in place
             s._release()
