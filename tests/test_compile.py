@@ -89,7 +89,7 @@ def test_cache_buffers_are_marked_static_once(bits):
 
 
 @pytest.mark.slow  # a bucket's warm-up traces ~4 graphs
-@pytest.mark.parametrize("bits,batch", [(4, 2), (16, 1), (4, 4)], ids=["int4-b2", "16bit-b1", "int4-b4-vmapped"])
+@pytest.mark.parametrize("bits,batch", [(4, 2), (16, 1), (4, 4)], ids=["int4-b2-vmapped", "16bit-b1", "int4-b4-vmapped"])
 def test_steady_state_graph_is_fit_for_cuda_graphs(bits, batch):
     """What CUDA graphs (mode "reduce-overhead") need from the steady state, checked on the CPU in the graph
     dynamo hands its backend:
@@ -404,19 +404,19 @@ def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
         torch._dynamo.reset()
 
 
-@pytest.mark.slow  # three graphs traced
-def test_a_batch_of_four_runs_its_cache_code_once_in_the_graph():
-    """From `VMAP_MIN_BATCH` (4) streams the compiled step runs each layer's cache code as one vmapped pass,
-    as eager does, instead of once per stream: the graph of 4 steady sessions is smaller than the graph of
-    2 (which still runs them one by one), so big buckets compile in a fraction of the time. On the
-    CUDA-graph slots, outputs, cache state and counts equal eager's exactly (dynamo's graph run as it is;
-    AOT autograd's decompositions move the heads' outputs by an ulp at any batch size, and the INT4-b4
-    case of the CUDA-graph check above runs it)."""
-    from xstreamvggt.cache.batching import VMAP_MIN_BATCH
-    from xstreamvggt.compile import compile_step
+@pytest.mark.slow  # four graphs traced
+def test_a_batch_runs_its_cache_code_once_in_the_graph(monkeypatch):
+    """From 2 streams on the compiled step runs each layer's cache code as one vmapped pass
+    (`batching.vmapped`), as eager does from 4, instead of once per stream: the graph of 2 steady sessions
+    is smaller than the same graph with the streams one by one, so big buckets compile in a fraction of the
+    time. On the CUDA-graph slots, outputs, cache state and counts equal eager's exactly, at 2 (where eager
+    runs the streams one by one) and at 4 (where eager vmaps too): dynamo's graph run as it is; AOT
+    autograd's decompositions move the heads' outputs by an ulp at any batch size, and the INT4-b4 case of
+    the CUDA-graph check above runs it."""
+    from xstreamvggt.cache import batching
+    from xstreamvggt.compile import compile_step, compiled_step_of, uncompile
     from xstreamvggt.snapshot import restore
 
-    assert VMAP_MIN_BATCH == 4
     model, blob, g = _steady_snapshot()
     nodes: list[int] = []
 
@@ -427,19 +427,30 @@ def test_a_batch_of_four_runs_its_cache_code_once_in_the_graph():
     torch._dynamo.reset()
     step = compile_step(model, backend=measuring_backend, graph_slots=True)
     try:
-        for b in (1, 2):
-            step(torch.rand(b, 3, H, W, generator=g), [restore(model, blob)._live_cache() for _ in range(b)])
-        mine = [restore(model, blob)._live_cache() for _ in range(4)]
-        ref = [restore(model, blob)._live_cache() for _ in range(4)]
-        for _ in range(3):
-            frames = torch.rand(4, 3, H, W, generator=g)
-            got = step(frames, mine)
-            want = model.step(frames, ref)
-            for name in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc"):
-                assert torch.equal(getattr(got, name), getattr(want, name)), name
-        assert step.buckets[(4, H, W)].graph_frames == 3 and len(nodes) == 3  # on the slots, one graph
-        assert nodes[2] < nodes[1], nodes  # 4 sessions' graph smaller than 2 sessions' (one by one)
-        for m, r in zip(mine, ref, strict=True):
-            _assert_same(_state(m), _state(r))
+        step(torch.rand(1, 3, H, W, generator=g), [restore(model, blob)._live_cache()])
+        for b in (2, 4):
+            mine = [restore(model, blob)._live_cache() for _ in range(b)]
+            ref = [restore(model, blob)._live_cache() for _ in range(b)]
+            for _ in range(3):
+                frames = torch.rand(b, 3, H, W, generator=g)
+                got = step(frames, mine)
+                want = model.step(frames, ref)
+                for name in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc"):
+                    assert torch.equal(getattr(got, name), getattr(want, name)), (b, name)
+            assert step.buckets[(b, H, W)].graph_frames == 3  # on the slots
+            for m, r in zip(mine, ref, strict=True):
+                _assert_same(_state(m), _state(r))
+        assert len(nodes) == 3, nodes  # one graph per bucket
+
+        torch._dynamo.reset()
+        uncompile(model)
+        assert compiled_step_of(model) is None
+        monkeypatch.setattr(batching, "vmapped", lambda streams: False)  # every stream's cache code on its own
+        one_by_one = compile_step(model, backend=measuring_backend, graph_slots=True)
+        assert one_by_one is not step
+        one_by_one(torch.rand(2, 3, H, W, generator=g), [restore(model, blob)._live_cache() for _ in range(2)])
+        assert len(nodes) == 4 and one_by_one.buckets[(2, H, W)].graph_frames == 1
+        assert nodes[1] < nodes[3], nodes  # 2 sessions vmapped: a smaller graph than one by one
+        assert nodes[2] < nodes[3], nodes  # and 4 vmapped still smaller than 2 one by one
     finally:
         torch._dynamo.reset()

@@ -219,6 +219,13 @@ def compile_step(model: Any, mode: str | None = None, backend: str = "inductor",
     return compiled
 
 
+def uncompile(model: Any) -> None:
+    """Drop the model's `CompiledStep`, its graphs' buckets and CUDA-graph slots with it: `step_sessions` runs
+    eagerly again until `compile_step` makes a new one (dynamo's own code cache is `torch._dynamo.reset()`'s)."""
+    if getattr(model, _ATTR, None) is not None:
+        object.__delattr__(model, _ATTR)
+
+
 def compiled_step_of(model: Any) -> CompiledStep | None:
     """The model's `CompiledStep`, or None if `compile_step` was never called for it."""
     return getattr(model, _ATTR, None)

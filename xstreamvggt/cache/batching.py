@@ -8,7 +8,7 @@ The packed cache code (window dequantization, eviction, appends, key-group merge
 layer of one stream, a few hundred small ops; in a batch of B sessions every layer would run it B times,
 which in eager mode on a GPU is launch-bound and grows with B. When the B storages of a layer have the
 same shapes and sizes (bounded caches at steady state always do) and there are at least
-`VMAP_MIN_BATCH` of them, `batched_update` runs the code once for all of them:
+`VMAP_MIN_BATCH` of them (`vmapped`), `batched_update` runs the code once for all of them:
 
 1. their state tensors are stacked along a new leading dim (one op per tensor);
 2. the update runs once, under `torch.func.vmap`, on the first storage, its tensors swapped for the
@@ -23,7 +23,7 @@ The result is bit-identical to B separate updates: the cache ops are gathers, sc
 bookkeeping and elementwise quantization, and none of them changes with a batch dim. The per-stream code
 must therefore use out-of-place ops on tensors it creates (`torch.zeros(M).scatter_add(...)`, not
 `scatter_add_`): vmap cannot write a batched result into an unbatched tensor. Under `torch.compile`
-the same pass is traced into the graph (from `VMAP_MIN_BATCH` streams: `layer._batched`), so the graph
+the same pass is traced into the graph, from 2 streams on (`vmapped`), so the graph
 holds the cache code once for the batch, not once per stream; step 3 writes every stream's tensors in
 place, as CUDA graphs need.
 """
@@ -39,10 +39,18 @@ from torch import Tensor
 
 from .base import LayerCache
 
-# Fewest streams a vmapped pass is used for. vmap dispatches each op with more overhead than a plain op,
-# so for 2 or 3 streams their plain passes one after another cost less (bench/results/cache_batching.md:
+# Fewest streams an eager vmapped pass is used for. vmap dispatches each op with more overhead than a plain
+# op, so for 2 or 3 streams their plain passes one after another cost less (bench/results/cache_batching.md:
 # on a CPU, vmapped from 2 INT4 sessions on: 0.82-0.86x the speed at 2, 1.01x at 4, 1.10-1.20x at 8).
 VMAP_MIN_BATCH = 4
+
+
+def vmapped(streams: int) -> bool:
+    """Whether `streams` storages of one layout run their cache code as one vmapped pass. Eagerly from
+    `VMAP_MIN_BATCH` on. Under torch.compile from 2 on: vmap's dispatch cost is paid once, when the pass is
+    traced, and the graph then holds the cache code once for the batch instead of once per stream, so it
+    and its compile time grow far less with the batch (bench/results/compile_time.md)."""
+    return streams >= (2 if torch.compiler.is_compiling() else VMAP_MIN_BATCH)
 
 T = TypeVar("T")
 R = TypeVar("R")

@@ -7,21 +7,16 @@ from collections.abc import Callable, Hashable
 import torch
 from torch import Tensor
 
-from . import batching
 from .base import FrameCounter, LayerCache
 from .policy import Policy, PruneRecord
 from .storage import Storage
 
 
 def _batched(streams: int) -> bool:
-    """Whether a layer's streams run their cache steps as one batched pass. Eagerly from 2 on (fewer ops to
-    launch). Under torch.compile from `batching.VMAP_MIN_BATCH` on, where the
-    storages' vmapped pass puts the cache code into the graph once for the batch instead of once per
-    stream: the graph, and its compile time, then grow far less with the batch
-    (bench/results/compile_time.md). Otherwise the streams run one by one, which the compiler fuses."""
-    if not torch.compiler.is_compiling():
-        return streams >= 2
-    return streams >= batching.VMAP_MIN_BATCH
+    """Whether a layer's streams run their cache steps as batched passes (policies selecting together, storages
+    of one layout reading and committing together, `batching.vmapped` deciding how): from 2 streams on, eagerly
+    (fewer ops to launch) and under torch.compile (the cache code in the graph once for the batch)."""
+    return streams >= 2
 
 
 class PolicyCache(LayerCache):

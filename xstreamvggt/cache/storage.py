@@ -526,8 +526,8 @@ class PackedStorage(Storage):
         """`window` of several streams of one `window_key` (`k`, `v` `[B, H, N, D]`, row b for storages[b])
         as one vmapped read: `(K, V)` `[B, H, T + N, D]`, bit-identical to the B windows stacked. The
         windows are rows of that batch tensor instead of each stream's workspace, so attention reads them
-        without another copy. Fewer than `VMAP_MIN_BATCH` streams read one by one."""
-        if len(storages) < batching.VMAP_MIN_BATCH:
+        without another copy. Where `batching.vmapped` says no, the streams read one by one."""
+        if not batching.vmapped(len(storages)):
             return super().window_batch(storages, k, v, bound)
         _, h, n, d = k.shape
         t = [s._prepare(h, n, d, bound) for s in storages][0]
@@ -633,8 +633,8 @@ class PackedStorage(Storage):
     @classmethod
     def commit_batch(cls, storages, keeps):
         """The streams' updates as one vmapped `_store` (`batching.batched_update`): the ops dispatch once
-        for the batch; bit-identical to committing them one by one, which fewer than `VMAP_MIN_BATCH` do."""
-        if len(storages) < batching.VMAP_MIN_BATCH:
+        for the batch; bit-identical to committing them one by one, which they do where `batching.vmapped` says no."""
+        if not batching.vmapped(len(storages)):
             return super().commit_batch(storages, keeps)
         first = storages[0]
         names = [n for n in cls.TENSORS if getattr(first, n) is not None]
