@@ -33,7 +33,10 @@ KeysFn = Callable[[], Tensor]
 
 def _rows_of_one_tensor(rows: Sequence[Tensor]) -> Tensor | None:
     """The `[B, ...]` tensor whose rows 0..B-1 are exactly `rows` (`[1, ...]` views, as a batched window
-    read gives), or None when they are not (then stacking them would copy)."""
+    read gives), or None when they are not (then stacking them would copy). None under torch.compile:
+    dynamo cannot compare data pointers there (a graph break), and the compiler may fuse the stack away."""
+    if torch.compiler.is_compiling():
+        return None
     base = rows[0]._base
     if len(rows) < 2 or base is None or base.shape[0] != len(rows):
         return None
