@@ -62,7 +62,7 @@ def reading(rows: list[list], model) -> str:
                      f"vmapped (`cache/batching.py` `vmapped`): about {vmapped:,.0f} FX nodes per further session "
                      f"(stacking each session's state and writing it back), so 32 sessions would make about "
                      f"{n + vmapped * (32 - b):,.0f}.")
-    one = sized.get((1, VMAPPED))
+    one = next((v for (b, _), v in sized.items() if b == 1), None)  # one session: nothing to batch ("-")
     for (b, how), (n, t) in sorted(sized.items()):
         mine = sized.get((b, VMAPPED))
         if how != ONE_BY_ONE or mine is None:

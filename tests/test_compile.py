@@ -408,8 +408,8 @@ def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
 def test_a_batch_runs_its_cache_code_once_in_the_graph(monkeypatch):
     """From 2 streams on the compiled step runs each layer's cache code as one vmapped pass
     (`batching.vmapped`), as eager does from 4, instead of once per stream: the graph of 2 steady sessions
-    is smaller than the same graph with the streams one by one, so big buckets compile in a fraction of the
-    time. On the CUDA-graph slots, outputs, cache state and counts equal eager's exactly, at 2 (where eager
+    is smaller than the same graph with the streams one by one, and grows far less with the batch
+    (bench/results/compile_time.md). On the CUDA-graph slots, outputs, cache state and counts equal eager's exactly, at 2 (where eager
     runs the streams one by one) and at 4 (where eager vmaps too): dynamo's graph run as it is; AOT
     autograd's decompositions move the heads' outputs by an ulp at any batch size, and the INT4-b4 case of
     the CUDA-graph check above runs it."""
