@@ -119,13 +119,14 @@ Reading it:
   table; `cache/lagged.py`). That is about half of an INT4 layer's bookkeeping. It is skipped on every update
   at the tiny and full-size-token rows (tables far from full). At the mid rows (G = 64 against 122-token
   frames: 14-15 of 15 groups) it runs on about 70% of the steady-state updates, the profiled one included.
-- Against the previous round, INT4 kernel ops with 8 sessions fall 11313 -> 2145 (tiny) and 22073 -> 5281
-  (mid); with 2 sessions, 3273 -> 2137 (tiny) and 3081 -> 2025 (full-size tokens).
+- Against the previous round, INT4 kernel ops with 8 sessions fall 11313 -> 2169 (tiny) and 22073 -> 5353
+  (mid); with 2 sessions, 3273 -> 2185 (tiny) and 3081 -> 2073 (full-size tokens).
   Of these, 12-64 per step are the in-place writes of the INT4 group table and counters that CUDA graphs
-  need (fd26de4: tiny, 2 sessions, 2113 -> 2137).
-- **Against before: >= 3x fewer kernel ops for INT4 with 8 sessions at the mid size (3.44x)**. Elsewhere:
-  - 8 sessions: 16-bit 2.90x at the mid size; tiny 2.75x (INT4) and 2.56x (16-bit); aten ops 1.8-2.7x.
-  - 2 sessions: 16-bit 2.0-2.4x; INT4 1.12x (tiny), 1.24x (full-size tokens) and 0.97x (mid).
+  need (fd26de4: tiny, 2 sessions, 2113 -> 2137), and 24-72 the INT4 scale's round-up in arithmetic
+  (`quant.next_up`, which torch 2.11's vmap can run: tiny, 2 sessions, 2137 -> 2185).
+- **Against before: >= 3x fewer kernel ops for INT4 with 8 sessions at the mid size (3.39x)**. Elsewhere:
+  - 8 sessions: 16-bit 2.90x at the mid size; tiny 2.72x (INT4) and 2.56x (16-bit); aten ops 1.8-2.7x.
+  - 2 sessions: 16-bit 2.0-2.4x; INT4 1.10x (tiny), 1.21x (full-size tokens) and 0.95x (mid).
 
   Two sessions run the plain per-session passes, because one vmapped pass costs more host time than two
   plain ones (bench/results/cache_batching.md). Where the merge pass runs, the INT4 cache's fixed-shape
