@@ -47,7 +47,7 @@ def kernels(fn):
 with torch.no_grad():
     step = compile_step(model)
     t0 = time.perf_counter()
-    for _ in range(2):  # the first call compiles; the second recompiles with the changing counters as symbols
+    for _ in range(2):  # the first call compiles; the second recompiles with the growing lengths as symbols
         step(torch.rand(B, 3, H, W, generator=g), caches)
     compile_s = time.perf_counter() - t0
     x = torch.rand(B, 3, H, W, generator=g)

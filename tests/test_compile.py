@@ -66,6 +66,39 @@ def test_compiled_step_does_not_recompile_in_the_steady_state(bits, batch):
         torch._dynamo.reset()
 
 
+@pytest.mark.slow  # about 5 graphs traced
+@pytest.mark.parametrize("bits", [4, 16])
+def test_a_batch_of_growing_caches_does_not_recompile_every_frame(bits):
+    """While a bounded cache still fills (the camera trunk's, 4 tokens a frame, long after the global layers
+    pruned: 514 frames at the 1B model's L_max 2048), its length changes every frame. Dynamo makes it a
+    symbol after one recompile; grouping a batch's caches by a key that holds it must not hash it, which
+    would specialize it again and recompile the step on every frame until the cache is full."""
+    from torch._dynamo.utils import counters
+
+    from xstreamvggt.compile import compile_step
+
+    model = _model()
+    cache = CacheConfig(policy="xstream", max_tokens=40, kv_bits=bits, group_size=16, pool_size=4)
+    caches = [build_stream_cache(model.cfg, cache) for _ in range(2)]
+    g = torch.Generator().manual_seed(0)
+    torch._dynamo.reset()
+    counters.clear()
+    step = compile_step(model, backend="aot_eager")
+    try:
+        graphs, camera = [], []
+        for _ in range(10):
+            step(torch.rand(2, 3, H, W, generator=g), caches)
+            graphs.append(counters["stats"]["unique_graphs"])
+            camera.append(caches[0].camera_lengths()[0])
+        # frames 4-9: the global layers steady (pruned twice), the camera trunk growing 20 -> 40 tokens
+        assert all(layer.prune_count >= 2 for layer in caches[0].global_layers)
+        assert camera[4:] == [20, 24, 28, 32, 36, 40]
+        assert graphs[9] == graphs[4], graphs
+        assert sum(counters["graph_break"].values()) == 0, dict(counters["graph_break"])
+    finally:
+        torch._dynamo.reset()
+
+
 @pytest.mark.parametrize("bits", [4, 16])
 def test_cache_buffers_are_marked_static_once(bits):
     """For CUDA graphs: every buffer of every layer (storage, workspace) gets a static address mark,

@@ -52,6 +52,25 @@ def vmapped(streams: int) -> bool:
     and its compile time grow far less with the batch (bench/results/compile_time.md)."""
     return streams >= (2 if torch.compiler.is_compiling() else VMAP_MIN_BATCH)
 
+
+def group_equal(keys: Sequence[Any]) -> list[list[int]]:
+    """The indices of `keys` grouped by equal keys, groups and members in first-seen order.
+
+    Compares with `==` and never hashes: under torch.compile a key may hold symbolic ints (the length of a
+    cache that still grows), and hashing one makes dynamo specialize it to its value, so a growing cache
+    would recompile the step every frame. An equality is a guard between two streams' lengths instead,
+    which holds while they grow in step."""
+    groups: list[tuple[Any, list[int]]] = []
+    for i, key in enumerate(keys):
+        for first, rows in groups:
+            if first == key:
+                rows.append(i)
+                break
+        else:
+            groups.append((key, [i]))
+    return [rows for _, rows in groups]
+
+
 T = TypeVar("T")
 R = TypeVar("R")
 

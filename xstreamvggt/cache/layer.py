@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
 
 from .base import FrameCounter, LayerCache
+from .batching import group_equal
 from .policy import Policy, PruneRecord
 from .storage import Storage
 
@@ -54,12 +55,14 @@ class PolicyCache(LayerCache):
         one batched pass (`Storage.window_batch`), where `_batched`; otherwise one by one."""
         n = k.shape[2]
         if _batched(len(caches)):
-            keys = {c.storage.window_key(n) for c in caches}
-            bounds = {c.policy.max_stored(n) for c in caches}
-            if len(keys) == 1 and None not in keys and len(bounds) == 1 and all(c._n is None for c in caches):
+            # compared, not hashed: under torch.compile the keys hold the caches' lengths (`group_equal`)
+            keys = [c.storage.window_key(n) for c in caches]
+            bounds = [c.policy.max_stored(n) for c in caches]
+            if (keys[0] is not None and len(group_equal(keys)) == 1 and len(group_equal(bounds)) == 1
+                    and all(c._n is None for c in caches)):
                 for c in caches:
                     c._n = n
-                K, V = type(caches[0].storage).window_batch([c.storage for c in caches], k, v, bounds.pop())
+                K, V = type(caches[0].storage).window_batch([c.storage for c in caches], k, v, bounds[0])
                 return K, V, None
         return super().update_batch(caches, k, v)
 
@@ -92,21 +95,22 @@ class PolicyCache(LayerCache):
             return super().after_attention_batch(caches, qs)
         sizes = [c._finish_update() for c in caches]
         keeps: list[Tensor | None] = [None] * len(caches)
-        by_policy: dict[tuple[Hashable, tuple[int, int]], list[int]] = {}
-        for b, (cache, size) in enumerate(zip(caches, sizes, strict=True)):
-            by_policy.setdefault((cache.policy.batch_key(), size), []).append(b)
-        for (_, (total, n)), rows in by_policy.items():
+        # grouped by comparing keys, not hashing them: under torch.compile they hold the caches' lengths
+        # (`group_equal`)
+        for rows in group_equal([(c.policy.batch_key(), size) for c, size in zip(caches, sizes, strict=True)]):
+            total, n = sizes[rows[0]]
             chosen = type(caches[rows[0]].policy).select_batch(
                 [caches[b].policy for b in rows], total, n, [caches[b].storage.policy_keys for b in rows],
                 torch.cat([qs[b] for b in rows]))
             for b, keep in zip(rows, chosen, strict=True):
                 keeps[b] = caches[b]._record(total, keep)
-        groups: dict[Hashable, list[int]] = {}
+        commit_keys: list[tuple] = []
         for b, (cache, keep) in enumerate(zip(caches, keeps, strict=True)):
             key = cache.storage.batch_key()
-            group = (type(cache.storage), key, None if keep is None else keep.numel()) if key is not None else b
-            groups.setdefault(group, []).append(b)
-        for rows in groups.values():
+            # a storage without a key commits alone: ("alone", b) equals no other key
+            commit_keys.append(("alone", b) if key is None else
+                               (type(cache.storage), key, None if keep is None else keep.numel()))
+        for rows in group_equal(commit_keys):
             storage_cls = type(caches[rows[0]].storage)
             storage_cls.commit_batch([caches[b].storage for b in rows], [keeps[b] for b in rows])
 
