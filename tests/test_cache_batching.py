@@ -163,6 +163,33 @@ def test_batched_update_keeps_each_objects_own_tensors():
         batched_update(boxes, ["x"], grow, [])
 
 
+def test_batched_update_copies_back_one_dtype_per_call(monkeypatch):
+    """The copies back into each object's own tensors go one multi-tensor copy per dtype (CUDA's takes its
+    fast route, a few kernels for the whole list, only for lists of one dtype), and every tensor is
+    written."""
+    class Box:
+        def __init__(self, i):
+            self.codes = torch.full((3,), i, dtype=torch.uint8)
+            self.scale = torch.full((2,), float(i), dtype=torch.float16)
+            self.count = torch.tensor([i])
+
+    def bump(box):
+        box.codes, box.scale, box.count = box.codes + 1, box.scale * 2, box.count + 10
+
+    boxes = [Box(i) for i in range(4)]
+    own = [(b.codes, b.scale, b.count) for b in boxes]
+    calls = []
+    real = torch._foreach_copy_
+    monkeypatch.setattr(torch, "_foreach_copy_", lambda dst, src: (calls.append((dst, src)), real(dst, src)))
+    batched_update(boxes, ["codes", "scale", "count"], bump, [])
+    assert sorted(str(dst[0].dtype) for dst, _ in calls) == ["torch.float16", "torch.int64", "torch.uint8"]
+    for dst, src in calls:
+        assert len(dst) == 4 and {t.dtype for t in dst} == {t.dtype for t in src} == {dst[0].dtype}
+    for i, (b, mine) in enumerate(zip(boxes, own, strict=True)):
+        assert all(a is c for a, c in zip((b.codes, b.scale, b.count), mine, strict=True))
+        assert b.codes.tolist() == [i + 1] * 3 and b.scale.tolist() == [2.0 * i] * 2 and b.count.item() == i + 10
+
+
 def test_batched_cache_steps_under_bfloat16_autocast_equal_one_by_one(monkeypatch):
     """A bfloat16 model runs its aggregator under autocast: the batched pass (which stacks float16 scales,
     refused under autocast) turns autocast off for the cache code and gives the same bits."""

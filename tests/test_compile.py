@@ -323,6 +323,97 @@ def test_graph_slots_hold_at_most_max_bytes_and_leave_caches_as_eager_would():
     assert not slots.accepts((H + 14, W), mine[:1])  # another frame size: a slot of its own, no room
 
 
+def _steady_caches(cache, n, frames=8):
+    """The test model and `n` caches of `cache` streamed together for `frames` frames (steady at 8)."""
+    model = _model()
+    caches = [build_stream_cache(model.cfg, cache) for _ in range(n)]
+    g = torch.Generator().manual_seed(0)
+    for _ in range(frames):
+        model.step(torch.rand(n, 3, H, W, generator=g), caches)
+    return model, caches
+
+
+@pytest.mark.parametrize("bits", [4, 16])
+def test_slot_copies_go_one_dtype_per_call_as_cudas_fast_route_needs(bits, monkeypatch):
+    """A slot step copies the batch's cache tensors in and out with one multi-tensor copy per dtype, each
+    of pairs of one size and stride on one device: what CUDA's `_foreach_copy_` needs to copy any number
+    of tensors in a few kernels (a list of mixed dtypes launches one copy kernel per tensor). Every state
+    tensor is copied once each way."""
+    from xstreamvggt.graph_slots import GraphSlots
+
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=bits, group_size=16, pool_size=4)
+    model, mine = _steady_caches(cache, 3)
+    calls = []
+    foreach_copy = torch._foreach_copy_
+
+    def recording(dst, src, **kwargs):
+        calls.append((list(dst), list(src)))
+        return foreach_copy(dst, src, **kwargs)
+
+    monkeypatch.setattr(torch, "_foreach_copy_", recording)
+    slots = GraphSlots()
+    assert slots.accepts((H, W), mine)
+    frames = torch.rand(3, 3, H, W, generator=torch.Generator().manual_seed(1))
+    stream_step(functools.partial(slots.run, model.forward_frame), frames, mine, False, torch.float32)
+    state = [t for c in mine for layer in c.layers for t in
+             (getattr(layer.storage, n) for n in type(layer.storage).STATE) if isinstance(t, torch.Tensor)]
+    dtypes = {t.dtype for t in state}
+    assert len(calls) == 2 * len(dtypes)  # in, then out
+    for dst, src in calls:
+        assert len({t.dtype for t in dst}) == 1 and len({t.dtype for t in src}) == 1
+        assert len({t.device for t in dst + src}) == 1
+        assert all(a.shape == b.shape and a.stride() == b.stride() for a, b in zip(dst, src, strict=True))
+    copied_in = [t for _, src in calls[:len(dtypes)] for t in src]
+    copied_out = [t for dst, _ in calls[len(dtypes):] for t in dst]
+    for copied in (copied_in, copied_out):
+        assert sorted(map(id, copied)) == sorted(map(id, state))
+
+
+@pytest.mark.parametrize("bits", [4, 16])
+def test_storages_declare_every_state_tensor_and_counter_the_slots_copy(bits):
+    """Slots copy a storage's state by its `TENSORS` (copied in place) and the rest of `STATE` (assigned),
+    and hand over the `COUNTERS` of a layer and its storage: at a steady state every tensor of the state is
+    declared a tensor, and every `FrameCounter` attribute is declared a counter."""
+    from xstreamvggt.cache.base import FrameCounter
+
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=bits, group_size=16, pool_size=4)
+    _, (stream,) = _steady_caches(cache, 1)
+    assert stream.steady
+    for layer in stream.layers:
+        storage = type(layer.storage)
+        assert set(storage.TENSORS) <= set(storage.STATE)
+        tensors = {n for n in storage.STATE if isinstance(getattr(layer.storage, n), torch.Tensor)}
+        assert tensors and tensors <= set(storage.TENSORS)
+        for obj in (layer, layer.storage):
+            counters = {n for n, v in vars(obj).items() if isinstance(v, FrameCounter)}
+            assert counters == set(type(obj).COUNTERS)
+
+
+def test_a_step_that_rebinds_a_slot_tensor_fails_and_leaves_the_caches_untouched():
+    """The graph must write the slots' tensors in place (their addresses are what it replays): a step
+    that rebinds one raises `GraphReplayError` before anything is copied back, so the sessions' caches
+    are as they were and the frame can run again without slots."""
+    from xstreamvggt.graph_slots import GraphReplayError, GraphSlots
+
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    model, mine = _steady_caches(cache, 2)
+    before = [[x.clone() if isinstance(x, torch.Tensor) else x for x in _state(c)] for c in mine]
+
+    def rebinding(images, caches, first_frame, **kwargs):
+        out = model.forward_frame(images, caches, first_frame, **kwargs)
+        storage = caches[1].global_layers[0].storage
+        storage.kcodes = storage.kcodes.clone()
+        return out
+
+    slots = GraphSlots()
+    assert slots.accepts((H, W), mine)
+    frames = torch.rand(2, 3, H, W, generator=torch.Generator().manual_seed(1))
+    with pytest.raises(GraphReplayError, match="rebound a cache tensor"):
+        slots.run(rebinding, frames, mine, (False, False))
+    for c, want in zip(mine, before, strict=True):
+        _assert_same(_state(c), want)
+
+
 @pytest.mark.slow  # one graph traced (the path without slots)
 def test_a_failing_cuda_graph_step_falls_back_without_touching_the_sessions(caplog):
     """When the step on the slots fails (say a CUDA-graph capture error on some GPU), the frame runs again

@@ -5,8 +5,8 @@ new set of sessions in a bucket (sessions join and leave, and a batch is whichev
 ready) would have cudagraph trees record the graph again, and keep every recording. Instead each frame
 size has one slot per batch row: a copy of a steady stream cache, made once, its tensors marked as
 static addresses; a batch of B frames uses rows 0..B-1. A step copies its sessions' cache state into the
-slots (one multi-tensor copy), runs the graph on the slots and copies the state back, so the graph only
-ever sees the slots' tensors, and each session keeps its own memory (what its budget counts). The two
+slots (one multi-tensor copy per dtype), runs the graph on the slots and copies the state back, so the
+graph only ever sees the slots' tensors, and each session keeps its own memory (what its budget counts). The two
 copies move a session's cache bytes twice per frame: on a GPU, microseconds against a frame's
 milliseconds. The slots themselves hold one cache per row (the server reserves
 `max_batch_size` x the default session's cache budget for them and passes it as `max_bytes`).
@@ -21,7 +21,9 @@ the compiled step without CUDA graphs, and so every batch once a step on the slo
 from __future__ import annotations
 
 import copy
+import operator
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from typing import Any, cast
 
 import torch
@@ -30,7 +32,7 @@ from torch import Tensor
 from .cache.base import FrameCounter, StreamCache
 from .cache.layer import PolicyCache
 from .cache.policy import PruneRecord
-from .cache.state import Stateful
+from .cache.storage import Storage
 
 
 def _layers(cache: StreamCache) -> list[PolicyCache]:
@@ -51,7 +53,7 @@ class GraphSlots:
 
     def __init__(self, on_new_slot: Callable[[StreamCache], Any] | None = None,
                  max_bytes: int | None = None) -> None:
-        self._rows: dict[tuple[int, int], list[StreamCache]] = {}  # (H, W) -> the slot of each batch row
+        self._rows: dict[tuple[int, int], list[_Slot]] = {}  # (H, W) -> the slot of each batch row
         self._on_new_slot = on_new_slot
         self.max_bytes = max_bytes
         self.nbytes = 0   # held by all slots
@@ -65,7 +67,7 @@ class GraphSlots:
                    for c in caches):
             return False
         rows = self._rows.get(frame_hw, [])
-        if not all(_same_layout(slot, cache) for slot, cache in zip(rows, caches, strict=False)):
+        if not all(slot.layout == _layout(cache) for slot, cache in zip(rows, caches, strict=False)):
             return False
         more = sum(c.nbytes() for c in caches[len(rows):])
         return self.max_bytes is None or self.nbytes + more <= self.max_bytes
@@ -80,22 +82,32 @@ class GraphSlots:
         for cache in caches[len(rows):]:
             rows.append(self._new_slot(cache))
         slots = rows[:len(caches)]
-        _copy_state(slots, caches)
+        # the sessions' tensors, gathered once: the step runs on the slots and leaves them alone
+        pairs = _tensor_pairs(slots, caches)
+        for mine, theirs in pairs:
+            torch._foreach_copy_(mine, theirs)
+        for slot, cache in zip(slots, caches, strict=True):
+            _copy_values(slot.cache, cache)
         try:
-            out = forward(images, slots, first_frame, **kwargs)
+            out = forward(images, [s.cache for s in slots], first_frame, **kwargs)
+            for slot in slots:
+                slot.check_in_place()
         except Exception as e:
             # the slots hold part of a frame, the caches nothing of it (the next batch copies its own in)
             for slot in slots:
-                _drop_frame_counts(slot)
+                _drop_frame_counts(slot.cache)
             raise GraphReplayError(f"{type(e).__name__}: {e}") from e
-        _copy_state(caches, slots)
+        for mine, theirs in pairs:
+            torch._foreach_copy_(theirs, mine)
+        for slot, cache in zip(slots, caches, strict=True):
+            _copy_values(cache, slot.cache)
         records: list[PruneRecord] = []
         for slot, cache in zip(slots, caches, strict=True):
-            records += _hand_over(slot, cache)
+            records += _hand_over(slot.cache, cache)
         _own_rows(records)
         return out
 
-    def _new_slot(self, cache: StreamCache) -> StreamCache:
+    def _new_slot(self, cache: StreamCache) -> _Slot:
         slot = copy.deepcopy(cache)
         for layer in _layers(slot):
             layer.last_prune = None
@@ -103,61 +115,110 @@ class GraphSlots:
         self.nbytes += slot.nbytes()
         if self._on_new_slot is not None:
             self._on_new_slot(slot)
-        return slot
+        return _Slot(slot)
 
 
-_STATE_NAMES: dict[type[Stateful], tuple[str, ...]] = {}
+@dataclass(frozen=True)
+class _Fields:
+    """How slots read the state of one storage class from an instance's `__dict__`: its tensors (a tuple
+    in `TENSORS` order, None where unallocated) and the names and values of the rest of `STATE` that they
+    assign (ints and None; not properties: `tokens_stored` is a host count, see `_hand_over`)."""
+
+    tensors: Callable[[dict[str, Any]], tuple[Any, ...]]
+    value_names: tuple[str, ...]
+    values: Callable[[dict[str, Any]], tuple[Any, ...]]
 
 
-def _state_names(cls: type[Stateful]) -> tuple[str, ...]:
-    """A storage class's `STATE` names that slots copy: all but properties (tokens_stored, a host count:
-    see `_hand_over`)."""
-    names = _STATE_NAMES.get(cls)
-    if names is None:
-        names = _STATE_NAMES[cls] = tuple(n for n in cls.STATE if not isinstance(getattr(cls, n, None), property))
-    return names
+def _picker(keys: Sequence[Any]) -> Callable[[Any], tuple[Any, ...]]:
+    """`x -> tuple(x[k] for k in keys)` (x: a dict or a sequence), as one C call where there are two keys or
+    more."""
+    if len(keys) >= 2:
+        return operator.itemgetter(*keys)
+    return lambda x: tuple(x[k] for k in keys)
 
 
-def _same_layout(slot: StreamCache, cache: StreamCache) -> bool:
-    """Same layers and storage kinds, and the same shape and dtype of every state tensor (None where the
-    other has None)."""
-    a_layers, b_layers = _layers(slot), _layers(cache)
-    if len(a_layers) != len(b_layers):
-        return False
-    for la, lb in zip(a_layers, b_layers, strict=True):
-        sa, sb = la.storage, lb.storage
-        if type(sa) is not type(sb):
-            return False
-        for name in _state_names(type(sa)):
-            a, b = getattr(sa, name), getattr(sb, name)
-            if isinstance(a, Tensor):
-                if not isinstance(b, Tensor) or a.shape != b.shape or a.dtype != b.dtype:
-                    return False
-            elif (a is None) != (b is None) or isinstance(b, Tensor):
-                return False
-    return True
+_FIELDS: dict[type[Storage], _Fields] = {}
 
 
-def _copy_state(dst: Sequence[StreamCache], src: Sequence[StreamCache]) -> None:
-    """Every cache of `src` into the same-layout cache of `dst`: tensors copied in place (one multi-tensor
-    copy), ints assigned, policies' state loaded."""
-    to: list[Tensor] = []
-    frm: list[Tensor] = []
-    for d, s in zip(dst, src, strict=True):
-        for ld, ls in zip(_layers(d), _layers(s), strict=True):
-            sd, ss = ld.storage, ls.storage
-            for name in _state_names(type(ss)):
-                theirs = getattr(ss, name)
-                if isinstance(theirs, Tensor):
-                    to.append(getattr(sd, name))
-                    frm.append(theirs)
-                else:
-                    setattr(sd, name, theirs)
-            state = ls.policy.state_dict()
-            if state:
-                ld.policy.load_state_dict(state)
-    if to:
-        torch._foreach_copy_(to, frm)
+def _fields(cls: type[Storage]) -> _Fields:
+    fields = _FIELDS.get(cls)
+    if fields is None:
+        if not set(cls.TENSORS) <= set(cls.STATE):
+            raise TypeError(f"{cls.__name__}.TENSORS names attributes outside its STATE")
+        values = tuple(n for n in cls.STATE
+                       if n not in cls.TENSORS and not isinstance(getattr(cls, n, None), property))
+        fields = _FIELDS[cls] = _Fields(_picker(cls.TENSORS), values, _picker(values))
+    return fields
+
+
+# A stream cache's layout: per layer its storage class and the shape and dtype of each state tensor (None
+# where it has none). Slots and caches of one layout copy into each other tensor by tensor.
+Layout = tuple[tuple[type, tuple[tuple[torch.Size, torch.dtype] | None, ...]], ...]
+
+
+def _layout(cache: StreamCache) -> Layout:
+    out = []
+    for layer in _layers(cache):
+        storage = layer.storage
+        tensors = _fields(type(storage)).tensors(storage.__dict__)
+        out.append((type(storage), tuple(None if t is None else (t.shape, t.dtype) for t in tensors)))
+    return tuple(out)
+
+
+class _Slot:
+    """One batch row's slot: a copy of a steady stream cache, its layout, and its state tensors (the static
+    addresses the graph reads), which nothing rebinds (`check_in_place`).
+
+    The copies go dtype by dtype: CUDA's multi-tensor copy takes its fast route (a few kernels for any number
+    of tensors) only for lists of one dtype, and launches one kernel per tensor otherwise, which for the 1B
+    model's 28 INT4 layers would be about 270 launches a session per copy."""
+
+    def __init__(self, cache: StreamCache) -> None:
+        self.cache = cache
+        self.layout = _layout(cache)
+        self.tensors = _cache_tensors(cache)
+        rows: dict[torch.dtype, list[int]] = {}
+        for i, t in enumerate(self.tensors):
+            rows.setdefault(t.dtype, []).append(i)
+        # per dtype: which of a same-layout cache's `_cache_tensors` it takes, and this slot's tensors of it
+        self.by_dtype = {dtype: (_picker(idx), _picker(idx)(self.tensors)) for dtype, idx in rows.items()}
+
+    def check_in_place(self) -> None:
+        """Raise if the step rebound a slot tensor instead of writing it in place: the graph would no longer
+        read the addresses it was recorded with, nor the copies below the state the step left."""
+        if not all(map(operator.is_, _cache_tensors(self.cache), self.tensors)):
+            raise RuntimeError("the step rebound a cache tensor of a CUDA-graph slot instead of writing it in place")
+
+
+def _cache_tensors(cache: StreamCache) -> list[Tensor]:
+    """The cache's state tensors, layer by layer in `TENSORS` order, the unallocated ones left out."""
+    out: list[Tensor] = []
+    for layer in _layers(cache):
+        out += [t for t in _fields(type(layer.storage)).tensors(layer.storage.__dict__) if t is not None]
+    return out
+
+
+def _copy_values(dst: StreamCache, src: StreamCache) -> None:
+    """The int state and the policies' state of `src` into `dst` (same layout)."""
+    for ld, ls in zip(_layers(dst), _layers(src), strict=True):
+        fields = _fields(type(ls.storage))
+        ld.storage.__dict__.update(zip(fields.value_names, fields.values(ls.storage.__dict__), strict=True))
+        state = ls.policy.state_dict()
+        if state:
+            ld.policy.load_state_dict(state)
+
+
+def _tensor_pairs(slots: Sequence[_Slot], caches: Sequence[StreamCache]) -> list[tuple[list[Tensor], list[Tensor]]]:
+    """(slot tensors, cache tensors) of the whole batch, one pair of lists per dtype: one multi-tensor copy
+    each, into the slots before the step and back after."""
+    pairs: dict[torch.dtype, tuple[list[Tensor], list[Tensor]]] = {}
+    for slot, cache in zip(slots, caches, strict=True):
+        theirs = _cache_tensors(cache)
+        for dtype, (pick, mine) in slot.by_dtype.items():
+            to, frm = pairs.setdefault(dtype, ([], []))
+            to += mine
+            frm += pick(theirs)
+    return list(pairs.values())
 
 
 def _own_rows(records: list[PruneRecord]) -> None:
@@ -169,18 +230,19 @@ def _own_rows(records: list[PruneRecord]) -> None:
             r.kept = kept
 
 
-def _frame_counters(layer: PolicyCache) -> Iterator[tuple[Any, str, FrameCounter]]:
-    """(owner, name, counter) of every `FrameCounter` of a layer and its storage."""
-    for obj in (layer, layer.storage):
-        for name, value in vars(obj).items():
-            if isinstance(value, FrameCounter):
-                yield obj, name, value
+def _frame_counters(layer: PolicyCache) -> Iterator[FrameCounter]:
+    """Every `FrameCounter` of a layer and its storage (`COUNTERS`), in a fixed order."""
+    for name in layer.COUNTERS:
+        yield getattr(layer, name)
+    storage = layer.storage
+    for name in storage.COUNTERS:
+        yield getattr(storage, name)
 
 
 def _drop_frame_counts(slot: StreamCache) -> None:
     for layer in _layers(slot):
         layer.last_prune = None
-        for _, _, counter in _frame_counters(layer):
+        for counter in _frame_counters(layer):
             counter.this_frame = 0
 
 
@@ -190,9 +252,9 @@ def _hand_over(slot: StreamCache, cache: StreamCache) -> list[PruneRecord]:
     overwritten."""
     records = []
     for ls, lc in zip(_layers(slot), _layers(cache), strict=True):
-        for owner, name, counter in _frame_counters(ls):
-            getattr(lc if owner is ls else lc.storage, name).add(counter.this_frame)
-            counter.this_frame = 0
+        for mine, theirs in zip(_frame_counters(ls), _frame_counters(lc), strict=True):
+            theirs.add(mine.this_frame)
+            mine.this_frame = 0
         if ls.last_prune is not None:
             lc.last_prune, ls.last_prune = ls.last_prune, None
             records.append(lc.last_prune)

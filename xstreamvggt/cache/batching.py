@@ -13,7 +13,7 @@ same shapes and sizes (bounded caches at steady state always do) and there are a
 1. their state tensors are stacked along a new leading dim (one op per tensor);
 2. the update runs once, under `torch.func.vmap`, on the first storage, its tensors swapped for the
    per-stream slices for the duration, so every op dispatches once for the batch;
-3. the results are copied back into each storage's own tensors (one multi-tensor copy), so the
+3. the results are copied back into each storage's own tensors (one multi-tensor copy per dtype), so the
    allocations, and the bytes the budget counts, stay each stream's own. The stack is scratch of one
    layer for the duration of the update.
 
@@ -120,8 +120,11 @@ def batched_update(objs: Sequence[T], names: Sequence[str], fn: Callable[..., No
     copies them). Each object's tensors `names` are written in place.
     """
     out, _ = _vmapped(objs, names, fn, args)
-    dst, src = [], []
+    # one multi-tensor copy per dtype: CUDA's takes its fast route (a few kernels for the whole list) only
+    # for lists of one dtype, and launches a kernel per tensor for mixed ones
+    by_dtype: dict[torch.dtype, tuple[list[Tensor], list[Tensor]]] = {}
     for n, new in zip(names, out, strict=True):
+        dst, src = by_dtype.setdefault(new.dtype, ([], []))
         for o, row in zip(objs, new.unbind(0), strict=True):
             old = getattr(o, n)
             if old.shape != row.shape or old.dtype != row.dtype:
@@ -129,7 +132,8 @@ def batched_update(objs: Sequence[T], names: Sequence[str], fn: Callable[..., No
                                    f"{tuple(row.shape)} {row.dtype}")
             dst.append(old)
             src.append(row)
-    torch._foreach_copy_(dst, src)
+    for dst, src in by_dtype.values():
+        torch._foreach_copy_(dst, src)
 
 
 def stack_windows(windows: Sequence[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor, Tensor | None]:

@@ -29,6 +29,8 @@ class PolicyCache(LayerCache):
     before the next step, which overwrites it.
     """
 
+    COUNTERS = ("prunes",)  # the attributes that hold a `FrameCounter` (see `Storage.COUNTERS`)
+
     def __init__(self, policy: Policy, storage: Storage) -> None:
         self.policy, self.storage = policy, storage
         self.on_prune: Callable[[PruneRecord], None] | None = None

@@ -22,7 +22,7 @@ update makes no host round trip. `nbytes()` is what the tensors occupy.
 from __future__ import annotations
 
 from collections.abc import Callable, Hashable, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import torch
 from torch import Tensor
@@ -90,8 +90,12 @@ class Workspace:
 
 
 class Storage(Stateful):
-    """Interface; see the module docstring. `STATE`: see `state.Stateful`."""
+    """Interface; see the module docstring. `STATE`: see `state.Stateful`. `TENSORS`: the names in `STATE`
+    that hold a tensor (or None); the others hold ints or None. `COUNTERS`: the attributes that hold a
+    `FrameCounter`. `graph_slots` copies state by these names."""
 
+    TENSORS: ClassVar[tuple[str, ...]] = ()
+    COUNTERS: ClassVar[tuple[str, ...]] = ()
     num_tokens: int
 
     @classmethod
@@ -173,6 +177,7 @@ class DenseStorage(Storage):
     """Unquantized K/V in the model dtype, `[1, H, rows, D]` each; attention reads them in place."""
 
     STATE = ("k", "v", "num_tokens", "_rows")
+    TENSORS = ("k", "v")
 
     def __init__(self, device: torch.device | str, dtype: torch.dtype) -> None:
         self.device, self.dtype = torch.device(device), dtype
@@ -331,6 +336,7 @@ class PackedStorage(Storage):
     # every tensor of the state (None until allocated; vres and the special-token ones may stay None)
     TENSORS = ("kcodes", "kscale", "kzero", "kres", "gid", "gtab", "ctr", "vcodes", "vscale", "vzero", "vres",
                "spk", "spv", "spflag")
+    COUNTERS = ("_stored_count",)
 
     # ---- state
     def reset(self) -> None:
