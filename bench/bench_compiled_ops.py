@@ -118,19 +118,24 @@ Reading it:
 - "max abs diff": depth, points and the pose encoding of the same step from the same cache state, eager vs
   compiled: float32 reassociation in fused kernels, far inside the 1e-4 (of the largest value) that
   tests/test_session.py allows a compiled stream.
+- The 2 sessions' cache code runs as one vmapped pass in the graph (`batching.vmapped`: from 2 sessions
+  under compile, 562092e). The previous run of this table had it once per session: compiled kernels
+  647 -> 530 (tiny INT4), 1024 -> 757 (mid INT4), 614 -> 498 (full-size tokens INT4); 16-bit, whose cache
+  code is small, 407 -> 379 and 347 -> 353.
 - The compiled step runs the key-group merge pass on every update (one graph serves every update, so it
   cannot skip it as eager does), and still has the fewest kernels: inductor fuses the pass's elementwise
   and indexing ops.
 - Compile s: inductor keeps compiled kernels in an on-disk cache, so a case whose kernels were compiled
-  before compiles in a fraction of the time. This run compiled after the cache code changed: 383-591 s for
-  the INT4 cases, 96-100 s for the 16-bit ones, which share most of their kernels.
-- Compiled ms/step: one step, noisy. At the full-size tokens the compiled INT4 step is slower on this CPU
-  than the eager one (about 1.1 s in step_ops.md): it re-quantizes the 2048-token key arena in the merge
-  pass on every update, which eager skips there. Kernel counts are what this table is for; time on a GPU
-  is bench/gpu/run.sh's.
+  before compiles in a fraction of the time. This run compiled after the cache code changed: 287-523 s for
+  the INT4 cases, 111-207 s for the 16-bit ones, on a machine that also ran tests part of the time.
+- Compiled ms/step: one step, noisy. At the full-size tokens the compiled steps take about what the eager
+  ones do on this CPU (0.87-0.91 s against about 1.0 s in step_ops.md): there the GEMMs and attention over
+  2048 tokens take the time, not the ops' dispatch, and the INT4 step re-quantizes the key arena in the
+  merge pass on every update, which eager skips there. Kernel counts are what this table is for; time on
+  a GPU is bench/gpu/run.sh's.
 - On CUDA the mode is "reduce-overhead": steady batches replay the compiled kernels as one CUDA graph on the
-  graph slots (xstreamvggt/graph_slots.py), so the host issues one replay per step (and the slots' two
-  multi-tensor copies) instead of one launch per kernel (not measurable on this CPU machine)."""
+  graph slots (xstreamvggt/graph_slots.py), so the host issues one replay per step (and the slots'
+  multi-tensor copies, one per dtype) instead of one launch per kernel (not measurable on this CPU machine)."""
 
 
 if __name__ == "__main__":

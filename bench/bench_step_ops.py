@@ -135,7 +135,7 @@ Reading it:
 - **Not met everywhere: the issue's >= 3x** holds only for INT4 at the mid size with 8 sessions. What is
   left per step is mostly the model itself (its ops do not grow with the sessions) and, for INT4 with
   few sessions, the per-layer bookkeeping. In eager mode that is launch-bound on a GPU; `--compile`
-  fuses it: the compiled step has 3.7-5.9x fewer kernels than before at 2 sessions, INT4 included
+  fuses it: the compiled step has 4.1-8.0x fewer kernels than before at 2 sessions, INT4 included
   (bench/results/compiled_ops.md).
 - ms: one unprofiled step each, not a timing benchmark (single steps on this shared machine vary by
   +-30%); bench/results/cache_batching.md times steps."""
