@@ -181,7 +181,10 @@ class _Slot:
         for i, t in enumerate(self.tensors):
             rows.setdefault(t.dtype, []).append(i)
         # per dtype: which of a same-layout cache's `_cache_tensors` it takes, and this slot's tensors of it
-        self.by_dtype = {dtype: (_picker(idx), _picker(idx)(self.tensors)) for dtype, idx in rows.items()}
+        self.by_dtype = {}
+        for dtype, idx in rows.items():
+            pick = _picker(idx)
+            self.by_dtype[dtype] = (pick, pick(self.tensors))
 
     def check_in_place(self) -> None:
         """Raise if the step rebound a slot tensor instead of writing it in place: the graph would no longer
