@@ -250,6 +250,15 @@ def test_compose_and_kubernetes_call_scripts_the_image_has():
     assert hook[1] in paths, hook
 
 
+def test_the_image_has_the_compiler_that_compiled_serving_needs():
+    """`serve --compile` in the image: Triton (CUDA) builds its launchers with gcc and inductor's CPU kernels
+    are C++, both at run time, and the CUDA runtime base has no compiler, so the runtime stage installs g++."""
+    ins = _instructions()
+    runtime = ins[max(k for k, (i, _) in enumerate(ins) if i == "FROM"):]
+    runs = " ".join(a for i, a in runtime if i == "RUN")
+    assert re.search(r"apt-get install [^&]*\bg\+\+(\s|$)", runs), runs
+
+
 @pytest.mark.timeout(120)
 def test_container_contract_env_ports_and_probe(tmp_path):
     """The image's entrypoint as the container runs it, on loopback: `xstreamvggt serve` takes its

@@ -30,6 +30,13 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 # and the server installs its drain handler only after the model has loaded (minutes on a cold
 # HF cache), so without it `docker stop` / a pod deletion during start-up waits for SIGKILL.
 # redis: the client of --snapshot-store redis://... (compose and k8s run a Redis for it).
+# g++ (with gcc and the C library headers): `--compile` needs a compiler at run time, which the
+# CUDA runtime base lacks: Triton builds its kernel launchers with gcc, inductor's CPU kernels are
+# C++. Unpinned: the compiler follows the base image's Ubuntu updates.
+# hadolint ignore=DL3008
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends g++ \
+    && rm -rf /var/lib/apt/lists/*
 RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
     pip install --no-cache-dir dumb-init==1.2.5.post1 redis==5.2.1 /wheels/*.whl \
     && groupadd --system --gid "${APP_UID}" xsv \
