@@ -10,6 +10,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from xstreamvggt.cache.config import CacheConfig
+from xstreamvggt.compile_cache import check_cache_dir
 from xstreamvggt.images import PATCH_SIZE
 from xstreamvggt.weights import ModelSource  # ServerConfig.model (importable from here, as before)
 
@@ -61,6 +62,7 @@ class ServerConfig:
     target_fps: float = 0.0  # frames/s each session should get; 0 disables the compute limit
     calibrate_frames: int = 8  # frames run at startup to measure throughput (compute limit)
     compile: bool = False  # torch.compile the step (CUDA graphs on CUDA), warmed up at start
+    compile_cache_dir: Path | None = None  # torch.compile's artifacts, kept across restarts; None: torch's
 
     # admission queue
     admission_queue_size: int = 16
@@ -151,6 +153,11 @@ class ServerConfig:
             raise ValueError(f"--capacity-bytes must be >= 1, got {self.capacity_bytes}")
         if self.default_target_size % PATCH_SIZE:
             raise ValueError(f"--size must be a multiple of {PATCH_SIZE}, got {self.default_target_size}")
+        if self.compile and self.compile_cache_dir is not None:  # unused without --compile (images set it)
+            try:
+                check_cache_dir(self.compile_cache_dir)
+            except ValueError as e:
+                raise ValueError(f"--compile-cache-dir: {e}") from None
         if self.default_resize_mode not in ("crop", "pad", "none"):
             raise ValueError(f"--resize must be crop, pad or none, got {self.default_resize_mode!r}")
         if self.default_cache.bounded and self.default_cache.max_tokens > self.max_cache_tokens:

@@ -280,7 +280,10 @@ class XsvServer:
         """--compile: compile the step for batch sizes 1 and max_batch_size at the default frame size and
         log the time as a `compile_warmup` event; other buckets then run eagerly (`warm_up_server`)."""
         from xstreamvggt.compile import warm_up_server
+        from xstreamvggt.compile_cache import use_compile_cache
 
+        if self.cfg.compile_cache_dir is not None:
+            use_compile_cache(self.cfg.compile_cache_dir)
         event("compile_warmup", **warm_up_server(self.model, self.cfg.default_cache, self._default_hw(),
                                                  self.cfg.max_batch_size if self.cfg.batching else 1,
                                                  max_slot_bytes=self.graph_slot_bytes or None))

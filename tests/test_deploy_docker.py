@@ -259,6 +259,36 @@ def test_the_image_has_the_compiler_that_compiled_serving_needs():
     assert re.search(r"apt-get install [^&]*\bg\+\+(\s|$)", runs), runs
 
 
+def test_the_compile_cache_lives_on_the_weights_volume():
+    """The compile cache (XSV_COMPILE_CACHE_DIR, read by `serve`) lies on the weights volume, which the image
+    declares and compose and Kubernetes back with a volume that outlives the container: a restarted
+    `serve --compile` loads its compiled kernels instead of compiling them again."""
+    import yaml
+
+    from xstreamvggt.cli.serve import env_name
+
+    ins = _instructions()
+    runtime = ins[max(k for k, (i, _) in enumerate(ins) if i == "FROM"):]
+    env = dict(kv.split("=", 1) for i, a in runtime if i == "ENV" for kv in a.split())
+    assert env_name("--compile-cache-dir") == "XSV_COMPILE_CACHE_DIR"
+    hf_home = env["HF_HOME"]
+    assert env["XSV_COMPILE_CACHE_DIR"].startswith(hf_home + "/"), env
+    assert any(i == "VOLUME" and hf_home in a for i, a in runtime)
+    compose = yaml.safe_load((REPO / "deploy" / "compose" / "compose.yaml").read_text())
+    named = set(compose["volumes"])
+    (source,) = [v.removesuffix(f":{hf_home}") for v in compose["services"]["server"]["volumes"]
+                 if v.endswith(f":{hf_home}")]
+    assert source in named, source  # a named volume, not the container's own layer
+    deployment = yaml.safe_load((REPO / "deploy" / "k8s" / "deployment.yaml").read_text())
+    pod = deployment["spec"]["template"]["spec"]
+    (container,) = pod["containers"]
+    by_path = {m["mountPath"]: m["name"] for m in container["volumeMounts"]}
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    assert "persistentVolumeClaim" in volumes[by_path[hf_home]]  # not an emptyDir: it survives the pod
+    for e in container.get("env", []):
+        assert e["name"] != "XSV_COMPILE_CACHE_DIR" or e["value"].startswith(hf_home + "/"), e
+
+
 @pytest.mark.timeout(120)
 def test_container_contract_env_ports_and_probe(tmp_path):
     """The image's entrypoint as the container runs it, on loopback: `xstreamvggt serve` takes its

@@ -36,6 +36,7 @@ from typing import Any
 import torch
 
 from .cache import CacheConfig
+from .compile_cache import CacheCounts, compile_cache_dir
 from .graph_slots import GraphReplayError, GraphSlots
 from .model.streamvggt import stream_step
 
@@ -293,13 +294,18 @@ def warm_up_server(model: Any, cache_config: CacheConfig, frame_hw: tuple[int, i
     """Compile `model`'s step for batch sizes 1 and `max_batch_size` at `frame_hw` (H, W), then seal it
     (`CompiledStep.seal`: nothing compiles inside live frames, other buckets run eagerly); returns the
     fields of the server's `compile_warmup` log event (mode, per-bucket and total seconds).
-    max_slot_bytes: what the server reserved for the CUDA-graph slots (`graph_slots`)."""
+    max_slot_bytes: what the server reserved for the CUDA-graph slots (`graph_slots`).
+    The event's `compile_cache` gives the directory of the compiled artifacts and how many graphs the
+    warm-up found there (a restart that kept the directory) or compiled and stored
+    (`xstreamvggt.compile_cache`)."""
     compiled = compile_step(model, max_slot_bytes=max_slot_bytes)
     h, w = frame_hw
     shapes = sorted({(1, h, w), (max(1, max_batch_size), h, w)})
+    before = CacheCounts.now()
     t0 = time.perf_counter()
     buckets = compiled.warm_up(cache_config, shapes)
     compiled.seal()
     return {"mode": compiled.mode, "seconds": round(time.perf_counter() - t0, 3),
             "buckets": [{"batch_size": b.batch_size, "height": b.height, "width": b.width,
-                         "seconds": round(b.warmup_s or 0.0, 3)} for b in buckets]}
+                         "seconds": round(b.warmup_s or 0.0, 3)} for b in buckets],
+            "compile_cache": {"dir": compile_cache_dir(), **CacheCounts.now().since(before).as_dict()}}

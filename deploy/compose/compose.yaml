@@ -27,6 +27,8 @@ services:
       - redis://redis:6379/0
       - --resume-window
       - "60"
+      # - --compile   # torch.compile + CUDA graphs, warmed up before serving; the compiled kernels
+      #                 are kept in the hf-cache volume (XSV_COMPILE_CACHE_DIR): docs/deploy.md
     environment:
       - HF_TOKEN   # passed through from the host only when set (gated or private repos)
     ports:

@@ -17,9 +17,12 @@ RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 FROM pytorch/pytorch:2.8.0-cuda12.9-cudnn9-runtime AS runtime
 
 ARG APP_UID=10001
+# XSV_COMPILE_CACHE_DIR: `--compile` keeps its compiled kernels on the weights volume, so that a
+# restarted container's warm-up loads them instead of compiling again (docs/deploy.md).
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     HF_HOME=/var/cache/huggingface \
+    XSV_COMPILE_CACHE_DIR=/var/cache/huggingface/torch-compile \
     XSV_HOST=0.0.0.0 \
     XSV_PORT=50051 \
     XSV_HEALTH_PORT=50052 \

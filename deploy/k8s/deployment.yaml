@@ -94,7 +94,9 @@ spec:
           # Native gRPC probes (grpc.health.v1) on the probe-only --health-port: it has its own
           # threads, so silent or flooding streams on 50051 cannot make a probe time out (and the
           # pod restart, dropping every session). Loading the 1.2B model can take minutes on a
-          # cold cache, so liveness and readiness wait for the startup probe.
+          # cold cache, so liveness and readiness wait for the startup probe. With --compile the
+          # warm-up comes on top (`compile_warmup` seconds in the log; a restart loads the compiled
+          # kernels from XSV_COMPILE_CACHE_DIR on the PVC): raise failureThreshold if it gets close.
           startupProbe:
             grpc:
               port: 50052

@@ -132,6 +132,10 @@ def register(subparsers) -> None:
     add(g, "--calibrate-frames", type=int, default=8, help="frames timed at startup for --target-fps")
     add.switch(g, "--compile", default=False,
                help="torch.compile the streaming step (CUDA graphs on CUDA), warmed up at start (logged)")
+    add(g, "--compile-cache-dir",
+        help="with --compile: keep torch.compile's artifacts (generated kernels, traced graphs, Triton binaries) "
+             "in this directory, so that a restarted server's warm-up loads them instead of compiling again "
+             "(a volume that outlives the container; default: torch's, under the temp directory)")
     add(g, "--admission-queue-size", type=int, default=16, help="sessions that may wait for admission")
     add(g, "--admission-timeout", type=float, default=30.0, help="default admission wait, seconds")
     add(g, "--max-admission-timeout", type=float, default=300.0, help="longest admission wait, seconds")
@@ -205,6 +209,7 @@ def config_from_args(args):
             capacity_bytes=args.capacity_bytes, memory_reserve_bytes=args.memory_reserve_bytes,
             max_sessions=args.max_sessions, target_fps=args.target_fps, calibrate_frames=args.calibrate_frames,
             compile=args.compile,
+            compile_cache_dir=Path(args.compile_cache_dir) if args.compile_cache_dir else None,
             admission_queue_size=args.admission_queue_size, admission_timeout_s=args.admission_timeout,
             max_admission_timeout_s=args.max_admission_timeout, retry_after_s=args.retry_after,
             max_session_bytes=args.max_session_bytes, max_sessions_per_client=args.max_sessions_per_client,
