@@ -14,7 +14,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _run(out: Path, *args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHON": sys.executable, "XSV_BENCH_RESULTS": str(out)}
+    # run.sh keeps compiled kernels in the checkout's build/ unless told otherwise: a test writes only in tmp
+    env = {**os.environ, "PYTHON": sys.executable, "XSV_BENCH_RESULTS": str(out),
+           "TORCHINDUCTOR_CACHE_DIR": str(out / "compile-cache")}
     return subprocess.run(["bash", str(REPO / "bench/gpu/run.sh"), "--smoke", "--no-compile", *args], cwd=REPO,
                           env=env, capture_output=True, text=True, timeout=600)
 

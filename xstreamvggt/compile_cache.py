@@ -33,7 +33,7 @@ def check_cache_dir(directory: Path) -> None:
     while not parent.exists():
         parent = parent.parent
     if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise ValueError(f"compile cache directory {path} cannot be created: {parent} is not writable")
+        raise ValueError(f"compile cache directory {path} cannot be created: {parent} is not a writable directory")
 
 
 def use_compile_cache(directory: Path | str) -> Path:

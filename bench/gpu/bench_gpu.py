@@ -46,6 +46,7 @@ from xstreamvggt.compile import (  # noqa: E402
     compiled_step_of,
     steady_state_frames,
 )
+from xstreamvggt.compile_cache import CacheCounts, compile_cache_dir  # noqa: E402
 from xstreamvggt.config import ModelConfig  # noqa: E402
 from xstreamvggt.precision import weight_bytes  # noqa: E402
 from xstreamvggt.session import StreamingSession, step_sessions  # noqa: E402
@@ -388,7 +389,9 @@ def report(plan: Plan, args: argparse.Namespace, device: torch.device, model, we
     compiled = compiled_step_of(model)
     compile_line = ("eager only (--no-compile)" if "compile" not in modes else
                     f"compile = `compile_step` with backend {backend}"
-                    + (f" (mode {compiled.mode})" if compiled is not None else ""))
+                    + (f" (mode {compiled.mode})" if compiled is not None else "")
+                    + f"; compile cache `{compile_cache_dir()}` (a compile row's note counts the graphs it loaded "
+                      "from there: a warm-up that loads them is shorter than a cold one)")
     if seed is not None:
         warm_note = (f"in process, every session is restored from one snapshot of a session streamed eagerly "
                      f"to the full steady state before the rows ({seed[1]} frames, {prefill_s:.0f} s: every cache "
@@ -501,6 +504,7 @@ def main(argv: list[str] | None = None) -> int:
             rows_left = len(runs) - j + len(runs) * (len(modes) - 1 - modes.index(mode))
             deadline = time.perf_counter() + left / rows_left
             t0 = time.perf_counter()
+            lookups = CacheCounts.now()
             try:
                 if path == "in-process":
                     rows.append(run_in_process(model, plan, mode, n, weights, deadline, end, seed))
@@ -511,6 +515,13 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(Row(mode, path, n, note="out of GPU memory"))
             except Exception as e:
                 rows.append(Row(mode, path, n, note=f"failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}"))
+            # inductor's FX graphs (its generated code: the part a cache saves). AOT autograd's own cache
+            # bypasses the slot graphs of these rows (the smoke run on inductor: 0 lookups), so it says nothing
+            cached = CacheCounts.now().since(lookups)
+            graphs = cached.fx_graph_hits + cached.fx_graph_misses
+            if graphs:
+                loaded = f"compile cache: {cached.fx_graph_hits} of {graphs} inductor graphs loaded"
+                rows[-1].note = "; ".join(filter(None, [rows[-1].note, loaded]))
             print(f"[{time.perf_counter() - t_begin:6.1f}s] {mode} {path} x{n}: {time.perf_counter() - t0:.1f}s",
                   file=sys.stderr, flush=True)
             save()

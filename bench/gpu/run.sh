@@ -40,4 +40,7 @@ if ! "$python" -c "import xstreamvggt_server.main" 2>/dev/null && compgen -G "$r
     echo "bench/gpu/run.sh: the wheels in .whl/ do not install here (made for another Python? see bench/gpu/wheels.sh)" >&2
   fi
 fi
+# compiled kernels kept in the checkout (git-ignored build/): a second run on the same machine loads the
+# graphs the first compiled instead of compiling them again (each compile row's note counts them)
+export TORCHINDUCTOR_CACHE_DIR="${TORCHINDUCTOR_CACHE_DIR:-$repo/build/compile-cache}"
 exec "$python" "$here/bench_gpu.py" "$@"
