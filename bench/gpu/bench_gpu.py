@@ -183,6 +183,12 @@ def prefill(model, plan: Plan) -> tuple[bytes, int]:
         session.close()
 
 
+def _shown(path: str) -> str:
+    """`path` relative to the repository when it lies in it (the report does not name this machine's paths)."""
+    repo = BENCH.parent
+    return str(Path(path).relative_to(repo)) if Path(path).is_relative_to(repo) else path
+
+
 def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline: float, end: float,
                    seed: tuple[bytes, int] | None = None) -> Row:
     """n sessions in lockstep through step_sessions, new or restored from `seed` (`prefill`): warm-up, then
@@ -390,8 +396,8 @@ def report(plan: Plan, args: argparse.Namespace, device: torch.device, model, we
     compile_line = ("eager only (--no-compile)" if "compile" not in modes else
                     f"compile = `compile_step` with backend {backend}"
                     + (f" (mode {compiled.mode})" if compiled is not None else "")
-                    + f"; compile cache `{compile_cache_dir()}` (a compile row's note counts the graphs it loaded "
-                      "from there: a warm-up that loads them is shorter than a cold one)")
+                    + f"; compile cache `{_shown(compile_cache_dir())}` (a compile row's note counts the inductor "
+                      "graphs it loaded from there: a warm-up that loads them is shorter than a cold one)")
     if seed is not None:
         warm_note = (f"in process, every session is restored from one snapshot of a session streamed eagerly "
                      f"to the full steady state before the rows ({seed[1]} frames, {prefill_s:.0f} s: every cache "
