@@ -60,7 +60,7 @@ class PolicyCache(LayerCache):
             # compared, not hashed: under torch.compile the keys hold the caches' lengths (`group_equal`)
             keys = [c.storage.window_key(n) for c in caches]
             bounds = [c.policy.max_stored(n) for c in caches]
-            if (keys[0] is not None and len(group_equal(keys)) == 1 and len(group_equal(bounds)) == 1
+            if (keys[0] is not None and all(key == keys[0] for key in keys) and all(b == bounds[0] for b in bounds)
                     and all(c._n is None for c in caches)):
                 for c in caches:
                     c._n = n
