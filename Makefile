@@ -7,8 +7,19 @@ STAMP := $(VENV)/.installed
 # `make demo` needs only the package and its core dependencies (no test, lint, video or viewer tools)
 DEMO_STAMP := $(VENV)/.installed-demo
 TORCH_STAMP := $(VENV)/.installed-torch-$(TORCH_VERSION)
+# The oldest torch the package admits (xstreamvggt/torch_support.py), in a venv of its own, for the tests whose
+# outcome depends on the torch release: bit-identity to the reference, the vmapped cache pass, dynamo's graph
+# of the step, checkpoints and snapshots (torch.load), and of the slow compile tests two that torch 2.4 fails
+# (all of these files pass on 2.8; the slow rest would add about 17 minutes).
+TORCH_FLOOR ?= 2.8.0
+FLOOR_VENV := .venv-torch-floor
+FLOOR_STAMP := $(FLOOR_VENV)/.installed-torch-$(TORCH_FLOOR)
+FLOOR_TESTS := tests/test_model_aggregator.py tests/test_cache_reference.py tests/test_cache_batching.py \
+	tests/test_cache_graph.py tests/test_compile.py tests/test_session.py tests/test_snapshot.py tests/test_weights.py
+FLOOR_COMPILE_TESTS := tests/test_compile.py::test_a_batch_runs_its_cache_code_once_in_the_graph \
+	tests/test_compile.py::test_graph_slots_replay_the_same_tensors_whichever_sessions_form_the_batch
 
-.PHONY: setup demo test test-fast bench clean lint
+.PHONY: setup demo test test-fast test-torch-floor bench clean lint
 
 $(TORCH_STAMP):
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -46,5 +57,21 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow and not deploy and not gpu"
 
+# PyPI has no CPU build of torch $(TORCH_FLOOR): pip takes its CUDA build (about 5 GB with its CUDA
+# libraries), which runs on a machine without a GPU too.
+$(FLOOR_STAMP): pyproject.toml
+	test -x $(FLOOR_VENV)/bin/python || $(PYTHON) -m venv $(FLOOR_VENV)
+	$(FLOOR_VENV)/bin/python -m pip install -q --upgrade pip
+	$(FLOOR_VENV)/bin/python -m pip install -q torch==$(TORCH_FLOOR)
+	$(FLOOR_VENV)/bin/python -m pip install -q -e '.[dev]'
+	# nothing the project asks for may have upgraded it
+	$(FLOOR_VENV)/bin/python -c "import torch, sys; sys.exit(None if torch.__version__.split('+')[0] == '$(TORCH_FLOOR)' \
+	    else 'the floor venv holds torch ' + torch.__version__ + ', not $(TORCH_FLOOR)')"
+	touch $@
+
+test-torch-floor: $(FLOOR_STAMP)
+	$(FLOOR_VENV)/bin/python -m pytest -q -p no:cacheprovider -m "not slow" $(FLOOR_TESTS)
+	$(FLOOR_VENV)/bin/python -m pytest -q -p no:cacheprovider $(FLOOR_COMPILE_TESTS)
+
 clean:
-	rm -rf $(VENV) demo_out
+	rm -rf $(VENV) $(FLOOR_VENV) demo_out

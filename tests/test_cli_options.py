@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from xstreamvggt.cache.config import KV_BITS, POLICIES, CacheConfig
 from xstreamvggt.cli import (
@@ -146,8 +147,6 @@ def test_same_model_flags_same_model_source(flags, want):
 
 
 def test_model_source_loads_a_seeded_random_model():
-    import torch
-
     a = ModelSource(random_preset="tiny", seed=1).load("cpu")
     b = ModelSource(random_preset="tiny", seed=1).load("cpu")
     c = ModelSource(random_preset=str(TINY / "config.json"), seed=2).load("cpu")
@@ -171,8 +170,6 @@ def test_model_source_names_the_problem(source, message):
 
 
 def test_resolve_device():
-    import torch
-
     assert options.resolve_device("cpu") == torch.device("cpu")
     assert options.resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
     with pytest.raises(options.CLIError, match="bad --device 'gpu0'"):
@@ -213,6 +210,19 @@ def test_a_bad_value_is_one_clear_line_in_every_command(flags, message, tmp_path
         assert rc == 2, (name, err)
         assert message in err and "Traceback" not in err and err.count("\n") == 1, (name, err)
         assert err.startswith(f"xstreamvggt {argv[0]}: error: "), err
+
+
+def test_a_torch_below_the_floor_is_one_clear_line_in_every_command_that_runs_the_model(tmp_path, monkeypatch,
+                                                                                         capsys):
+    monkeypatch.setattr(torch, "__version__", "2.4.1+cu121")
+    cases = _bad_value_cases(tmp_path)
+    for name in ("reconstruct", "serve", "eval", "eval efficiency"):  # the client commands and budget need none
+        rc = main(cases[name])
+        err = capsys.readouterr().err
+        assert rc == 2, (name, err)
+        assert "needs torch >= 2.8, but this is torch 2.4.1+cu121" in err, (name, err)
+        assert "Traceback" not in err and err.count("\n") == 1, (name, err)
+        assert err.startswith(f"xstreamvggt {cases[name][0]}: error: "), err
 
 
 @pytest.mark.parametrize("old", [["reconstruct", "x", "--out", "o", "--resolution", "154"],

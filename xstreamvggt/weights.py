@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from .config import ModelConfig
+from .torch_support import check_torch
 
 log = logging.getLogger(__name__)
 
@@ -298,7 +299,9 @@ class ModelSource:
         return self.random_preset is not None
 
     def validate(self) -> ModelSource:
-        """Check the combination (and that named files exist); raise ValueError saying what to change."""
+        """Check the combination (and that named files exist), and that this torch can run the model
+        (`torch_support`); raise ValueError saying what to change."""
+        check_torch()
         given = [name for name, v in (("--checkpoint", self.checkpoint), ("--weights", self.weights),
                                       ("--random-model", self.random_preset)) if v is not None]
         if not given and self.model_config is None:

@@ -13,7 +13,7 @@ COPY server ./server
 COPY client ./client
 RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 
-# --- runtime: CUDA PyTorch base (torch already inside; pip keeps it) -----------------------
+# --- runtime: CUDA PyTorch base (torch already inside; pip keeps it, as it meets torch>=2.8) -
 FROM pytorch/pytorch:2.8.0-cuda12.9-cudnn9-runtime AS runtime
 
 ARG APP_UID=10001
