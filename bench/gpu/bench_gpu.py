@@ -465,7 +465,6 @@ def plot(rows: list[Row], path: Path, title: str, targets: bool) -> Path | None:
             ax.legend(fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
     write_figure(fig, path, dpi=110)
     return path
 
