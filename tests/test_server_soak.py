@@ -49,6 +49,10 @@ SOAK_SESSIONS = 8  # batched together (one batch of 8 per step), so 10,000 frame
 WARM_UP_FRAMES = 2_000  # caches at their bound (28 frames of 9 tokens), allocator pools and gRPC buffers settled
 RSS_PERIOD_S = 0.25
 RSS_TOLERANCE = 0.05
+# The lower bound is checked on the peaks of windows of 8 samples (2 s): between two samples the resident set
+# dips by what the allocator returns when the batches the worker forms are smaller. Sampled beside another test
+# process: single samples down to 6 % below the median, 2 s peaks within 2.3 %.
+DIP_WINDOW = 8
 TEARDOWN_MARGIN = 50  # frames per session before its end at which the steady-state window closes (4 %)
 
 
@@ -56,8 +60,8 @@ TEARDOWN_MARGIN = 50  # frames per session before its end at which the steady-st
 @pytest.mark.timeout(600)
 def test_10000_frame_soak_keeps_server_memory_flat(tmp_path):
     """10,000 frames through a real `xstreamvggt serve` (8 xstream sessions of 1,250 frames at once,
-    L_max 256): every result in order, and the server's RSS after warm-up, while all 8 still stream, within
-    ±5 % of its median."""
+    L_max 256): every result in order, and the server's RSS after warm-up, while all 8 still stream, at most
+    5 % above its median and its 2 s peaks at most 5 % below theirs."""
     from xstreamvggt_client import CacheRequest, SessionConfig
     from xstreamvggt_client.sync_client import XStreamClient
     from xstreamvggt_server.launcher import ServerProcess
@@ -111,7 +115,9 @@ def test_10000_frame_soak_keeps_server_memory_flat(tmp_path):
     assert len(after) >= 20
     mid = float(np.median(after))
     spread = [(n, round(rss / mid - 1, 4)) for n, rss in steady]
-    assert after.max() <= mid * (1 + RSS_TOLERANCE) and after.min() >= mid * (1 - RSS_TOLERANCE), spread
+    assert after.max() <= mid * (1 + RSS_TOLERANCE), spread
+    peaks = np.array([after[i:i + DIP_WINDOW].max() for i in range(0, len(after) - DIP_WINDOW + 1, DIP_WINDOW)])
+    assert peaks.min() >= float(np.median(peaks)) * (1 - RSS_TOLERANCE), spread
     # and no slow leak hides inside the band: the last quarter is not above the first by the tolerance
     q = len(after) // 4
     assert after[-q:].mean() <= after[:q].mean() * (1 + RSS_TOLERANCE), spread
