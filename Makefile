@@ -19,6 +19,13 @@ FLOOR_TESTS := tests/test_model_aggregator.py tests/test_cache_reference.py test
 FLOOR_COMPILE_TESTS := tests/test_compile.py::test_a_batch_runs_its_cache_code_once_in_the_graph \
 	tests/test_compile.py::test_graph_slots_replay_the_same_tensors_whichever_sessions_form_the_batch
 
+# Test processes (pytest-xdist). Most of the suite's time is single-threaded Python (dynamo tracing the
+# compile tests, servers and clients on loopback), so 2 processes take the suite on 2 cores from 31 to
+# 16 minutes. The cores are shared out: each process runs torch on cores / TEST_WORKERS threads
+# (tests/conftest.py). 0: one process, no xdist (for a debugger or -x).
+TEST_WORKERS ?= 2
+XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist worksteal)
+
 .PHONY: setup demo test test-fast test-torch-floor bench clean lint
 
 $(TORCH_STAMP):
@@ -51,11 +58,11 @@ demo: $(DEMO_STAMP)
 	$(PY) scripts/demo.py
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(XDIST)
 
 # The fast lane (<= 60 s on 2 cores): no end-to-end, deployment-tool or GPU tests.
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow and not deploy and not gpu"
+	$(PY) -m pytest -q $(XDIST) -m "not slow and not deploy and not gpu"
 
 # PyPI has no CPU build of torch $(TORCH_FLOOR): pip takes its CUDA build (about 5 GB with its CUDA
 # libraries), which runs on a machine without a GPU too.
@@ -70,8 +77,8 @@ $(FLOOR_STAMP): pyproject.toml
 	touch $@
 
 test-torch-floor: $(FLOOR_STAMP)
-	$(FLOOR_VENV)/bin/python -m pytest -q -p no:cacheprovider -m "not slow" $(FLOOR_TESTS)
-	$(FLOOR_VENV)/bin/python -m pytest -q -p no:cacheprovider $(FLOOR_COMPILE_TESTS)
+	$(FLOOR_VENV)/bin/python -m pytest -q -p no:cacheprovider $(XDIST) -m "not slow" $(FLOOR_TESTS)
+	$(FLOOR_VENV)/bin/python -m pytest -q -p no:cacheprovider $(XDIST) $(FLOOR_COMPILE_TESTS)
 
 clean:
 	rm -rf $(VENV) $(FLOOR_VENV) demo_out

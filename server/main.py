@@ -13,7 +13,6 @@ import gc
 import ipaddress
 import logging
 import math
-import os
 import signal
 import threading
 import time
@@ -24,6 +23,7 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from xstreamvggt.images import model_input_size
+from xstreamvggt.torch_support import usable_cores
 from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 from xstreamvggt.weights import UNTRAINED_WARNING, resolve_device
 
@@ -175,11 +175,7 @@ def cpu_serving_threads() -> int:
     The model's OpenMP threads spin between ops; on every core they starve the gRPC, decode and encode
     threads that feed them (`bench/results/server_threads.md`: 2 cores, tiny model at 98x70, a lock-step
     client: 41 ms a frame on 1 thread, 73 ms on 2)."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    return max(1, cores - 1)
+    return max(1, usable_cores() - 1)
 
 
 class XsvServer:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -13,6 +14,29 @@ SHARED = REPO.parent / "shared"
 REFERENCE = SHARED / "reference"
 TINY = REFERENCE / "tiny"
 EXAMPLE_BUILDING = SHARED / "data" / "example_building"
+
+
+def _worker_threads() -> int | None:
+    """torch threads for one pytest-xdist worker: the cores this machine gives the run, shared out
+    (None outside xdist). Under `make test`'s 2 workers on 2 cores, each worker on torch's default of
+    2 threads would make OpenMP threads spin against each other: the fast lane took 190 s that way,
+    87 s in one process and 63 s on 2 workers of 1 thread."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+    if workers < 1:
+        return None
+    from xstreamvggt.torch_support import usable_cores
+
+    return max(1, usable_cores() // workers)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    threads = _worker_threads()
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+        # the CLIs and servers the tests start inherit it, so they compute as this worker does
+        os.environ["OMP_NUM_THREADS"] = str(threads)
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:

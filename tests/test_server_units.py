@@ -523,9 +523,9 @@ def test_batch_delay_does_not_wait_without_live_sessions_to_wait_for():
 def test_cpu_serving_threads_leave_one_core(monkeypatch):
     from xstreamvggt_server import main
 
-    monkeypatch.setattr(main.os, "sched_getaffinity", lambda _pid: {0, 1, 2, 3})
+    monkeypatch.setattr("os.sched_getaffinity", lambda _pid: {0, 1, 2, 3})
     assert main.cpu_serving_threads() == 3
-    monkeypatch.setattr(main.os, "sched_getaffinity", lambda _pid: {5})
+    monkeypatch.setattr("os.sched_getaffinity", lambda _pid: {5})
     assert main.cpu_serving_threads() == 1
 
 

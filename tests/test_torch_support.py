@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from xstreamvggt.torch_support import MIN_TORCH, check_torch, release
+from xstreamvggt.torch_support import MIN_TORCH, check_torch, release, usable_cores
 from xstreamvggt.weights import ModelSource
 
 REPO = Path(__file__).resolve().parents[1]
@@ -61,3 +61,25 @@ def test_ci_tests_on_the_floor_and_the_docker_image_is_above_it():
     assert "make test-torch-floor" in (REPO / ".ci" / "run").read_text()
     base = re.search(r"^FROM pytorch/pytorch:(\S+)-cuda", (REPO / "deploy/docker/Dockerfile").read_text(), re.M)
     assert base is not None and release(base.group(1)) >= MIN_TORCH
+
+
+def test_usable_cores_follow_the_affinity_mask_else_the_machine(monkeypatch):
+    monkeypatch.setattr("os.sched_getaffinity", lambda _pid: {3, 7})
+    monkeypatch.setattr("os.cpu_count", lambda: 16)
+    assert usable_cores() == 2
+    monkeypatch.delattr("os.sched_getaffinity")  # macOS, Windows
+    assert usable_cores() == 16
+    monkeypatch.setattr("os.cpu_count", lambda: None)
+    assert usable_cores() == 1
+
+
+def test_xdist_workers_share_the_cores_out(monkeypatch):
+    import conftest
+
+    monkeypatch.setattr("os.sched_getaffinity", lambda _pid: set(range(8)))
+    monkeypatch.delenv("PYTEST_XDIST_WORKER_COUNT", raising=False)
+    assert conftest._worker_threads() is None
+    monkeypatch.setenv("PYTEST_XDIST_WORKER_COUNT", "2")
+    assert conftest._worker_threads() == 4
+    monkeypatch.setenv("PYTEST_XDIST_WORKER_COUNT", "16")
+    assert conftest._worker_threads() == 1

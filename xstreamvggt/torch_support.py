@@ -1,4 +1,5 @@
-"""Which PyTorch releases this package runs on: the one owner of that floor.
+"""Which PyTorch releases this package runs on (the one owner of that floor), and how many cores torch
+may use here (`usable_cores`).
 
 `pyproject.toml` states the same floor (`torch>=...`, tests/test_torch_support.py keeps the two equal) and CI
 runs the torch-sensitive tests on it (`make test-torch-floor`). Older releases are not tested, and the ones
@@ -11,6 +12,7 @@ installs, an image's own torch, an uninstalled checkout on PYTHONPATH).
 
 from __future__ import annotations
 
+import os
 import re
 
 import torch
@@ -37,3 +39,12 @@ def check_torch(version: str | None = None) -> None:
             f"2.4 fails on batches of 4+ INT4 sessions (torch.func.vmap has no scatter_reduce rule) and breaks "
             f"the compiled step into many graphs. Install torch >= {need} (a CUDA build from https://pytorch.org "
             f"on a GPU host, else pip install 'torch>={need}')")
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, as `taskset` or a container's cpuset
+    narrows it; all the machine's cores where the platform has no affinity call)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
