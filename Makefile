@@ -21,7 +21,7 @@ FLOOR_COMPILE_TESTS := tests/test_compile.py::test_a_batch_runs_its_cache_code_o
 
 # Test processes (pytest-xdist). Most of the suite's time is single-threaded Python (dynamo tracing the
 # compile tests, servers and clients on loopback), so 2 processes take the suite on 2 cores from 31 to
-# 16 minutes. The cores are shared out: each process runs torch on cores / TEST_WORKERS threads
+# 16-18 minutes. The cores are shared out: each process runs torch on cores / TEST_WORKERS threads
 # (tests/conftest.py). 0: one process, no xdist (for a debugger or -x).
 TEST_WORKERS ?= 2
 XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist worksteal)
