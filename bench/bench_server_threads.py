@@ -12,7 +12,6 @@ Writes bench/results/server_threads.md.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -29,6 +28,7 @@ SIZES = [(70, 98), (224, 294)]
 def main() -> None:
     from xstreamvggt import wire
     from xstreamvggt.cache import CacheConfig
+    from xstreamvggt.torch_support import usable_cores
     from xstreamvggt.v1 import reconstruction_pb2_grpc as pb_grpc
     from xstreamvggt_server.launcher import ServerProcess
     from xstreamvggt_server.main import cpu_serving_threads
@@ -36,7 +36,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=16)
     args = ap.parse_args()
-    cores = len(os.sched_getaffinity(0))
+    cores = usable_cores()  # the count the server's default leaves one of
     settings = [("1", ["--torch-threads", "1"]), (f"{cores} (every core)", ["--torch-threads", str(cores)]),
                 (f"default ({cpu_serving_threads()})", [])]
     cache = wire.cache_settings_message(CacheConfig(policy="xstream", max_tokens=1024, kv_bits=4))
