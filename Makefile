@@ -60,7 +60,7 @@ demo: $(DEMO_STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q $(XDIST)
 
-# The fast lane (<= 60 s on 2 cores): no end-to-end, deployment-tool or GPU tests.
+# The fast lane (about a minute on 2 cores): no end-to-end, deployment-tool or GPU tests.
 test-fast: $(STAMP)
 	$(PY) -m pytest -q $(XDIST) -m "not slow and not deploy and not gpu"
 
