@@ -42,7 +42,7 @@ def kernels(fn):
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
         out = fn()
     events = prof.events()
-    return out, sum(1 for e in events if "cpp_fused" in e.name), sum(1 for e in events if is_kernel(e, views))
+    return out, sum(1 for e in events if "cpp_fused" in e.name), sum(1 for e in events if is_kernel(e, no_kernel))
 
 with torch.no_grad():
     step = compile_step(model)
@@ -96,7 +96,8 @@ def main() -> None:
         f"Machine: {machine()}; one thread; random weights; `python bench/bench_compiled_ops.py --cases "
         f"{args.cases}` (before = `{args.before}`, eager, the tree before issue 11; now = this tree). One step of "
         f"all sessions after {args.frames} eager warm-up frames and the 2 compiling calls. Kernel ops: `aten::` "
-        "ops with no aten op below them that are not views (bench_step_ops.py's count; syncs there: 0 now). "
+        "ops that launch work themselves (bench_step_ops.py's `is_kernel`: no views, allocations or no-op "
+        "conversions; syncs there: 0 now). "
         f"Compiled = fused C++ kernels + the kernel ops of inductor's extern calls. Sync ops counted: "
         f"{len(SYNC_OPS)} kinds, see step_ops.md.",
         "",

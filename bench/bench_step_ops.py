@@ -35,25 +35,38 @@ CASES = [  # (name, aggregator depth, H, W, L_max, group, sessions per batch)
     # the 1B model's tokens per frame and L_max at the tiny width: the cache code at its real shapes
     ("full-size tokens (4 layers, 392x518, 1041 tok/frame, L_max 2048)", 4, 392, 518, 2048, 64, 2),
 ]
-# ops that only make a new view of a tensor (no kernel on a GPU)
-VIEW_OPS = ("aten::view", "aten::slice", "aten::select", "aten::unsqueeze", "aten::squeeze", "aten::expand",
-            "aten::t", "aten::transpose", "aten::permute", "aten::alias", "aten::detach", "aten::as_strided",
-            "aten::_unsafe_view", "aten::unbind", "aten::split", "aten::narrow", "aten::view_as", "aten::lift_fresh",
-            "aten::resolve_conj", "aten::resolve_neg", "aten::_reshape_alias", "aten::reshape", "aten::flatten",
-            "aten::chunk", "aten::unflatten", "aten::detach_", "aten::result_type", "aten::is_nonzero",
-            "aten::empty", "aten::scalar_tensor")
+# ops that launch no work on a GPU: new views of a tensor, allocations (which a caching allocator serves
+# without a kernel) and conversions that return their input as it is (`x.to(x.dtype)`, `contiguous()` of
+# a contiguous tensor); a real conversion is counted by the copy below it
+NO_KERNEL_OPS = (
+    "aten::view", "aten::slice", "aten::select", "aten::unsqueeze", "aten::squeeze", "aten::expand",
+    "aten::t", "aten::transpose", "aten::permute", "aten::alias", "aten::detach", "aten::as_strided",
+    "aten::as_strided_", "aten::_unsafe_view", "aten::unbind", "aten::split", "aten::narrow", "aten::view_as",
+    "aten::lift_fresh", "aten::resolve_conj", "aten::resolve_neg", "aten::_reshape_alias", "aten::reshape",
+    "aten::flatten", "aten::chunk", "aten::unflatten", "aten::detach_", "aten::result_type",
+    "aten::promote_types", "aten::is_nonzero",
+    "aten::empty", "aten::empty_strided", "aten::empty_like", "aten::resize_", "aten::scalar_tensor",
+    "aten::_nnpack_available",
+    "aten::to", "aten::_to_copy", "aten::contiguous")
 CACHES = [("xstream int4", 4), ("xstream 16-bit", 16)]
 
 
-def is_kernel(event, views) -> bool:
-    """A profiler event that launches work itself: an `aten::` op with no aten op below it that is not a
-    view (`views`: the names of VIEW_OPS). Its source is also pasted into the probes below."""
-    return (event.name.startswith("aten::") and event.name not in views
-            and not any(c.name.startswith("aten::") for c in event.cpu_children))
+def is_kernel(event, no_kernel) -> bool:
+    """A profiler event that launches work itself: an `aten::` op not in `no_kernel` (the names of
+    NO_KERNEL_OPS) with no such op anywhere below it. So `index_select` counts once although it allocates
+    its output through `aten::empty`, and a no-op `x.to(x.dtype)` counts none. Its source is also pasted
+    into the probes below."""
+    def launches(e) -> bool:
+        return e.name.startswith("aten::") and e.name not in no_kernel
+
+    def below(e) -> bool:
+        return any(launches(c) or below(c) for c in e.cpu_children)
+
+    return launches(event) and not below(event)
 
 
 # The probes' common start (runs in the tree under test, with its own `xstreamvggt`): the tiny preset at
-# argv's depth, B sessions' xstream caches streamed for `frames` frames, `views` from argv[9], `is_kernel`.
+# argv's depth, B sessions' xstream caches streamed for `frames` frames, `no_kernel` from argv[9], `is_kernel`.
 PROBE_SETUP = r"""
 import json, sys, time, dataclasses, torch
 torch.set_num_threads(1)
@@ -61,7 +74,7 @@ from xstreamvggt.config import ModelConfig
 from xstreamvggt.cache import CacheConfig, build_stream_cache
 from xstreamvggt.model.streamvggt import build_model
 depth, H, W, L, G, bits, frames, B = map(int, sys.argv[1:9])
-views = set(sys.argv[9].split(","))
+no_kernel = set(sys.argv[9].split(","))
 cfg = ModelConfig.preset("tiny")
 cfg = dataclasses.replace(cfg, aggregator=dataclasses.replace(cfg.aggregator, depth=depth))
 torch.manual_seed(0)
@@ -77,7 +90,7 @@ with torch.no_grad():
 def probe_args(case: tuple, bits: int, frames: int) -> list[str]:
     """PROBE_SETUP's argv for one case of CASES."""
     _, depth, h, w, lmax, group, batch = case
-    return [str(v) for v in (depth, h, w, lmax, group, bits, frames, batch)] + [",".join(VIEW_OPS)]
+    return [str(v) for v in (depth, h, w, lmax, group, bits, frames, batch)] + [",".join(NO_KERNEL_OPS)]
 
 
 # Prints one JSON line; argv[10]: the syncing ops.
@@ -94,7 +107,7 @@ names = [e.name for e in prof.events() if e.name.startswith("aten::")]
 def is_top(e):
     return e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")
 top = [e.name for e in prof.events() if e.name.startswith("aten::") and is_top(e)]
-kernels = [e.name for e in prof.events() if is_kernel(e, views)]
+kernels = [e.name for e in prof.events() if is_kernel(e, no_kernel)]
 print(json.dumps({"ops": len(names), "top_ops": len(top), "kernels": len(kernels),
                   "syncs": sum(names.count(s) for s in sync),
                   "sync_kinds": sorted({s for s in sync if s in names}), "ms": wall * 1e3,
@@ -119,24 +132,34 @@ Reading it:
   table; `cache/lagged.py`). That is about half of an INT4 layer's bookkeeping. It is skipped on every update
   at the tiny and full-size-token rows (tables far from full). At the mid rows (G = 64 against 122-token
   frames: 14-15 of 15 groups) it runs on about 70% of the steady-state updates, the profiled one included.
-- Against the previous round, INT4 kernel ops with 8 sessions fall 11313 -> 2169 (tiny) and 22073 -> 5353
-  (mid); with 2 sessions, 3273 -> 2185 (tiny) and 3081 -> 2073 (full-size tokens).
+- **What counts as a kernel** (`is_kernel`): an aten op that is not a view, an allocation or a no-op
+  conversion, with no such op below it. Until this run the rule was "no aten op at all below it", which
+  counted allocations (`empty_strided`, `resize_`) and no-op `x.to(x.dtype)` as kernels but skipped ops that
+  allocate their output through a dispatched `aten::empty` (`index_select`, `where`): e.g. tiny INT4,
+  2 sessions, after: 2185 by the old rule, of which 664 launch nothing, while 200 index_selects and 104
+  wheres were not counted. Every column below uses the new rule (tests/test_bench_op_count.py).
+- Against the previous round, INT4 kernel ops with 8 sessions fall 11575 -> 2027 (tiny) and 23003 -> 4947
+  (mid); with 2 sessions, 3343 -> 2119 (tiny) and 3319 -> 2039 (full-size tokens).
   Of these, 12-64 per step are the in-place writes of the INT4 group table and counters that CUDA graphs
-  need (fd26de4: tiny, 2 sessions, 2113 -> 2137), and 24-72 the INT4 scale's round-up in arithmetic
-  (`quant.next_up`, which torch 2.11's vmap can run: tiny, 2 sessions, 2137 -> 2185).
-- **Against before: >= 3x fewer kernel ops for INT4 with 8 sessions at the mid size (3.39x)**. Elsewhere:
-  - 8 sessions: 16-bit 2.90x at the mid size; tiny 2.72x (INT4) and 2.56x (16-bit); aten ops 1.8-2.7x.
-  - 2 sessions: 16-bit 2.0-2.4x; INT4 1.10x (tiny), 1.21x (full-size tokens) and 0.95x (mid).
+  need (fd26de4), and 24-72 the INT4 scale's round-up in arithmetic (`quant.next_up`, which torch 2.11's
+  vmap can run).
+- **Against before: the issue's >= 3x is not met in eager mode.** Closest: INT4 with 8 sessions at the mid
+  size, 2.95x. Elsewhere:
+  - 8 sessions: tiny 2.44x (INT4) and 2.08x (16-bit), mid 16-bit 2.34x.
+  - 2 sessions: 16-bit 1.67-1.93x; INT4 0.94x (tiny), 1.03x (full-size tokens), 0.76x (mid).
 
   Two sessions run the plain per-session passes, because one vmapped pass costs more host time than two
-  plain ones (bench/results/cache_batching.md). Where the merge pass runs, the INT4 cache's fixed-shape
-  bookkeeping (masks, gathers, the merge plan) costs about as many ops per session as the old
-  data-dependent, host-synchronising code did.
-- **Not met everywhere: the issue's >= 3x** holds only for INT4 at the mid size with 8 sessions. What is
-  left per step is mostly the model itself (its ops do not grow with the sessions) and, for INT4 with
-  few sessions, the per-layer bookkeeping. In eager mode that is launch-bound on a GPU; `--compile`
-  fuses it: the compiled step has 4.1-8.0x fewer kernels than before at 2 sessions, INT4 included
-  (bench/results/compiled_ops.md).
+  plain ones (bench/results/cache_batching.md). The INT4 cache's fixed-shape bookkeeping (masks, gathers,
+  the merge plan) costs about as many ops per session as the old data-dependent, host-synchronising code
+  did, and more where the key-group merge pass runs: at the mid size with 2 sessions it ran on every
+  layer of the profiled step, and the pass (`key_groups.merge_plan`, its next-fit search, the
+  re-quantization in `_merge_to_fit`) dispatches about 2,200 of the step's 6,100 non-view ops (counted
+  with a TorchDispatchMode). Per INT4 layer and session, the rest is `_append` (about 52 ops), `_evict`
+  (42) and the two quantizers' `scale_zero` (26).
+- What this means on a GPU: the eager INT4 step no longer waits for the host (0 syncs, against 136-1088),
+  but it launches about as many kernels as before with few sessions. `--compile` fuses them: the compiled
+  step is the GPU path (bench/results/compiled_ops.md), and in "reduce-overhead" mode one CUDA-graph
+  replay per frame.
 - ms: one unprofiled step each, not a timing benchmark (single steps on this shared machine vary by
   +-30%); bench/results/cache_batching.md times steps."""
 
@@ -173,7 +196,8 @@ def main() -> None:
         f"`StreamVGGT.step` of all sessions (one frame each; ops per frame = ops / sessions, so the ratios are "
         f"per frame too) after {args.frames} warm-up frames (caches pruned to L_max), profiled "
         "with torch.profiler: all `aten::` events (nested included), the top-level ones, the kernel ones (aten "
-        "ops with no aten op below them that are not views: what launches work on a GPU), and the "
+        "ops that launch work themselves, with none below them: what launches a kernel on a GPU; views, "
+        "allocations and no-op conversions are not kernels), and the "
         f"host-syncing ones ({', '.join(SYNC_OPS)}). ms: one unprofiled step (noisy).",
         "",
         table(header, rows),

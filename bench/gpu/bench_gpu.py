@@ -39,7 +39,7 @@ import torch
 
 BENCH = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(BENCH))
-from bench_step_ops import VIEW_OPS, is_kernel  # noqa: E402
+from bench_step_ops import NO_KERNEL_OPS, is_kernel  # noqa: E402
 
 from xstreamvggt.cache import CacheConfig, cache_budget  # noqa: E402
 from xstreamvggt.compile import (  # noqa: E402
@@ -124,8 +124,8 @@ def peak(device: torch.device) -> int | None:
 
 def launches_per_step(fn, device: torch.device) -> int | None:
     """Work the host issues for one call of `fn`, by torch.profiler: on CUDA, kernel launches, memcpys and
-    memsets plus CUDA-graph launches (a replayed graph counts once); on CPU, kernel ops (`aten::` ops with no
-    aten op below them that are not views, as bench/bench_step_ops.py counts them). None if profiling fails."""
+    memsets plus CUDA-graph launches (a replayed graph counts once); on CPU, kernel ops (`aten::` ops that
+    launch work themselves, as bench/bench_step_ops.py's `is_kernel` counts them). None if profiling fails."""
     from torch.profiler import ProfilerActivity, profile
 
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
@@ -139,8 +139,8 @@ def launches_per_step(fn, device: torch.device) -> int | None:
     events = prof.events()
     if device.type == "cuda":
         return sum(1 for e in events if e.name in LAUNCH_CALLS)
-    views = set(VIEW_OPS)
-    return sum(1 for e in events if is_kernel(e, views))
+    no_kernel = set(NO_KERNEL_OPS)
+    return sum(1 for e in events if is_kernel(e, no_kernel))
 
 
 # what CUDA's sync debug mode says, in mode "warn", for each synchronising call (c10/cuda/CUDAFunctions)
