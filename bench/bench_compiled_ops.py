@@ -119,18 +119,24 @@ Reading it:
 - "max abs diff": depth, points and the pose encoding of the same step from the same cache state, eager vs
   compiled: float32 reassociation in fused kernels, far inside the 1e-4 (of the largest value) that
   tests/test_session.py allows a compiled stream.
+- Kernel ops are counted by bench_step_ops.py's `is_kernel` (this run is the first with it): views,
+  allocations and no-op conversions no longer count, and ops that allocate through `aten::empty`
+  (`index_select`, `where`) now do. Against the previous run of this table (old rule): eager before
+  2401 -> 1999 (tiny INT4), 6021 -> 4846 (mid INT4); compiled 530 -> 515, 757 -> 762, 498 -> 479. The
+  compiled step's fused kernels are counted as before, so its ratios fall less than eager's: before /
+  compiled is 3.69-6.36x (was 4.06-7.95x), still >= 3x in every case, INT4 included, while eager alone
+  is 0.76-1.68x here (step_ops.md).
 - The 2 sessions' cache code runs as one vmapped pass in the graph (`batching.vmapped`: from 2 sessions
-  under compile, 562092e). The previous run of this table had it once per session: compiled kernels
-  647 -> 530 (tiny INT4), 1024 -> 757 (mid INT4), 614 -> 498 (full-size tokens INT4); 16-bit, whose cache
-  code is small, 407 -> 379 and 347 -> 353.
+  under compile, 562092e).
 - The compiled step runs the key-group merge pass on every update (one graph serves every update, so it
   cannot skip it as eager does), and still has the fewest kernels: inductor fuses the pass's elementwise
   and indexing ops.
 - Compile s: inductor keeps compiled kernels in an on-disk cache, so a case whose kernels were compiled
-  before compiles in a fraction of the time. This run compiled after the cache code changed: 287-523 s for
-  the INT4 cases, 111-207 s for the 16-bit ones, on a machine that also ran tests part of the time.
+  before compiles in a fraction of the time. This run compiled with a cache from older trees: 388-597 s for
+  the INT4 cases, 205-251 s for the 16-bit ones, on the 2-core machine (short side jobs ran during the
+  first two cases).
 - Compiled ms/step: one step, noisy. At the full-size tokens the compiled steps take about what the eager
-  ones do on this CPU (0.87-0.91 s against about 1.0 s in step_ops.md): there the GEMMs and attention over
+  ones do on this CPU (0.87-1.05 s against 1.0-1.3 s in step_ops.md): there the GEMMs and attention over
   2048 tokens take the time, not the ops' dispatch, and the INT4 step re-quantizes the key arena in the
   merge pass on every update, which eager skips there. Kernel counts are what this table is for; time on
   a GPU is bench/gpu/run.sh's.
