@@ -69,17 +69,28 @@ _BY_NUMBER = {c.value[0]: c for c in grpc.StatusCode}
 # (HAProxy 2.6 reports such streams as CANCELLED); the server's code then survives in the
 # google.rpc.Status trailer and in the in-band SessionStatus.
 _MASKING_CODES = (grpc.StatusCode.CANCELLED, grpc.StatusCode.UNKNOWN)
+# grpc.aio (1.86 still) puts INTERNAL with these details in place of the server's status when a write
+# fails because the server has already ended the stream (grpc/grpc#36066): an asyncio client that is
+# still sending frames when the server drains or refuses one. The server's code then survives in the
+# in-band SessionStatus (and in the google.rpc.Status trailer, where that came through).
+_AIO_FAILED_WRITE_DETAILS = "Internal error from Core"
+
+
+def _masked(code: grpc.StatusCode | None, details: str) -> bool:
+    """Whether the call's code may stand in for the server's own (see above)."""
+    return code in _MASKING_CODES or (code == grpc.StatusCode.INTERNAL and details == _AIO_FAILED_WRITE_DETAILS)
 
 
 def effective_status(error: grpc.RpcError, end: SessionEnd | None = None) -> tuple[grpc.StatusCode | None, str]:
     """The server's (code, message) for a failed call.
 
-    The call's own code, except when it is CANCELLED or UNKNOWN and the server said otherwise:
-    then the code of the google.rpc.Status trailer, else of the in-band final SessionStatus
-    `end` (which may be OK: a clean close that a proxy reported as CANCELLED)."""
+    The call's own code, except when it is one that stands in for the server's (CANCELLED or UNKNOWN
+    from a proxy, grpc.aio's INTERNAL after a failed write) and the server said otherwise: then the
+    code of the google.rpc.Status trailer, else of the in-band final SessionStatus `end` (which may be
+    OK: a clean close that a proxy reported as CANCELLED)."""
     code: grpc.StatusCode | None = error.code() if hasattr(error, "code") else None
     details: str = (error.details() or "") if hasattr(error, "details") else str(error)
-    if code in _MASKING_CODES:
+    if _masked(code, details):
         status = decode_status(trailers_of(error))
         if status is not None and status.code in _BY_NUMBER:
             return _BY_NUMBER[status.code], status.message or details

@@ -366,19 +366,40 @@ def test_drain_reported_as_cancelled_is_a_drain(serve):
     assert got == [0, 1] and info.value.code == grpc.StatusCode.UNAVAILABLE
 
 
+def test_asyncio_drain_while_frames_are_still_being_sent_is_a_drain(serve):
+    # the server drains after 2 results while the sender task still writes the other 58 frames: a write
+    # that fails then makes grpc.aio report INTERNAL "Internal error from Core" in place of the server's
+    # UNAVAILABLE (grpc/grpc#36066; before the fix about half of these rounds raised SessionEnded)
+    drain = serve(FakeServer(drain_after=2))
+
+    async def main():
+        outcomes = []
+        for _ in range(10):
+            got = []
+            async with AsyncXStreamClient(drain) as client:
+                try:
+                    async for r in client.stream(_frames(60)):
+                        got.append(r.sequence_number)
+                except SessionDrained as e:
+                    outcomes.append((got, e.code))
+        return outcomes
+
+    assert asyncio.run(main()) == [([0, 1], grpc.StatusCode.UNAVAILABLE)] * 10
+
+
 def test_effective_status_keeps_a_real_cancel():
     from xstreamvggt_client.errors import effective_status
     from xstreamvggt_client.wire import SessionEnd
 
     class Err(grpc.RpcError):
-        def __init__(self, code, trailers=()):
-            self._code, self._trailers = code, trailers
+        def __init__(self, code, trailers=(), details="call details"):
+            self._code, self._trailers, self._details = code, trailers, details
 
         def code(self):
             return self._code
 
         def details(self):
-            return "call details"
+            return self._details
 
         def trailing_metadata(self):
             return self._trailers
@@ -392,6 +413,10 @@ def test_effective_status_keeps_a_real_cancel():
     # the call's own code wins when it is not one a proxy puts in place of the server's
     assert effective_status(Err(grpc.StatusCode.INTERNAL, refusal.trailing_metadata), ended)[0] == \
         grpc.StatusCode.INTERNAL
+    # ... or grpc.aio after a write that failed because the server had ended the stream
+    failed_write = Err(grpc.StatusCode.INTERNAL, details="Internal error from Core")
+    assert effective_status(failed_write, ended) == (grpc.StatusCode.DEADLINE_EXCEEDED, "idle")
+    assert effective_status(failed_write, None) == (grpc.StatusCode.INTERNAL, "Internal error from Core")
 
 
 def test_load_generator_counts_the_refusals_of_sessions_that_never_opened(serve):
