@@ -3,7 +3,8 @@
     python bench/bench_step_ops.py [--before GIT_REV] [--frames N]
 
 For each model config (the tiny preset; a mid-size one: 8 aggregator layers at 126x182, 122
-tokens per frame) and cache (xstream INT4 packed, xstream 16-bit), two sessions in one batch are
+tokens per frame; the 1B model's tokens per frame, and its depths, at the tiny width) and cache
+(xstream INT4 packed, xstream 16-bit), the sessions of one batch (1, 2 or 8) are
 streamed past their first prune, then one `StreamVGGT.step` is profiled: every `aten::` op it
 dispatches, and the ones that wait for the device (`.item()`, `nonzero`, `bincount`, ...). The
 "before" column runs the same script on the tree of GIT_REV (default: the commit before the
@@ -27,13 +28,16 @@ from _report import table, write
 
 SYNC_OPS = ("aten::_local_scalar_dense", "aten::item", "aten::nonzero", "aten::bincount", "aten::repeat_interleave",
             "aten::masked_select", "aten::unique_consecutive", "aten::_unique2")
-CASES = [  # (name, aggregator depth, H, W, L_max, group, sessions per batch)
+CASES = [  # (name, depths, H, W, L_max, group, sessions per batch); depths: see PROBE_SETUP
     ("tiny (4 layers, 70x98, 40 tok/frame)", 4, 70, 98, 100, 64, 2),
     ("tiny (4 layers, 70x98, 40 tok/frame)", 4, 70, 98, 100, 64, 8),
     ("mid (8 layers, 126x182, 122 tok/frame)", 8, 126, 182, 512, 64, 2),
     ("mid (8 layers, 126x182, 122 tok/frame)", 8, 126, 182, 512, 64, 8),
     # the 1B model's tokens per frame and L_max at the tiny width: the cache code at its real shapes
     ("full-size tokens (4 layers, 392x518, 1041 tok/frame, L_max 2048)", 4, 392, 518, 2048, 64, 2),
+    # every depth of the 1B model (what the op count grows with) at the tiny width, one stream: per frame
+    # as the GPU would run it, the case the issue's estimate of ~7,700 ops and ~200 host syncs is about
+    ("1B depths (24+24 layers, 392x518, 1041 tok/frame, L_max 2048)", "1b", 392, 518, 2048, 64, 1),
 ]
 # ops that launch no work on a GPU: new views of a tensor, allocations (which a caching allocator serves
 # without a kernel) and conversions that return their input as it is (`x.to(x.dtype)`, `contiguous()` of
@@ -65,18 +69,28 @@ def is_kernel(event, no_kernel) -> bool:
     return launches(event) and not below(event)
 
 
-# The probes' common start (runs in the tree under test, with its own `xstreamvggt`): the tiny preset at
-# argv's depth, B sessions' xstream caches streamed for `frames` frames, `no_kernel` from argv[9], `is_kernel`.
+# The probes' common start (runs in the tree under test, with its own `xstreamvggt`): the tiny preset with
+# argv[1]'s depths (a number: the aggregator's; "1b": the 1B model's DINO, aggregator and camera-trunk depths
+# and DPT taps, at the tiny width: ops per frame grow with depth, not width, and the head dims are the 1B's),
+# B sessions' xstream caches streamed for `frames` frames, `no_kernel` from argv[9], `is_kernel`.
 PROBE_SETUP = r"""
 import json, sys, time, dataclasses, torch
 torch.set_num_threads(1)
 from xstreamvggt.config import ModelConfig
 from xstreamvggt.cache import CacheConfig, build_stream_cache
 from xstreamvggt.model.streamvggt import build_model
-depth, H, W, L, G, bits, frames, B = map(int, sys.argv[1:9])
+H, W, L, G, bits, frames, B = map(int, sys.argv[2:9])
 no_kernel = set(sys.argv[9].split(","))
 cfg = ModelConfig.preset("tiny")
-cfg = dataclasses.replace(cfg, aggregator=dataclasses.replace(cfg.aggregator, depth=depth))
+if sys.argv[1] == "1b":
+    big, deep = ModelConfig.preset("streamvggt-1b"), dataclasses.replace
+    cfg = deep(cfg, dino=deep(cfg.dino, depth=big.dino.depth),
+               aggregator=deep(cfg.aggregator, depth=big.aggregator.depth),
+               camera_head=deep(cfg.camera_head, trunk_depth=big.camera_head.trunk_depth),
+               depth_head=deep(cfg.depth_head, intermediate_layer_idx=big.depth_head.intermediate_layer_idx),
+               point_head=deep(cfg.point_head, intermediate_layer_idx=big.point_head.intermediate_layer_idx))
+else:
+    cfg = dataclasses.replace(cfg, aggregator=dataclasses.replace(cfg.aggregator, depth=int(sys.argv[1])))
 torch.manual_seed(0)
 model = build_model(cfg)
 caches = [build_stream_cache(cfg, CacheConfig("xstream", L, 16, kv_bits=bits, group_size=G)) for _ in range(B)]
@@ -156,8 +170,18 @@ Reading it:
   re-quantization in `_merge_to_fit`) dispatches about 2,200 of the step's 6,100 non-view ops (counted
   with a TorchDispatchMode). Per INT4 layer and session, the rest is `_append` (about 52 ops), `_evict`
   (42) and the two quantizers' `scale_zero` (26).
+- **At the 1B model's depths** (the last two rows: 24 DINO layers, 24 frame and 24 global aggregator
+  layers, a 4-layer camera trunk and the 1B's DPT taps, at the tiny width, whose head dims are the 1B's;
+  one stream, as one client's frames are served): before, 7524 kernel ops and 408 host syncs per frame
+  (the issue estimated about 7,700 and 200 from the tiny model's profile); now 6100 (1.23x fewer) and 0
+  with INT4, 4764 -> 2092 (2.28x) with the 16-bit cache. INT4 costs 4008 kernel ops a frame more than
+  16-bit: about 143 per cache layer (24 global, 4 camera-trunk), with the merge pass skipped. So trimming
+  the INT4 bookkeeping cannot bring the eager step to 3x: its kernel ops would have to fall to 2508, 416
+  more than the 16-bit step launches with no quantization at all.
 - What this means on a GPU: the eager INT4 step no longer waits for the host (0 syncs, against 136-1088),
-  but it launches about as many kernels as before with few sessions. `--compile` fuses them: the compiled
+  but it launches about as many kernels as before with few sessions. An estimate, not a measurement: at
+  5-10 us of host time per eager op, the 1B step's 6100 are 30-60 ms per frame, at or below the issue's
+  30 frames/s for one session before the GPU computes anything. `--compile` fuses them: the compiled
   step is the GPU path (bench/results/compiled_ops.md), and in "reduce-overhead" mode one CUDA-graph
   replay per frame.
 - ms: one unprofiled step each, not a timing benchmark (single steps on this shared machine vary by
@@ -189,7 +213,7 @@ def main() -> None:
               "top-level after", "kernel ops before", "previous", "after", "ratio", "syncing ops before",
               "syncing ops after", "ms before", "ms after"]
     text = "\n".join([
-        "# Eager ops per steady-state step (2 or 8 sessions per batch)",
+        "# Eager ops per steady-state step (1, 2 or 8 sessions per batch)",
         "",
         f"Machine: {machine()}; one thread; random weights; `python bench/bench_step_ops.py` "
         f"(before = `{args.before}`, previous = `{args.previous}` (the last round), after = this tree). One "
