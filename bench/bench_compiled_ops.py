@@ -30,7 +30,9 @@ from bench_step_ops import CASES, PROBE_SETUP, SYNC_OPS, probe, probe_args
 from _machine import machine
 from _report import table, write
 
-DEFAULT_CASES = "0,1,4,8,9"  # 2 sessions: tiny and full-size tokens, INT4 and 16-bit; mid INT4 (index: case x cache)
+# 2 sessions: tiny and full-size tokens, INT4 and 16-bit; mid INT4; 1 session at the 1B depths, INT4 and 16-bit
+# (index: case x cache)
+DEFAULT_CASES = "0,1,4,8,9,10,11"
 BITS = (4, 16)
 
 # Runs in this tree, a fresh process per case: inductor reads its kernel-profile switch at import.
@@ -119,27 +121,37 @@ Reading it:
 - "max abs diff": depth, points and the pose encoding of the same step from the same cache state, eager vs
   compiled: float32 reassociation in fused kernels, far inside the 1e-4 (of the largest value) that
   tests/test_session.py allows a compiled stream.
-- Kernel ops are counted by bench_step_ops.py's `is_kernel` (this run is the first with it): views,
-  allocations and no-op conversions no longer count, and ops that allocate through `aten::empty`
-  (`index_select`, `where`) now do. Against the previous run of this table (old rule): eager before
-  2401 -> 1999 (tiny INT4), 6021 -> 4846 (mid INT4); compiled 530 -> 515, 757 -> 762, 498 -> 479. The
-  compiled step's fused kernels are counted as before, so its ratios fall less than eager's: before /
-  compiled is 3.69-6.36x (was 4.06-7.95x), still >= 3x in every case, INT4 included, while eager alone
-  is 0.76-1.68x here (step_ops.md).
+- Kernel ops are counted by bench_step_ops.py's `is_kernel` (since 338726b): views, allocations and no-op
+  conversions do not count, and ops that allocate through `aten::empty` (`index_select`, `where`) do. By
+  the rule before it (the run of this table before 98bfb53): eager before 2401 (now 1999, tiny INT4) and
+  6021 (4846, mid INT4); compiled 530 (515), 757 (762), 498 (479). The compiled step's fused kernels are
+  counted the same way by both, so its ratios fell less than eager's: before / compiled is 3.69-6.36x at
+  2 sessions (was 4.06-7.95x), >= 3x in every case, INT4 included, while eager alone is 0.76-1.68x
+  there (step_ops.md).
+- **At the 1B model's depths** (the last two rows: every depth of the 1B model at the tiny width, one
+  stream; see step_ops.md): before / compiled **4.02x** with INT4 (7524 -> 1873 kernels, 777 of them
+  fused) and **4.60x** with 16-bit (4764 -> 1036), against 1.23x and 2.28x for the eager step. So at the
+  real depth the compiled step meets the issue's 3x with one session too.
 - The 2 sessions' cache code runs as one vmapped pass in the graph (`batching.vmapped`: from 2 sessions
-  under compile, 562092e).
+  under compile, 562092e); the 1B-depth rows have one session, nothing to batch.
 - The compiled step runs the key-group merge pass on every update (one graph serves every update, so it
   cannot skip it as eager does), and still has the fewest kernels: inductor fuses the pass's elementwise
   and indexing ops.
 - Compile s: inductor keeps compiled kernels in an on-disk cache, so a case whose kernels were compiled
-  before compiles in a fraction of the time. This run compiled with a cache from older trees: 388-597 s for
-  the INT4 cases, 205-251 s for the 16-bit ones, on the 2-core machine (short side jobs ran during the
-  first two cases).
+  before compiles in a fraction of the time. In this run the first five cases found their kernels there
+  (from the run before, same model and cache code): 14-116 s, dynamo's and AOT autograd's tracing and the
+  cached kernels' loading. The 1B-depth cases compiled cold: 1523 s (INT4) and 543 s (16-bit) on the
+  2-core machine (the run before compiled the 4-layer cases cold in 205-597 s). On a GPU machine inductor
+  compiles Triton kernels instead, in parallel on its cores; bench/gpu/run.sh reports that warm-up.
 - Compiled ms/step: one step, noisy. At the full-size tokens the compiled steps take about what the eager
   ones do on this CPU (0.87-1.05 s against 1.0-1.3 s in step_ops.md): there the GEMMs and attention over
   2048 tokens take the time, not the ops' dispatch, and the INT4 step re-quantizes the key arena in the
-  merge pass on every update, which eager skips there. Kernel counts are what this table is for; time on
-  a GPU is bench/gpu/run.sh's.
+  merge pass on every update, which eager skips there. At the 1B depths, one thread, the compiled steps
+  are slower than eager on this CPU (4.1 s against 2.1 s with INT4, 2.8 s against 2.0 s with 16-bit):
+  the INT4 graph re-quantizes 24 key arenas per step in its merge pass, which eager skips; why the 16-bit
+  graph is slower too was not broken down (at the 4-layer full-size tokens, attention stays one extern
+  flash call per layer in the graph, as in eager). Kernel counts are what this table is for; time on a GPU
+  is bench/gpu/run.sh's.
 - On CUDA the mode is "reduce-overhead": steady batches replay the compiled kernels as one CUDA graph on the
   graph slots (xstreamvggt/graph_slots.py), so the host issues one replay per step (and the slots'
   multi-tensor copies, one per dtype) instead of one launch per kernel (not measurable on this CPU machine)."""
