@@ -81,16 +81,17 @@ from xstreamvggt.cache import CacheConfig, build_stream_cache
 from xstreamvggt.model.streamvggt import build_model
 H, W, L, G, bits, frames, B = map(int, sys.argv[2:9])
 no_kernel = set(sys.argv[9].split(","))
+from dataclasses import replace
 cfg = ModelConfig.preset("tiny")
 if sys.argv[1] == "1b":
-    big, deep = ModelConfig.preset("streamvggt-1b"), dataclasses.replace
-    cfg = deep(cfg, dino=deep(cfg.dino, depth=big.dino.depth),
-               aggregator=deep(cfg.aggregator, depth=big.aggregator.depth),
-               camera_head=deep(cfg.camera_head, trunk_depth=big.camera_head.trunk_depth),
-               depth_head=deep(cfg.depth_head, intermediate_layer_idx=big.depth_head.intermediate_layer_idx),
-               point_head=deep(cfg.point_head, intermediate_layer_idx=big.point_head.intermediate_layer_idx))
+    big = ModelConfig.preset("streamvggt-1b")
+    cfg = replace(cfg, dino=replace(cfg.dino, depth=big.dino.depth),
+                  aggregator=replace(cfg.aggregator, depth=big.aggregator.depth),
+                  camera_head=replace(cfg.camera_head, trunk_depth=big.camera_head.trunk_depth),
+                  depth_head=replace(cfg.depth_head, intermediate_layer_idx=big.depth_head.intermediate_layer_idx),
+                  point_head=replace(cfg.point_head, intermediate_layer_idx=big.point_head.intermediate_layer_idx))
 else:
-    cfg = dataclasses.replace(cfg, aggregator=dataclasses.replace(cfg.aggregator, depth=int(sys.argv[1])))
+    cfg = replace(cfg, aggregator=replace(cfg.aggregator, depth=int(sys.argv[1])))
 torch.manual_seed(0)
 model = build_model(cfg)
 caches = [build_stream_cache(cfg, CacheConfig("xstream", L, 16, kv_bits=bits, group_size=G)) for _ in range(B)]
