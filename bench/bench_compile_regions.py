@@ -107,11 +107,12 @@ compiled on its own.
         "max diff from eager"], rows)}
 
 Compile time without / with regions: {total["without"] / total["with"]:.2f}x
-({total["without"]:.0f} s -> {total["with"]:.0f} s).
+({total["without"]:.0f} s -> {total["with"]:.0f} s, {total["without"] - total["with"]:.0f} s saved).
 A frame counts as compiling when it took over 10x the fastest. The cache code of the 28 cache layers stays
 inlined in every graph (it rebinds and mutates the caches' state, which a region cannot), so it is what is
-left of the compile time, more of it with the packed INT4 cache: its whole cold compile took 1523 s where the
-16-bit cache's took 543 s (bench/results/compiled_ops.md, without regions).
+left of the compile time. The two caches' tables (compile_regions.md: 16-bit, compile_regions_int4.md: packed
+INT4, the same model otherwise) differ by that code alone: the packed cache's quantization, eviction and
+key-group merges.
 """
     write("compile_regions" if args.bits == 16 else "compile_regions_int4", text)
     return 0
