@@ -109,8 +109,8 @@ compiled on its own.
 Compile time without / with regions: {total["without"] / total["with"]:.2f}x
 ({total["without"]:.0f} s -> {total["with"]:.0f} s, {total["without"] - total["with"]:.0f} s saved).
 A frame counts as compiling when it took over 10x the fastest. The cache code of the 28 cache layers stays
-inlined in every graph (it rebinds and mutates the caches' state, which a region cannot), so it is what is
-left of the compile time. The two caches' tables (compile_regions.md: 16-bit, compile_regions_int4.md: packed
+inlined in every graph (it rebinds the caches' Python attributes, a side effect a region cannot have), so it
+is what is left of the compile time. The two caches' tables (compile_regions.md: 16-bit, compile_regions_int4.md: packed
 INT4, the same model otherwise) differ by that code alone: the packed cache's quantization, eviction and
 key-group merges.
 """

@@ -92,7 +92,6 @@ def one_b_depths(tiny):
 PROBE_SETUP = ONE_B_DEPTHS + r"""
 import json, sys, time, dataclasses, torch
 torch.set_num_threads(1)
-from xstreamvggt.config import ModelConfig
 from xstreamvggt.cache import CacheConfig, build_stream_cache
 from xstreamvggt.model.streamvggt import build_model
 H, W, L, G, bits, frames, B = map(int, sys.argv[2:9])
