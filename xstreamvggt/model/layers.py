@@ -159,9 +159,10 @@ class Block(nn.Module):
         Under torch.compile a block without caches is a nested compile region (`compile_region`): a block
         of the same shapes as one compiled before reuses its code, so the blocks' share of a compile does
         not grow with the depth. Of a block with caches the part after the attention is one; the cache
-        code stays inlined in the graph (it rebinds the caches' Python attributes, a side effect a region cannot have),
-        and so does the projection before it (its q, k, v are views of one tensor where no q/k norm or RoPE
-        makes new ones, and a region's outputs must not alias)."""
+        code stays inlined in the graph (it rebinds the caches' Python attributes, a side effect a region cannot
+        have; its heavy passes as regions over a scratch storage were measured and did not shorten the compile:
+        docs/model.md), and so does the projection before it (its q, k, v are views of one tensor where no q/k
+        norm or RoPE makes new ones, and a region's outputs must not alias)."""
         if caches is None:
             return self._uncached(x, pos)
         q, k, v = self.attn.project(self.norm1(x), pos)
