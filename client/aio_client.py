@@ -15,7 +15,13 @@ import grpc
 import grpc.aio
 
 from xstreamvggt_client.core import ClientBase, SessionCore, sized_config
-from xstreamvggt_client.errors import ProtocolError, XStreamError, from_rpc_error, resume_refused
+from xstreamvggt_client.errors import (
+    ProtocolError,
+    XStreamError,
+    from_rpc_error,
+    is_aio_failed_write,
+    resume_refused,
+)
 from xstreamvggt_client.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.wire import SessionConfig, SessionInfo, StreamResult
 
@@ -80,6 +86,34 @@ async def _aprepend(first, rest: AsyncIterator) -> AsyncIterator:
     yield first
     async for f in rest:
         yield f
+
+
+# Bounds on reading what a call whose write failed still holds (`_unread_messages`): the server's
+# last messages are already in the client's receive buffer then, so a read does not wait on the server.
+_UNREAD_READ_TIMEOUT_S = 1.0
+_UNREAD_MAX_MESSAGES = 10_000
+
+
+async def _unread_messages(call) -> AsyncIterator[pb.ServerMessage]:
+    """The messages the server sent before it ended `call` that grpc.aio will not hand out.
+
+    When a write fails because the server has just ended the stream, grpc.aio marks the call done
+    with INTERNAL, and `read()` then raises at once, although gRPC core still holds the server's
+    last messages: results and the final in-band SessionStatus (grpc/grpc#36066). They are read
+    here through the call's own (private) reader, each read bounded; where grpc.aio has no such
+    reader or it fails, nothing is yielded and the caller reports the INTERNAL as before."""
+    read = getattr(call, "_read", None)
+    if read is None:
+        return
+    for _ in range(_UNREAD_MAX_MESSAGES):
+        try:
+            msg = await asyncio.wait_for(read(), _UNREAD_READ_TIMEOUT_S)
+        # asyncio.TimeoutError: the client supports Python 3.10, where it is not yet the builtin
+        except (asyncio.TimeoutError, grpc.RpcError, asyncio.InvalidStateError):  # noqa: UP041
+            return
+        if msg is grpc.aio.EOF or not isinstance(msg, pb.ServerMessage):
+            return
+        yield msg
 
 
 async def _status_error(call) -> grpc.aio.AioRpcError:
@@ -188,6 +222,11 @@ class AsyncSession(SessionCore):
                         raise await _status_error(self._live())
                     break
                 except grpc.RpcError as e:
+                    if is_aio_failed_write(e):  # a frame was still being sent when the server ended
+                        async for unread in _unread_messages(self._live()):
+                            r = self._on_message(unread)
+                            if r is not None:
+                                yield r
                     if await self._reconnect(e):
                         continue
                     if self._status_lost:

@@ -78,7 +78,19 @@ _AIO_FAILED_WRITE_DETAILS = "Internal error from Core"
 
 def _masked(code: grpc.StatusCode | None, details: str) -> bool:
     """Whether the call's code may stand in for the server's own (see above)."""
-    return code in _MASKING_CODES or (code == grpc.StatusCode.INTERNAL and details == _AIO_FAILED_WRITE_DETAILS)
+    return code in _MASKING_CODES or _aio_failed_write(code, details)
+
+
+def _aio_failed_write(code: grpc.StatusCode | None, details: str) -> bool:
+    return code == grpc.StatusCode.INTERNAL and details == _AIO_FAILED_WRITE_DETAILS
+
+
+def is_aio_failed_write(error: grpc.RpcError) -> bool:
+    """Whether `error` is grpc.aio's INTERNAL after a failed write (see above): the server may have
+    sent messages before it ended the call that `read()` then no longer hands out."""
+    code = error.code() if hasattr(error, "code") else None
+    details = (error.details() or "") if hasattr(error, "details") else ""
+    return _aio_failed_write(code, details)
 
 
 def effective_status(error: grpc.RpcError, end: SessionEnd | None = None) -> tuple[grpc.StatusCode | None, str]:

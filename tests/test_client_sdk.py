@@ -27,6 +27,7 @@ from xstreamvggt_client import (
     SessionDrained,
     SessionEnded,
     XStreamClient,
+    XStreamError,
 )
 from xstreamvggt_client.aio_client import AsyncXStreamClient
 
@@ -369,7 +370,8 @@ def test_drain_reported_as_cancelled_is_a_drain(serve):
 def test_asyncio_drain_while_frames_are_still_being_sent_is_a_drain(serve):
     # the server drains after 2 results while the sender task still writes the other 58 frames: a write
     # that fails then makes grpc.aio report INTERNAL "Internal error from Core" in place of the server's
-    # UNAVAILABLE (grpc/grpc#36066; before the fix about half of these rounds raised SessionEnded)
+    # UNAVAILABLE (grpc/grpc#36066; before the fix about half of these rounds raised SessionEnded), and
+    # read() no longer hands out the drain status that came first (the rounds of a loaded machine)
     drain = serve(FakeServer(drain_after=2))
 
     async def main():
@@ -385,6 +387,63 @@ def test_asyncio_drain_while_frames_are_still_being_sent_is_a_drain(serve):
         return outcomes
 
     assert asyncio.run(main()) == [([0, 1], grpc.StatusCode.UNAVAILABLE)] * 10
+
+
+class _FailedWriteCall:
+    """A grpc.aio call after a write failed under a server that had just ended the stream: `read()`
+    raises grpc.aio's INTERNAL at once while core still holds the server's last messages (the call's
+    private reader hands them out), as grpc/grpc#36066 leaves it."""
+
+    def __init__(self, unread):
+        self.unread = list(unread)
+        self.cancelled = False
+
+    async def read(self):
+        raise grpc.aio.AioRpcError(grpc.StatusCode.INTERNAL, grpc.aio.Metadata(), grpc.aio.Metadata(),
+                                   details="Internal error from Core")
+
+    async def _read(self):
+        return self.unread.pop(0) if self.unread else grpc.aio.EOF
+
+    def cancel(self):
+        self.cancelled = True
+
+
+def _result_message(seq, index):
+    ext = np.concatenate([np.eye(3), [[seq], [0], [0]]], axis=1)
+    return pb.ServerMessage(result=pb.FrameResult(
+        sequence_number=seq, frame_index=index, depth=_tensor(np.zeros((2, 4), np.float32)),
+        camera=pb.Camera(extrinsic=_tensor(ext), intrinsic=_tensor(np.eye(3)), pose_enc=_tensor(np.zeros(9)))))
+
+
+@pytest.mark.parametrize("unread, outcome", [
+    # the server's last result and its drain status were still unread: both count
+    ([_result_message(7, 0), pb.ServerMessage(status=pb.SessionStatus(reason=pb.END_REASON_DRAIN, code=14,
+                                                                      message="draining"))],
+     ([7], SessionDrained, grpc.StatusCode.UNAVAILABLE)),
+    # an idle timeout's in-band status gives the server's code back
+    ([pb.ServerMessage(status=pb.SessionStatus(reason=pb.END_REASON_IDLE_TIMEOUT, code=4, message="idle"))],
+     ([], SessionEnded, grpc.StatusCode.DEADLINE_EXCEEDED)),
+    # nothing unread: the INTERNAL is all there is to say
+    ([], ([], SessionEnded, grpc.StatusCode.INTERNAL)),
+])
+def test_asyncio_reads_what_the_server_sent_before_a_failed_write_ended_the_call(unread, outcome):
+    from xstreamvggt_client.aio_client import AsyncSession
+
+    async def main():
+        client = AsyncXStreamClient("127.0.0.1:1")  # never dialled: the call is the fake below
+        try:
+            session = AsyncSession(client, SessionConfig(frame_size=(4, 2)), timeout=None)
+            session._call = _FailedWriteCall(unread)
+            got = []
+            with pytest.raises(XStreamError) as raised:
+                async for r in session.results():
+                    got.append(r.sequence_number)
+            return got, type(raised.value), raised.value.code
+        finally:
+            await client.close()
+
+    assert asyncio.run(main()) == outcome
 
 
 def test_effective_status_keeps_a_real_cancel():
