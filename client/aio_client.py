@@ -108,8 +108,7 @@ async def _unread_messages(call) -> AsyncIterator[pb.ServerMessage]:
     for _ in range(_UNREAD_MAX_MESSAGES):
         try:
             msg = await asyncio.wait_for(read(), _UNREAD_READ_TIMEOUT_S)
-        # asyncio.TimeoutError: the client supports Python 3.10, where it is not yet the builtin
-        except (asyncio.TimeoutError, grpc.RpcError, asyncio.InvalidStateError):  # noqa: UP041
+        except Exception:  # a timeout, the call's error, or a grpc.aio whose private reader changed
             return
         if msg is grpc.aio.EOF or not isinstance(msg, pb.ServerMessage):
             return
