@@ -202,3 +202,51 @@ def test_stream_cli_exits_nonzero_on_a_drain_and_writes_what_it_received(monkeyp
 
     with np.load(out / "results.npz") as z:
         assert len(z["depth"]) == summary["frames"]
+
+
+def _drain_after_results(srv, stop: threading.Event, processed: int) -> None:
+    """Drain the server once its one session has processed `processed` frames."""
+    deadline = time.monotonic() + 30
+    while not stop.is_set() and time.monotonic() < deadline:
+        sessions = srv.registry.snapshot()
+        if sessions and sessions[0].counters.processed >= processed:
+            srv.drain()
+            return
+        time.sleep(0.005)
+
+
+def test_a_drain_while_the_asyncio_sdk_still_sends_frames_is_a_drain(monkeypatch):
+    """The real server drains after 2 frames while the asyncio SDK's sender is still writing the
+    rest: the SDK raises SessionDrained after the results it got, complete and in order. (A write
+    in flight as the server ends the call can make grpc.aio hide the drain status, grpc/grpc#36066;
+    that state is driven deterministically in test_client_sdk.py.)"""
+    import asyncio
+
+    from xstreamvggt_client import CacheRequest, SessionConfig, SessionDrained
+    from xstreamvggt_client.aio_client import AsyncXStreamClient
+
+    _slow_steps(monkeypatch, 0.05)
+    frames = [f.transpose(1, 2, 0) for f in tiny_frames()] * 50
+    with running_server(drain_grace_s=10, max_pending_frames=4) as srv:
+        stop = threading.Event()
+        drainer = threading.Thread(target=_drain_after_results, args=(srv, stop, 2))
+        drainer.start()
+        got, sessions = [], []
+
+        async def main():
+            async with AsyncXStreamClient(f"127.0.0.1:{srv.port}") as client:
+                cfg = SessionConfig(resize="none", cache=CacheRequest(policy="xstream", max_tokens=64, kv_bits=4))
+                with pytest.raises(SessionDrained):
+                    async for r in client.stream(frames, cfg, session_out=sessions):
+                        got.append(r.sequence_number)
+
+        try:
+            asyncio.run(main())
+        finally:
+            stop.set()
+            drainer.join(30)
+        end = sessions[0].end
+        assert end.reason == "drain" and end.code == grpc.StatusCode.UNAVAILABLE.value[0]
+        assert 2 <= len(got) < len(frames) and got == list(range(len(got))) and end.frames_processed == len(got)
+        assert sessions[0].stats.sent < len(frames)  # the drain came while frames were still being sent
+        assert srv.metrics.sessions_ended.labels(reason="drain")._value.get() == 1
