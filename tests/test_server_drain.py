@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
 import time
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import grpc
 import pytest
@@ -133,17 +136,35 @@ def _slow_steps(monkeypatch, seconds: float) -> None:
     monkeypatch.setattr(StreamingSession, "step", slow_step)
 
 
-def _drain_once_input_done(srv, stop: threading.Event) -> None:
-    """Drain the server as soon as its one session has taken the client's half-close."""
+@contextlib.contextmanager
+def _drain_when(srv, ready: Callable[[Any], bool]) -> Iterator[None]:
+    """Drain the server, from a thread, as soon as `ready(its one session)` holds (polled for up to
+    30 s); on exit the thread stops polling and is joined."""
+    stop = threading.Event()
+
+    def watch() -> None:
+        deadline = time.monotonic() + 30
+        while not stop.is_set() and time.monotonic() < deadline:
+            sessions = srv.registry.snapshot()
+            if sessions and ready(sessions[0]):
+                srv.drain()
+                return
+            time.sleep(0.005)
+
+    drainer = threading.Thread(target=watch)
+    drainer.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        drainer.join(30)
+
+
+def _input_done(session) -> bool:
+    """The session has taken the client's half-close."""
     from xstreamvggt_server.sessions import SessionState
 
-    deadline = time.monotonic() + 30
-    while not stop.is_set() and time.monotonic() < deadline:
-        sessions = srv.registry.snapshot()
-        if sessions and sessions[0].state is SessionState.INPUT_DONE:
-            srv.drain()
-            return
-        time.sleep(0.005)
+    return session.state is SessionState.INPUT_DONE
 
 
 def test_a_drain_after_the_client_half_closed_is_a_drain_for_the_sdk(monkeypatch):
@@ -155,19 +176,12 @@ def test_a_drain_after_the_client_half_closed_is_a_drain_for_the_sdk(monkeypatch
     _slow_steps(monkeypatch, 0.3)
     frames = [f.transpose(1, 2, 0) for f in tiny_frames()]
     with running_server(drain_grace_s=10, max_pending_frames=8) as srv:
-        stop = threading.Event()
-        drainer = threading.Thread(target=_drain_once_input_done, args=(srv, stop))
-        drainer.start()
         got, sessions = [], []
-        try:
-            with XStreamClient(f"127.0.0.1:{srv.port}") as client:
-                cfg = SessionConfig(resize="none", cache=CacheRequest(policy="full", kv_bits=16, max_frames=6))
-                with pytest.raises(SessionDrained):
-                    for r in client.stream(frames, cfg, session_out=sessions):
-                        got.append(r.sequence_number)
-        finally:
-            stop.set()
-            drainer.join(30)
+        with _drain_when(srv, _input_done), XStreamClient(f"127.0.0.1:{srv.port}") as client:
+            cfg = SessionConfig(resize="none", cache=CacheRequest(policy="full", kv_bits=16, max_frames=6))
+            with pytest.raises(SessionDrained):
+                for r in client.stream(frames, cfg, session_out=sessions):
+                    got.append(r.sequence_number)
         end = sessions[0].end
         assert end.reason == "drain" and end.code == grpc.StatusCode.UNAVAILABLE.value[0]
         assert got == list(range(len(got))) and end.frames_processed == len(got)
@@ -184,16 +198,10 @@ def test_stream_cli_exits_nonzero_on_a_drain_and_writes_what_it_received(monkeyp
 
     _slow_steps(monkeypatch, 0.3)
     with running_server(drain_grace_s=10, max_pending_frames=8) as srv:
-        stop = threading.Event()
-        drainer = threading.Thread(target=_drain_once_input_done, args=(srv, stop))
-        drainer.start()
         out = tmp_path / "out"
-        try:
+        with _drain_when(srv, _input_done):
             rc = cli(["stream", str(tiny / "inputs.npz"), "--server", f"127.0.0.1:{srv.port}", "--out", str(out),
                       "--cache", "full", "--no-progress", "--retries", "1"])
-        finally:
-            stop.set()
-            drainer.join(30)
     err = capsys.readouterr().err
     assert rc == 2 and "drained" in err and "partial outputs" in err and "Traceback" not in err
     summary = json.loads((out / "summary.json").read_text())
@@ -202,17 +210,6 @@ def test_stream_cli_exits_nonzero_on_a_drain_and_writes_what_it_received(monkeyp
 
     with np.load(out / "results.npz") as z:
         assert len(z["depth"]) == summary["frames"]
-
-
-def _drain_after_results(srv, stop: threading.Event, processed: int) -> None:
-    """Drain the server once its one session has processed `processed` frames."""
-    deadline = time.monotonic() + 30
-    while not stop.is_set() and time.monotonic() < deadline:
-        sessions = srv.registry.snapshot()
-        if sessions and sessions[0].counters.processed >= processed:
-            srv.drain()
-            return
-        time.sleep(0.005)
 
 
 def test_a_drain_while_the_asyncio_sdk_still_sends_frames_is_a_drain(monkeypatch):
@@ -228,9 +225,6 @@ def test_a_drain_while_the_asyncio_sdk_still_sends_frames_is_a_drain(monkeypatch
     _slow_steps(monkeypatch, 0.05)
     frames = [f.transpose(1, 2, 0) for f in tiny_frames()] * 50
     with running_server(drain_grace_s=10, max_pending_frames=4) as srv:
-        stop = threading.Event()
-        drainer = threading.Thread(target=_drain_after_results, args=(srv, stop, 2))
-        drainer.start()
         got, sessions = [], []
 
         async def main():
@@ -240,11 +234,8 @@ def test_a_drain_while_the_asyncio_sdk_still_sends_frames_is_a_drain(monkeypatch
                     async for r in client.stream(frames, cfg, session_out=sessions):
                         got.append(r.sequence_number)
 
-        try:
+        with _drain_when(srv, lambda session: session.counters.processed >= 2):
             asyncio.run(main())
-        finally:
-            stop.set()
-            drainer.join(30)
         end = sessions[0].end
         assert end.reason == "drain" and end.code == grpc.StatusCode.UNAVAILABLE.value[0]
         assert 2 <= len(got) < len(frames) and got == list(range(len(got))) and end.frames_processed == len(got)
