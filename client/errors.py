@@ -85,12 +85,17 @@ def _aio_failed_write(code: grpc.StatusCode | None, details: str) -> bool:
     return code == grpc.StatusCode.INTERNAL and details == _AIO_FAILED_WRITE_DETAILS
 
 
+def _code_and_details(error: grpc.RpcError) -> tuple[grpc.StatusCode | None, str]:
+    """The call's own code and details (an RpcError raised without a call has neither)."""
+    code: grpc.StatusCode | None = error.code() if hasattr(error, "code") else None
+    details: str = (error.details() or "") if hasattr(error, "details") else str(error)
+    return code, details
+
+
 def is_aio_failed_write(error: grpc.RpcError) -> bool:
     """Whether `error` is grpc.aio's INTERNAL after a failed write (see above): the server may have
     sent messages before it ended the call that `read()` then no longer hands out."""
-    code = error.code() if hasattr(error, "code") else None
-    details = (error.details() or "") if hasattr(error, "details") else ""
-    return _aio_failed_write(code, details)
+    return _aio_failed_write(*_code_and_details(error))
 
 
 def effective_status(error: grpc.RpcError, end: SessionEnd | None = None) -> tuple[grpc.StatusCode | None, str]:
@@ -100,8 +105,7 @@ def effective_status(error: grpc.RpcError, end: SessionEnd | None = None) -> tup
     from a proxy, grpc.aio's INTERNAL after a failed write) and the server said otherwise: then the
     code of the google.rpc.Status trailer, else of the in-band final SessionStatus `end` (which may be
     OK: a clean close that a proxy reported as CANCELLED)."""
-    code: grpc.StatusCode | None = error.code() if hasattr(error, "code") else None
-    details: str = (error.details() or "") if hasattr(error, "details") else str(error)
+    code, details = _code_and_details(error)
     if _masked(code, details):
         status = decode_status(trailers_of(error))
         if status is not None and status.code in _BY_NUMBER:
