@@ -26,7 +26,7 @@ FLOOR_COMPILE_TESTS := tests/test_compile.py::test_a_batch_runs_its_cache_code_o
 TEST_WORKERS ?= 2
 XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist worksteal)
 
-.PHONY: setup demo test test-fast test-torch-floor bench clean lint
+.PHONY: setup demo test test-fast test-torch-floor floor-room bench clean lint
 
 $(TORCH_STAMP):
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -64,17 +64,23 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q $(XDIST) -m "not slow and not deploy and not gpu"
 
-# PyPI has no CPU build of torch $(TORCH_FLOOR): pip takes its CUDA build (about 5 GB with its CUDA
-# libraries), which runs on a machine without a GPU too.
+# PyPI has no CPU build of torch $(TORCH_FLOOR): pip takes its CUDA build (6.5 GB in the venv with its CUDA
+# libraries), which runs on a machine without a GPU too. A plain `pip install` of it peaked at 10.8 GB of disk;
+# installed one wheel at a time (scripts/pip_install_lean.py) it peaks at 6.9 GB.
+FLOOR_DISK_GB ?= 7.5
 $(FLOOR_STAMP): pyproject.toml
 	test -x $(FLOOR_VENV)/bin/python || $(PYTHON) -m venv $(FLOOR_VENV)
 	$(FLOOR_VENV)/bin/python -m pip install -q --upgrade pip
-	$(FLOOR_VENV)/bin/python -m pip install -q torch==$(TORCH_FLOOR)
+	$(FLOOR_VENV)/bin/python scripts/pip_install_lean.py --need-gb $(FLOOR_DISK_GB) torch==$(TORCH_FLOOR)
 	$(FLOOR_VENV)/bin/python -m pip install -q -e '.[dev]'
 	# nothing the project asks for may have upgraded it
 	$(FLOOR_VENV)/bin/python -c "import torch, sys; sys.exit(None if torch.__version__.split('+')[0] == '$(TORCH_FLOOR)' \
 	    else 'the floor venv holds torch ' + torch.__version__ + ', not $(TORCH_FLOOR)')"
 	touch $@
+
+# Succeeds when the floor venv is installed or the disk has room for it (CI skips the floor leg otherwise).
+floor-room:
+	@test -f $(FLOOR_STAMP) || $(PYTHON) scripts/pip_install_lean.py --check-only --need-gb $(FLOOR_DISK_GB) --where .
 
 test-torch-floor: $(FLOOR_STAMP)
 	$(FLOOR_VENV)/bin/python -m pytest -q -p no:cacheprovider $(XDIST) -m "not slow" $(FLOOR_TESTS)
