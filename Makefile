@@ -66,13 +66,14 @@ test-fast: $(STAMP)
 
 # PyPI has no CPU build of torch $(TORCH_FLOOR): pip takes its CUDA build (6.5 GB in the venv with its CUDA
 # libraries), which runs on a machine without a GPU too. A plain `pip install` of it peaked at 10.8 GB of disk;
-# installed one wheel at a time (scripts/pip_install_lean.py) it peaks at 6.9 GB.
-FLOOR_DISK_GB ?= 7.5
+# installed one wheel at a time (scripts/pip_install_lean.py) it peaks at 6.9 GB, the whole venv at 7.2 GB.
+FLOOR_DISK_GB ?= 8
 $(FLOOR_STAMP): pyproject.toml
 	test -x $(FLOOR_VENV)/bin/python || $(PYTHON) -m venv $(FLOOR_VENV)
 	$(FLOOR_VENV)/bin/python -m pip install -q --upgrade pip
 	$(FLOOR_VENV)/bin/python scripts/pip_install_lean.py --need-gb $(FLOOR_DISK_GB) torch==$(TORCH_FLOOR)
-	$(FLOOR_VENV)/bin/python -m pip install -q -e '.[dev]'
+	# the runner only: the dev extra's viewers, UI and deploy tools would add 1.7 GB that these tests never import
+	$(FLOOR_VENV)/bin/python -m pip install -q -e '.[test]'
 	# nothing the project asks for may have upgraded it
 	$(FLOOR_VENV)/bin/python -c "import torch, sys; sys.exit(None if torch.__version__.split('+')[0] == '$(TORCH_FLOOR)' \
 	    else 'the floor venv holds torch ' + torch.__version__ + ', not $(TORCH_FLOOR)')"
