@@ -66,7 +66,8 @@ test-fast: $(STAMP)
 
 # PyPI has no CPU build of torch $(TORCH_FLOOR): pip takes its CUDA build (6.5 GB in the venv with its CUDA
 # libraries), which runs on a machine without a GPU too. A plain `pip install` of it peaked at 10.8 GB of disk;
-# installed one wheel at a time (scripts/pip_install_lean.py) it peaks at 6.9 GB, the whole venv at 7.2 GB.
+# installed one wheel at a time (scripts/pip_install_lean.py) it peaks at 6.9 GB, and the whole
+# floor venv step (with the test extra) at 7.2 GB.
 FLOOR_DISK_GB ?= 8
 $(FLOOR_STAMP): pyproject.toml
 	test -x $(FLOOR_VENV)/bin/python || $(PYTHON) -m venv $(FLOOR_VENV)

@@ -1,7 +1,7 @@
 """Install requirements into the running Python's environment with the least free disk a big install needs.
 
 `pip install torch==2.8.0` downloads every wheel of the CUDA build before it installs the first one: about
-3 GB of wheels beside about 6.5 GB installed (measured on this project's CI machine: +10.8 GB at its peak). This
+3 GB of wheels beside about 6.5 GB installed (measured on a 2-core dev machine like CI's: +10.8 GB at its peak). This
 script asks pip to resolve the whole set first (`--dry-run --report`, which reads the index's metadata and
 downloads no wheel), then installs the resolved packages one at a time with no cache, so that at most one wheel
 lies on disk beside what is already installed.
