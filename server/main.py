@@ -22,6 +22,7 @@ from typing import Any
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
+from xstreamvggt.compile import graph_pool_bytes
 from xstreamvggt.images import model_input_size
 from xstreamvggt.torch_support import usable_cores
 from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
@@ -199,30 +200,15 @@ class XsvServer:
         # --compile on CUDA: the CUDA graphs replay on a copy of one cache per batch row (graph slots)
         self.graph_slot_bytes = (graph_slot_bytes(self.model.cfg, cfg) if cfg.compile and self.device.type == "cuda"
                                  else 0)
-        fixed = self.workspace.total_bytes + self.decode_bytes + self.graph_slot_bytes
-        self.device_bytes = measure_capacity(cfg, self.device, self.weights_bytes, fixed)
-        self.capacity = self.device_bytes - self.weights_bytes - fixed
-        if self.capacity <= 0:
-            pool = self.decode_pool.reservation
-            raise ValueError(f"--capacity-bytes {self.device_bytes} leaves nothing for sessions: the weights take "
-                             f"{self.weights_bytes}, the batch workspace ({self.workspace.batch_size} x "
-                             f"{self.workspace.slot_bytes} at {self.workspace.slot_hw[1]}x{self.workspace.slot_hw[0]}) "
-                             f"{self.workspace.total_bytes} bytes and the decode pool "
-                             f"({pool.slots} x {pool.slot_bytes}) "
-                             f"{self.decode_bytes}"
-                             + (f", and the CUDA-graph slots {self.graph_slot_bytes}" if self.graph_slot_bytes else "")
-                             + "; give more, or lower "
-                             "--max-batch-size / --size / --decode-threads / --max-frame-pixels")
+        # and their private memory pools hold the graphs' activations: measured after the warm-up (`start`)
+        self.graph_pool_bytes = 0
+        self.device_bytes = measure_capacity(cfg, self.device, self.weights_bytes, self.fixed_bytes())
         self.sizer = Sizer(self.model.cfg, cfg.dtype_bytes, cfg.max_pending_frames, self.workspace,
                            host_buffers=self.device.type != "cuda")
         self.metrics = Metrics()
         self.registry = SessionRegistry()
         self.measured_fps = 0.0
-        max_session = cfg.max_session_bytes or int(self.capacity * MAX_SESSION_FRACTION)
-        self.admission = AdmissionController(
-            Ledger(self.capacity), cfg.max_sessions, cfg.admission_queue_size, cfg.retry_after_s,
-            compute_limit=self._compute_limit, max_session_bytes=min(max_session, self.capacity),
-            max_per_client=cfg.max_sessions_per_client)
+        self._plan_sessions()
         self.worker = BatchingWorker(self.model, self.registry, self.metrics, batching=cfg.batching,
                                      max_batch_size=cfg.max_batch_size,
                                      max_batch_delay_s=cfg.max_batch_delay_ms / 1000)
@@ -244,6 +230,36 @@ class XsvServer:
         self._wire_metrics()
 
     # ---- numbers ----
+    def fixed_bytes(self) -> int:
+        """Device memory placed once besides the weights, in bytes: the batch workspace, the decode pool
+        (CPU), and with --compile on CUDA the CUDA-graph slots and the graphs' memory pools."""
+        return self.workspace.total_bytes + self.decode_bytes + self.graph_slot_bytes + self.graph_pool_bytes
+
+    def _plan_sessions(self) -> None:
+        """Share out what the weights and the fixed parts leave of the device: the sessions' capacity and
+        the admission controller that reserves it. Raises ValueError when nothing is left."""
+        cfg = self.cfg
+        self.capacity = self.device_bytes - self.weights_bytes - self.fixed_bytes()
+        if self.capacity <= 0:
+            pool = self.decode_pool.reservation
+            raise ValueError(f"--capacity-bytes {self.device_bytes} leaves nothing for sessions: the weights take "
+                             f"{self.weights_bytes}, the batch workspace ({self.workspace.batch_size} x "
+                             f"{self.workspace.slot_bytes} at {self.workspace.slot_hw[1]}x{self.workspace.slot_hw[0]}) "
+                             f"{self.workspace.total_bytes} bytes and the decode pool "
+                             f"({pool.slots} x {pool.slot_bytes}) "
+                             f"{self.decode_bytes}"
+                             + (f", and the CUDA-graph slots {self.graph_slot_bytes}" if self.graph_slot_bytes else "")
+                             + (f", and the CUDA graphs' memory pools {self.graph_pool_bytes}"
+                                if self.graph_pool_bytes else "")
+                             + "; give more, or lower "
+                             "--max-batch-size / --size / --decode-threads / --max-frame-pixels")
+        max_session = cfg.max_session_bytes or int(self.capacity * MAX_SESSION_FRACTION)
+        self.admission = AdmissionController(
+            Ledger(self.capacity), cfg.max_sessions, cfg.admission_queue_size, cfg.retry_after_s,
+            compute_limit=self._compute_limit, max_session_bytes=min(max_session, self.capacity),
+            max_per_client=cfg.max_sessions_per_client)
+        self.metrics.capacity_bytes.set(self.capacity)
+
     def _compute_limit(self) -> float:
         if self.cfg.target_fps <= 0 or self.measured_fps <= 0:
             return math.inf
@@ -258,7 +274,6 @@ class XsvServer:
         m = self.metrics
         m.sessions_active.set_function(lambda: self.admission.active)
         m.sessions_capacity.set_function(lambda: self.admission.session_limit)
-        m.capacity_bytes.set(self.capacity)
         m.batch_workspace_bytes.set(self.workspace.total_bytes)
         m.weights_bytes.set(self.weights_bytes)
         m.cache_reserved_bytes.set_function(lambda: self.admission.ledger.reserved)
@@ -286,6 +301,16 @@ class XsvServer:
         event("compile_warmup", **warm_up_server(self.model, self.cfg.default_cache, self._default_hw(),
                                                  self.cfg.max_batch_size if self.cfg.batching else 1,
                                                  max_slot_bytes=self.graph_slot_bytes or None))
+
+    def _set_aside_graph_pools(self) -> None:
+        """After the compile warm-up: the memory the CUDA graphs' private pools now hold stays theirs while
+        the server runs (no other allocation can use it, and a replay's activations live there, unseen by
+        `torch.cuda.memory_allocated`), so it leaves the sessions' capacity before the first one is
+        admitted. Eager batches still need the batch workspace beside it. Nothing on CPU."""
+        self.graph_pool_bytes = graph_pool_bytes(self.device).held
+        self.metrics.graph_pool_bytes.set(self.graph_pool_bytes)
+        if self.graph_pool_bytes:
+            self._plan_sessions()
 
     def _default_hw(self) -> tuple[int, int]:
         h = w = self.cfg.default_target_size
@@ -320,6 +345,7 @@ class XsvServer:
         cfg = self.cfg
         if cfg.compile:
             self.warm_up_compiled()
+            self._set_aside_graph_pools()
         if cfg.target_fps > 0:
             self.calibrate()
         self.stream_slots = StreamSlots(cfg.stream_slots, cfg.retry_after_s,
@@ -368,7 +394,7 @@ class XsvServer:
               dtype=cfg.dtype, capacity_bytes=self.capacity, device_bytes=self.device_bytes,
               weights_bytes=self.weights_bytes, batch_workspace_bytes=self.workspace.total_bytes,
               batch_workspace_measured=self.workspace.measured, decode_pool_bytes=self.decode_bytes,
-              graph_slot_bytes=self.graph_slot_bytes,
+              graph_slot_bytes=self.graph_slot_bytes, graph_pool_bytes=self.graph_pool_bytes,
               decode_threads=self.decode_pool.reservation.slots, max_session_bytes=self.admission.max_session_bytes,
               max_sessions=cfg.max_sessions,
               session_limit=self.admission.session_limit, measured_fps=round(self.measured_fps, 2),

@@ -75,7 +75,8 @@ class Metrics:
         self.sessions_capacity = Gauge(
             p + "sessions_capacity", "Most sessions admitted at once (session and compute limits).", registry=r)
         self.capacity_bytes = Gauge(
-            p + "capacity_bytes", "Device memory available to sessions (after weights and batch workspace).",
+            p + "capacity_bytes",
+            "Device memory available to sessions (after the weights, the batch workspace and the other fixed parts).",
             registry=r)
         self.cache_reserved_bytes = Gauge(
             p + "cache_reserved_bytes", "Bytes reserved by admitted sessions (cache budget + session buffers).",
@@ -107,6 +108,9 @@ class Metrics:
         self.pending_frames = Gauge(p + "pending_frames", "Frames queued for the model, all sessions.", registry=r)
         self.batch_workspace_bytes = Gauge(
             p + "batch_workspace_bytes", "Activation workspace reserved once for a full batch.", registry=r)
+        self.graph_pool_bytes = Gauge(
+            p + "graph_pool_bytes", "Device memory the CUDA graphs' private pools hold (--compile on CUDA; "
+            "measured after the warm-up, reserved like the batch workspace).", registry=r)
         self.weights_bytes = Gauge(p + "weights_bytes", "Device memory held by the model weights.", registry=r)
         self.sessions_detached = Gauge(
             p + "sessions_detached", "Sessions whose stream broke, kept for their resume window.", registry=r)

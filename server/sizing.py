@@ -16,9 +16,16 @@
   copy of a steady session cache per batch row (`xstreamvggt.graph_slots`), so `max_batch_size` x the
   default session's cache budget at the slot size is reserved once, at start (`graph_slot_bytes`), and
   the slots never hold more (a batch that would need more runs without CUDA graphs).
+- The **CUDA graphs' memory pools** (`--compile` on CUDA only): cudagraph trees record each graph into a
+  private pool, which keeps the graph's activations for its replays and which no other allocation can use;
+  `torch.cuda.memory_allocated` does not see them between replays. The server measures what the pools hold
+  after the compile warm-up (`xstreamvggt.compile.graph_pool_bytes`) and takes it out of the sessions'
+  capacity before it admits any (`graph_pool_bytes`). The batch workspace stays: the batches off the graphs
+  (buckets the warm-up did not compile, caches still filling) allocate theirs in the ordinary pool.
 
 Invariant: a batch of n frames needs at most n slots + the excess its sessions reserved, so
-weights + batch workspace + graph slots + reserved bytes bound the device memory at every instant.
+weights + batch workspace + graph slots + graph pools + reserved bytes bound the device memory at every
+instant.
 """
 
 from __future__ import annotations

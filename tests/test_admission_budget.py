@@ -91,6 +91,46 @@ def test_capacity_below_weights_and_workspace_is_a_clear_error(model):
             pass
 
 
+def test_cuda_graph_pools_leave_the_capacity_before_the_first_session(model, monkeypatch):
+    """--compile: what the CUDA graphs' private pools hold after the warm-up is device memory no session
+    can use, so it leaves the capacity (and the per-session cap, a quarter of it) before any session is
+    admitted: K + 1 sessions fit without it, K with it. The pools are measured from the allocator on
+    CUDA; here the warm-up is skipped and the measurement given."""
+    from xstreamvggt.compile import GraphPoolBytes
+    from xstreamvggt_server import main
+    from xstreamvggt_server.config import MAX_SESSION_FRACTION
+    from xstreamvggt_server.sizing import session_reservation
+
+    one = session_reservation(model.cfg, FULL16, (70, 98), 4, max_frames=6).total_bytes
+    fixed = server_fixed_bytes(model)
+    k = 5  # with k + 1.5 sessions' room a quarter of the capacity stays above one session
+    pool = one + one // 4  # the pools take one session's room and a bit: k sessions fit, not k + 1
+    capacity = fixed + (k + 1) * one + one // 2
+    events = []
+    monkeypatch.setattr(main.XsvServer, "warm_up_compiled", lambda self: None)
+    monkeypatch.setattr(main, "graph_pool_bytes", lambda device: GraphPoolBytes(held=pool, allocated=pool // 3))
+    monkeypatch.setattr(main, "event", lambda name, **fields: events.append((name, fields)))
+    with running_server(model, capacity_bytes=capacity, max_sessions=16) as plain:
+        assert plain.graph_pool_bytes == 0 and plain.admission.sessions_fit(one) == k + 1
+    with running_server(model, capacity_bytes=capacity, max_sessions=16, compile=True) as srv:
+        assert srv.graph_pool_bytes == pool and srv.fixed_bytes() == fixed - srv.weights_bytes + pool
+        assert srv.capacity == capacity - fixed - pool == srv.admission.ledger.capacity
+        assert srv.admission.sessions_fit(one) == k
+        assert srv.admission.max_session_bytes == int(srv.capacity * MAX_SESSION_FRACTION) >= one
+        assert srv.metrics.capacity_bytes._value.get() == srv.capacity
+        assert srv.metrics.graph_pool_bytes._value.get() == pool
+        start = [fields for name, fields in events if name == "server_start"][-1]
+        assert start["graph_pool_bytes"] == pool and start["capacity_bytes"] == srv.capacity
+        stub, channel = stub_for(srv)
+        assert stub.GetServerInfo(pb.GetServerInfoRequest(session=open_msg().open)).sessions_fit == k
+        channel.close()
+    # pools that leave nothing: the start fails with the parts named, before it binds a port
+    monkeypatch.setattr(main, "graph_pool_bytes", lambda device: GraphPoolBytes(held=capacity, allocated=0))
+    with pytest.raises(ValueError, match="leaves nothing for sessions.*the CUDA graphs' memory pools"):
+        with running_server(model, capacity_bytes=capacity, compile=True):
+            pass
+
+
 @pytest.mark.slow
 def test_a_full_batch_stays_within_the_reservation(model):
     """Allocations tracked by torch.profiler(profile_memory=True): the CPU allocator reports every

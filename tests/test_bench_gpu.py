@@ -39,8 +39,9 @@ def test_gpu_benchmark_smoke_writes_every_row(tmp_path):
     for row in rows:
         assert float(row[3]) > 0 and float(row[4]) >= float(row[3]), row  # frames/s per session, aggregate
         assert float(row[6]) >= float(row[5]) > 0, row  # p99 >= p50
-    assert rows[0][11].isdigit() and int(rows[0][11]) > 0  # kernel ops of one profiled step
-    assert all(row[12] == "-" for row in rows)  # host syncs: CUDA's sync debug mode only
+    assert all(row[11] == "-" for row in rows)  # CUDA-graph pools: CUDA only
+    assert rows[0][12].isdigit() and int(rows[0][12]) > 0  # kernel ops of one profiled step
+    assert all(row[13] == "-" for row in rows)  # host syncs: CUDA's sync debug mode only
     assert "failed" not in text and "Incomplete" not in text
     assert "grpcio" in text and "protobuf" in text  # the software line
     assert not list(tmp_path.glob("*.tmp"))  # written whole
@@ -96,6 +97,26 @@ def test_host_syncs_are_counted_by_call_site_and_the_debug_mode_restored(monkeyp
         bench.host_syncs_per_step(fails, cuda)
     assert modes == ["warn", "default"]
     assert bench.host_syncs_per_step(step, torch.device("cpu")) is None  # no CUDA: not measured
+
+
+def test_peak_memory_counts_what_the_cuda_graph_pools_hold_beyond_the_allocator(monkeypatch):
+    """A CUDA-graph replay allocates nothing, so `max_memory_allocated` misses the activations the graphs keep
+    in their pools: the peak adds the pools' bytes beyond their live tensors, and the row shows what they
+    hold (off CUDA: not measured)."""
+    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
+    bench = importlib.import_module("bench_gpu")
+    from xstreamvggt.compile import GraphPoolBytes
+
+    mib = 2**20
+    monkeypatch.setattr(torch.cuda, "max_memory_allocated", lambda device: 100 * mib)
+    monkeypatch.setattr(bench, "graph_pool_bytes", lambda device: GraphPoolBytes(held=30 * mib, allocated=8 * mib))
+    cuda, cpu = torch.device("cuda"), torch.device("cpu")
+    assert bench.peak(cuda) == 122 * mib and bench.pool_held(cuda) == 30 * mib
+    assert bench.peak(cpu) is None and bench.pool_held(cpu) is None
+    row = bench.Row("compile", "in-process", 1, latencies=[0.01] * 4, wall_s=0.04, frames_per_session=4,
+                    peak=122 * mib, predicted=120 * mib, workspace=40 * mib, graph_pool=30 * mib)
+    cells = bench.fmt_row(row)
+    assert cells[7:12] == ["122.0", "120.0", "+1.7%", "40.0", "30.0"], cells
 
 
 def test_the_plot_draws_what_a_gpu_run_measures(tmp_path, monkeypatch):

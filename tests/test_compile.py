@@ -294,6 +294,51 @@ def test_graph_slots_replay_the_same_tensors_whichever_sessions_form_the_batch()
         torch._dynamo.reset()
 
 
+def test_graph_pool_bytes_sums_the_private_pools_of_its_device():
+    """What the CUDA graphs' pools hold, read from the allocator's segments: the caching allocator's own
+    pool (id 0, 0) and other devices' segments are not counted; `uncounted` is the part
+    `torch.cuda.memory_allocated` leaves out. Nothing off CUDA."""
+    from xstreamvggt.compile import GraphPoolBytes, graph_pool_bytes
+
+    mib = 1 << 20
+    segments = [
+        {"device": 0, "segment_pool_id": (0, 0), "total_size": 20 * mib, "allocated_size": 20 * mib},
+        {"device": 0, "segment_pool_id": (1, 3), "total_size": 4 * mib, "allocated_size": 1 * mib},
+        {"device": 0, "segment_pool_id": [1, 5], "total_size": 2 * mib, "allocated_size": 0},  # as lists, too
+        {"device": 1, "segment_pool_id": (1, 3), "total_size": 8 * mib, "allocated_size": 8 * mib},
+    ]
+    got = graph_pool_bytes(torch.device("cuda", 0), segments)
+    assert got == GraphPoolBytes(held=6 * mib, allocated=1 * mib) and got.uncounted == 5 * mib
+    assert graph_pool_bytes(torch.device("cuda", 1), segments) == GraphPoolBytes(8 * mib, 8 * mib)
+    assert graph_pool_bytes(torch.device("cpu")) == GraphPoolBytes(0, 0)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_graph_pool_bytes_sees_the_activations_a_captured_graph_keeps():
+    """A captured graph's intermediates stay in its private pool for the replays, where
+    `memory_allocated` no longer counts them (a replay allocates nothing): `graph_pool_bytes` does."""
+    from xstreamvggt.compile import graph_pool_bytes
+
+    device = torch.device("cuda", torch.cuda.current_device())
+    x = torch.randn(1024, 1024, device=device)  # 4 MiB
+    side = torch.cuda.Stream(device)
+    side.wait_stream(torch.cuda.current_stream(device))
+    with torch.cuda.stream(side):  # the warm-up run CUDA graphs want before capture
+        (x * 2).sin().sum()
+    torch.cuda.current_stream(device).wait_stream(side)
+    before = graph_pool_bytes(device)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        out = (x * 2).sin().sum()  # two 4 MiB intermediates, freed inside the capture
+    after = graph_pool_bytes(device)
+    allocated = torch.cuda.memory_allocated(device)
+    graph.replay()
+    torch.cuda.synchronize(device)
+    assert torch.cuda.memory_allocated(device) == allocated and torch.isfinite(out)
+    assert after.held - before.held >= 4 << 20 and after.uncounted - before.uncounted >= 4 << 20
+
+
 def test_graph_slots_hold_at_most_max_bytes_and_leave_caches_as_eager_would():
     """`GraphSlots` without a compiler (its forward: the eager `forward_frame`): a steady batch is accepted
     while its slots fit `max_bytes` (here one cache), the state comes back exactly as `model.step` leaves

@@ -296,6 +296,45 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+# The caching allocator's own pool; every other pool id is private (a CUDA graph's).
+DEFAULT_POOL_ID = (0, 0)
+
+
+@dataclass(frozen=True)
+class GraphPoolBytes:
+    """Device memory of the CUDA graphs' private memory pools, which cudagraph trees record into.
+
+    held: bytes of the pools' segments, unusable by any other allocation while the graphs exist;
+    allocated: the part live tensors occupy (the graphs' outputs), the only part that
+    `torch.cuda.memory_allocated` and its peak count. The rest, the graphs' activations between replays,
+    those counters never see: a replay does not go through the allocator."""
+
+    held: int = 0
+    allocated: int = 0
+
+    @property
+    def uncounted(self) -> int:
+        """Held bytes that `torch.cuda.max_memory_allocated` leaves out."""
+        return self.held - self.allocated
+
+
+def graph_pool_bytes(device: torch.device, segments: Sequence[dict[str, Any]] | None = None) -> GraphPoolBytes:
+    """What the CUDA-graph pools on `device` hold now (nothing off CUDA). segments: the allocator's
+    segments as `torch.cuda.memory_snapshot()` lists them (its default on CUDA, after a synchronize)."""
+    if segments is None:
+        if device.type != "cuda":
+            return GraphPoolBytes()
+        torch.cuda.synchronize(device)
+        segments = torch.cuda.memory_snapshot()
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    held = allocated = 0
+    for seg in segments:
+        if seg["device"] == index and tuple(seg["segment_pool_id"]) != DEFAULT_POOL_ID:
+            held += int(seg["total_size"])
+            allocated += int(seg["allocated_size"])
+    return GraphPoolBytes(held, allocated)
+
+
 def warm_up_server(model: Any, cache_config: CacheConfig, frame_hw: tuple[int, int],
                    max_batch_size: int, max_slot_bytes: int | None = None) -> dict[str, Any]:
     """Compile `model`'s step for batch sizes 1 and `max_batch_size` at `frame_hw` (H, W), then seal it

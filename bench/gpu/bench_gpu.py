@@ -5,13 +5,13 @@ model is built once (random weights: speed and memory only), then for each mode 
 `compile_step`) and each session count the sessions stream in lockstep through `step_sessions`, and 8
 sessions stream through the real gRPC server (`XsvServer` on 127.0.0.1, batching worker) sharing the
 model. Per run: frames/s per session and aggregate, p50/p99 frame latency (one `step_sessions` call, or
-one frame's send-to-result time over gRPC), and memory: the peak allocated during the measured frames
-against the prediction weights + sum of the sessions' cache budgets (closed form) + the CUDA-graph slots +
-the workspace measured for that batch size (the peak of one steady-state step above weights, caches and
-slots); the
-work the host issues for one more profiled steady-state step (`launches_per_step`: what issue 11's
-kernel-count target is about, measured on the GPU itself); and the host synchronisations of one more
-steady-state model step, by CUDA's sync debug mode (`host_syncs_per_step`: issue 11 asks for 0).
+one frame's send-to-result time over gRPC), and memory: the peak during the measured frames (allocated,
+plus what the CUDA graphs' pools hold beyond it) against the prediction weights + sum of the sessions'
+cache budgets (closed form) + the CUDA-graph slots + the workspace measured for that batch size (the peak
+of one steady-state step above weights, caches and slots); the work the host issues for one more profiled
+steady-state step (`launches_per_step`: what issue 11's kernel-count target is about, measured on the GPU
+itself); and the host synchronisations of one more steady-state model step, by CUDA's sync debug mode
+(`host_syncs_per_step`: issue 11 asks for 0).
 
 A time budget (default 450 s, for the 8-minute limit on one H100) is shared out: each row gets an equal
 share of what is left when it starts, and its measured frames stop when that runs out (after at least
@@ -47,6 +47,7 @@ from xstreamvggt.compile import (  # noqa: E402
     batch_step,
     compile_step,
     compiled_step_of,
+    graph_pool_bytes,
     steady_state_frames,
 )
 from xstreamvggt.compile_cache import CacheCounts, compile_cache_dir  # noqa: E402
@@ -102,6 +103,7 @@ class Row:
     peak: int | None = None
     predicted: int | None = None
     workspace: int | None = None
+    graph_pool: int | None = None  # bytes the CUDA graphs' pools hold after the row
     warmup_s: float | None = None
     launches: int | None = None
     syncs: HostSyncs | None = None
@@ -119,7 +121,17 @@ def reset_peak(device: torch.device) -> None:
 
 
 def peak(device: torch.device) -> int | None:
-    return int(torch.cuda.max_memory_allocated(device)) if device.type == "cuda" else None
+    """Device memory at its peak since `reset_peak`: the allocator's peak allocated + what the CUDA graphs'
+    pools hold beyond their live tensors (the replays' activations, which the allocated counters never see:
+    a replay allocates nothing). None off CUDA."""
+    if device.type != "cuda":
+        return None
+    return int(torch.cuda.max_memory_allocated(device)) + graph_pool_bytes(device).uncounted
+
+
+def pool_held(device: torch.device) -> int | None:
+    """Bytes the CUDA graphs' private pools hold now (None off CUDA)."""
+    return graph_pool_bytes(device).held if device.type == "cuda" else None
 
 
 def launches_per_step(fn, device: torch.device) -> int | None:
@@ -292,6 +304,7 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
             row.note = "; ".join(filter(None, [row.note, f"{replayed} of {row.frames_per_session} measured frames "
                                                          "on the CUDA-graph slots"]))
         row.peak = peak(device)
+        row.graph_pool = pool_held(device)
         if row.workspace is not None:
             row.predicted = (weights + n * budget_bytes(model.cfg, plan, seen + total + 3) + row.workspace
                              + slot_bytes(model))
@@ -388,6 +401,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
     if starts:
         row.wall_s = max(ends) - min(starts)
     row.peak = peak(device)
+    row.graph_pool = pool_held(device)
     return row
 
 
@@ -403,7 +417,7 @@ def frame_rates(r: Row) -> tuple[float, float]:
 
 def fmt_row(r: Row) -> list:
     if not r.latencies:
-        return [r.mode, r.path, r.sessions, *["-"] * 11, r.note or "not run"]
+        return [r.mode, r.path, r.sessions, *["-"] * 12, r.note or "not run"]
     lat = sorted(r.latencies)
     p50 = statistics.median(lat) * 1e3
     p99 = lat[min(len(lat) - 1, int(round(0.99 * (len(lat) - 1))))] * 1e3
@@ -412,11 +426,12 @@ def fmt_row(r: Row) -> list:
     pred = "-" if r.predicted is None else mib(r.predicted)
     dev = "-" if r.peak is None or r.predicted is None else f"{(r.peak - r.predicted) / r.predicted:+.1%}"
     ws = "-" if r.workspace is None else mib(r.workspace)
+    pool = "-" if r.graph_pool is None else mib(r.graph_pool)
     warm = "-" if r.warmup_s is None else f"{r.warmup_s:.1f}"
     launches = "-" if r.launches is None else str(r.launches)
     syncs = "-" if r.syncs is None else str(r.syncs.count)
     return [r.mode, r.path, r.sessions, f"{per_session:.2f}", f"{aggregate:.2f}", f"{p50:.1f}", f"{p99:.1f}",
-            mem, pred, dev, ws, launches, syncs, warm, r.note]
+            mem, pred, dev, ws, pool, launches, syncs, warm, r.note]
 
 
 def plot(rows: list[Row], path: Path, title: str, targets: bool) -> Path | None:
@@ -496,9 +511,8 @@ def report(plan: Plan, args: argparse.Namespace, device: torch.device, model, we
            elapsed_s: float, env: str) -> str:
     """The results page: how the run was made, and the table of `rows` (of `planned`)."""
     header = ["mode", "path", "sessions", "frames/s per session", "frames/s aggregate", "p50 ms", "p99 ms",
-              "peak MiB", "predicted MiB", "peak vs predicted", "workspace MiB", "launches per step",
-              "host syncs per step", "warm-up s",
-              "note"]
+              "peak MiB", "predicted MiB", "peak vs predicted", "workspace MiB", "CUDA-graph pool MiB",
+              "launches per step", "host syncs per step", "warm-up s", "note"]
     tpf = model.cfg.tokens_per_frame(plan.height, plan.width)
     launch_note = ("the host's kernel launches, memcpys, memsets and CUDA-graph launches" if device.type == "cuda"
                    else "its kernel ops (no CUDA here)")
@@ -541,7 +555,10 @@ its next frame when its previous result is back). In process: one
 Predicted memory = weights + sessions x cache budget (closed form) + the CUDA-graph slots made so far
 (compile rows: one cache copy per batch row, `graph_slots`) + the workspace: the peak of one steady-state
 step at that batch size above the weights, the caches and the slots (GPU only; compile rows: the CUDA graphs'
-memory pool included). Peak: over the measured frames (gRPC: over the whole row). Launches per
+memory pools included). Peak: over the measured frames (gRPC: over the whole row), the allocator's peak
+allocated plus what the CUDA graphs' private pools hold beyond their live tensors (the replays' activations,
+which `max_memory_allocated` never sees: a replay allocates nothing). CUDA-graph pool: what those pools hold
+after the row (the server takes it out of the sessions' capacity after its warm-up). Launches per
 step: one profiled steady-state `step_sessions` call, {launch_note}. Host syncs per step: {sync_note}.
 Warm-up, unmeasured: {warm_note}.
 Over gRPC the sessions are new: {warmup_frames(model, plan, False)} frames, until the global caches are at
