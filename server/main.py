@@ -270,6 +270,14 @@ class XsvServer:
             return int(self._torch.cuda.memory_allocated(self.device))
         return self.weights_bytes + self.registry.cache_bytes_in_use()
 
+    def device_memory_reserved(self) -> int:
+        """Bytes the device's allocator holds for this process: on CUDA `torch.cuda.memory_reserved` (the CUDA
+        graphs' pools and the freed blocks it keeps for reuse included), which must stay within
+        `device_bytes`; elsewhere `device_memory_allocated`."""
+        if self.device.type == "cuda":
+            return int(self._torch.cuda.memory_reserved(self.device))
+        return self.device_memory_allocated()
+
     def _wire_metrics(self) -> None:
         m = self.metrics
         m.sessions_active.set_function(lambda: self.admission.active)
@@ -279,6 +287,8 @@ class XsvServer:
         m.cache_reserved_bytes.set_function(lambda: self.admission.ledger.reserved)
         m.cache_in_use_bytes.set_function(self.registry.cache_bytes_in_use)
         m.device_memory_allocated_bytes.set_function(self.device_memory_allocated)
+        m.device_memory_reserved_bytes.set_function(self.device_memory_reserved)
+        m.device_bytes.set(self.device_bytes)
         m.pending_frames.set_function(self.registry.pending_frames)
 
     def info_extra(self) -> dict:

@@ -86,6 +86,13 @@ class Metrics:
         self.device_memory_allocated_bytes = Gauge(
             p + "device_memory_allocated_bytes",
             "Bytes allocated by tensors on the device (CUDA allocator; CPU: weights + caches).", registry=r)
+        self.device_memory_reserved_bytes = Gauge(
+            p + "device_memory_reserved_bytes",
+            "Bytes the device's memory allocator holds (CUDA: memory_reserved, the CUDA graphs' pools and cached "
+            "free blocks included; CPU: as allocated).", registry=r)
+        self.device_bytes = Gauge(
+            p + "device_bytes", "Device memory the server plans with: weights + fixed parts + session capacity.",
+            registry=r)
         self.frames_received = Counter(p + "frames_received", "Frames received from clients.", registry=r)
         self.frames_processed = Counter(p + "frames_processed", "Frames run through the model.", registry=r)
         self.frames_dropped = Counter(

@@ -60,6 +60,8 @@ def test_k_sessions_fit_and_the_next_is_refused(model):
     capacity = fixed + k * one + one // 2
     with running_server(model, capacity_bytes=capacity, max_session_bytes=one, max_sessions=16) as srv:
         assert srv.device_bytes == capacity and srv.capacity == capacity - fixed
+        assert srv.metrics.device_bytes._value.get() == capacity  # the plan, for the over-plan alert
+        assert srv.device_memory_reserved() == srv.device_memory_allocated() <= capacity  # CPU: the same figure
         assert srv.weights_bytes + srv.workspace.total_bytes + srv.decode_bytes == fixed and not srv.workspace.measured
         assert sessions_fit(capacity, srv.weights_bytes, srv.workspace.total_bytes + srv.decode_bytes, one) == k
         stub, channel = stub_for(srv)

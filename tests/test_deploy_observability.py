@@ -96,7 +96,7 @@ def test_every_alert_has_a_firing_unit_test():
     names = {r["alert"] for r in alert_rules()}
     assert {"XStreamVGGTMemoryCapacityHigh", "XStreamVGGTSessionCapacityHigh", "XStreamVGGTLatencyP95High",
             "XStreamVGGTAdmissionRejectionsRising", "XStreamVGGTNoFramesProcessed", "XStreamVGGTDown",
-            "XStreamVGGTNoReplicaUp"} <= names
+            "XStreamVGGTNoReplicaUp", "XStreamVGGTDeviceMemoryOverPlan"} <= names
     assert names <= fired, names - fired
 
 
@@ -321,7 +321,8 @@ def test_real_prometheus_evaluates_dashboard_and_alerts(live_server, tmp_path):
         assert 0 < value("p95 latency") < 30
         assert value("Batch size") >= 1
         assert value("Session memory: reserved vs capacity") > 0
-        assert value("Device memory allocated") > 0
+        memory = "Device memory: allocated, reserved, planned"
+        assert 0 < value(memory) <= value(memory, 1) <= value(memory, 2)  # allocated <= reserved <= the plan
         rejected = {s["metric"]["reason"]: float(s["value"][1]) for s in results["Admission rejections by reason"][0]}
         assert set(rejected) == {"sessions", "compute", "memory", "session_bytes", "client_quota", "draining",
                                  "queue_full", "queue_timeout", "invalid", "unopened",

@@ -236,6 +236,7 @@ EXPECTED_METRICS = [
     'xstreamvggt_sessions_ended_total{reason="idle_timeout"}', "xstreamvggt_queue_latency_seconds_bucket",
     "xstreamvggt_compute_latency_seconds_count", "xstreamvggt_end_to_end_latency_seconds_sum",
     "xstreamvggt_batch_size_bucket", "xstreamvggt_pending_frames", "xstreamvggt_graph_pool_bytes",
+    "xstreamvggt_device_memory_reserved_bytes", "xstreamvggt_device_bytes",
 ]
 
 

@@ -21,6 +21,26 @@ groups:
             workspace) is reserved. New sessions that do not fit are refused with
             RESOURCE_EXHAUSTED. Scale out (more replicas) or lower the per-session budget.
 
+      # Device memory beyond the plan the admission controller packs by (weights + batch workspace +
+      # CUDA-graph slots and pools + session capacity, fixed at start). Never on a CPU server (there
+      # the allocator's bytes are the weights and caches in use).
+      - alert: XStreamVGGTDeviceMemoryOverPlan
+        expr: |
+          max by (instance) (
+            xstreamvggt_device_memory_reserved_bytes - (xstreamvggt_device_bytes > 0)
+          ) > 0
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.instance }}: device memory {{ $value | humanize1024 }}B over the server's plan"
+          description: >-
+            The GPU memory allocator holds more than the server planned for at start
+            (xstreamvggt_device_bytes). It is using the reserve (--memory-reserve-bytes), and
+            out-of-memory errors can follow. Likely causes: CUDA graphs recorded after the
+            compile warm-up, or allocator fragmentation. Drain and restart the replica, and report
+            it with its server_start log line.
+
       # Session slots (--max-sessions or the compute limit from the target FPS).
       - alert: XStreamVGGTSessionCapacityHigh
         expr: |

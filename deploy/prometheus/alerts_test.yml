@@ -30,6 +30,39 @@ tests:
                 workspace) is reserved. New sessions that do not fit are refused with
                 RESOURCE_EXHAUSTED. Scale out (more replicas) or lower the per-session budget.
 
+  # Device memory over plan: a's allocator holds 1.5 GiB more than planned for 15 minutes and fires after
+  # `for: 10m`; b stays within its plan; c has no plan yet (0) and must not fire.
+  - interval: 1m
+    input_series:
+      - series: 'xstreamvggt_device_memory_reserved_bytes{instance="a:9100"}'
+        values: '81604378624x20'
+      - series: 'xstreamvggt_device_bytes{instance="a:9100"}'
+        values: '79993765888x20'
+      - series: 'xstreamvggt_device_memory_reserved_bytes{instance="b:9100"}'
+        values: '70000000000x20'
+      - series: 'xstreamvggt_device_bytes{instance="b:9100"}'
+        values: '79993765888x20'
+      - series: 'xstreamvggt_device_memory_reserved_bytes{instance="c:9100"}'
+        values: '1000x20'
+      - series: 'xstreamvggt_device_bytes{instance="c:9100"}'
+        values: '0x20'
+    alert_rule_test:
+      - eval_time: 5m
+        alertname: XStreamVGGTDeviceMemoryOverPlan
+        exp_alerts: []
+      - eval_time: 15m
+        alertname: XStreamVGGTDeviceMemoryOverPlan
+        exp_alerts:
+          - exp_labels: {severity: warning, instance: "a:9100"}
+            exp_annotations:
+              summary: "a:9100: device memory 1.5GiB over the server's plan"
+              description: >-
+                The GPU memory allocator holds more than the server planned for at start
+                (xstreamvggt_device_bytes). It is using the reserve (--memory-reserve-bytes), and
+                out-of-memory errors can follow. Likely causes: CUDA graphs recorded after the
+                compile warm-up, or allocator fragmentation. Drain and restart the replica, and report
+                it with its server_start log line.
+
   # Session slots: 10 of 10 fires; zero capacity (not yet measured) must not divide into +Inf.
   - interval: 1m
     input_series:
