@@ -80,6 +80,7 @@ def measure_capacity(cfg: ServerConfig, device, weights: int, workspace: int) ->
     import torch
 
     if device.type == "cuda":
+        torch.cuda.empty_cache()  # blocks cached from loading count as free: the plan covers what is reserved
         free, _total = torch.cuda.mem_get_info(device)
         measured = max(0, free + int(torch.cuda.memory_allocated(device)) - cfg.memory_reserve_bytes)
         return min(measured, cfg.capacity_bytes) if cfg.capacity_bytes else measured
