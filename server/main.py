@@ -92,8 +92,9 @@ def measure_batch_workspace(model, cfg: ServerConfig, device) -> BatchWorkspace:
 
     The CUDA pass streams a full batch of default sessions at the slot size until their caches
     hold their bound (bounded policies; at most 8 frames) and takes the largest step's peak
-    `torch.cuda.max_memory_allocated` above what was allocated before it. The full policy is
-    not streamed to its `max_full_frames` at start: it keeps the estimate."""
+    `torch.cuda.max_memory_allocated` above what stays allocated around it: the larger of before and
+    after the step, since the caches the first step allocates are the sessions' own reservations, not
+    workspace. The full policy is not streamed to its `max_full_frames` at start: it keeps the estimate."""
     import torch
 
     estimate = estimate_batch_workspace(model.cfg, cfg)
@@ -118,7 +119,8 @@ def measure_batch_workspace(model, cfg: ServerConfig, device) -> BatchWorkspace:
                 torch.cuda.reset_peak_memory_stats(device)
                 step_sessions(model, sessions, frames)
                 torch.cuda.synchronize(device)
-                peak = max(peak, torch.cuda.max_memory_allocated(device) - before)
+                after = torch.cuda.memory_allocated(device)
+                peak = max(peak, torch.cuda.max_memory_allocated(device) - max(before, after))
     finally:
         for s in sessions:
             s.close()
