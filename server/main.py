@@ -326,18 +326,17 @@ class XsvServer:
             self._plan_sessions()
 
     def _default_hw(self) -> tuple[int, int]:
-        h = w = self.cfg.default_target_size
-        if self.cfg.default_resize_mode == "crop":
-            h = (h * 3 // 4) // 14 * 14  # a typical 4:3 landscape camera
-        return h, w
+        """(H, W) of the documented default session's model input: a 4:3 landscape camera (any resolution)
+        at the default --resize and --size, by the one size rule (518 x 392 in crop mode; pad, and none
+        taken as pad: a square). The compile warm-up's buckets and the calibration use it."""
+        mode = self.cfg.default_resize_mode if self.cfg.default_resize_mode != "none" else "pad"
+        return model_input_size(3, 4, mode, self.cfg.default_target_size, self.model.cfg.patch_size)
 
     def calibrate(self) -> float:
         """Measure aggregate frames/s at the default session config (for the compute limit)."""
         from xstreamvggt.session import StreamingSession, step_sessions
 
-        # the documented default session: a 4:3 landscape camera (518 x 392 in crop mode; none: a square)
-        mode = self.cfg.default_resize_mode if self.cfg.default_resize_mode != "none" else "pad"
-        h, w = model_input_size(3, 4, mode, self.cfg.default_target_size, self.model.cfg.patch_size)
+        h, w = self._default_hw()
         n = max(1, min(4, self.cfg.max_sessions, self.cfg.max_batch_size if self.cfg.batching else 1))
         sessions = [StreamingSession(self.model, cache_config=self.cfg.default_cache, dtype=self.cfg.dtype)
                      for _ in range(n)]

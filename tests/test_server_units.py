@@ -565,3 +565,40 @@ def test_serve_compile_flag_reaches_the_config_and_warm_up_logs_its_buckets(tiny
     from xstreamvggt.compile import compiled_step_of
 
     assert compiled_step_of(server.model).sealed  # nothing compiles inside live frames
+
+
+# ---------------------------------------------------------------- compile warm-up
+@pytest.mark.parametrize("mode, camera", [("crop", (480, 640)), ("crop", (960, 1280)), ("pad", (480, 640)),
+                                          ("none", (480, 640))])
+def test_compile_warm_up_compiles_the_buckets_a_4_3_cameras_frames_fall_in(monkeypatch, mode, camera):
+    """`serve --compile` compiles batch sizes 1 and --max-batch-size before serving and runs other buckets
+    eagerly, so its frame size must be the one a default session's frames really take: a 4:3 camera's
+    frames resized by the same rule the server applies to them (518 x 392 in crop mode, not 518 x 378;
+    none: as pad). The compile itself is stubbed out (minutes on a CPU); calibration uses the same size."""
+    from xstreamvggt import session
+    from xstreamvggt.compile import CompiledStep, uncompile
+    from xstreamvggt.images import to_model_input
+    from xstreamvggt.weights import ModelSource
+    from xstreamvggt_server import main
+    from xstreamvggt_server.config import ServerConfig
+
+    shapes, calibrated = [], []
+    monkeypatch.setattr(CompiledStep, "warm_up", lambda self, cache, sh, frames=None: shapes.extend(sh) or [])
+    monkeypatch.setattr(main, "event", lambda name, **fields: None)
+    model = ModelSource(random_preset="tiny").load("cpu")
+    cfg = ServerConfig(model=ModelSource(random_preset="tiny"), device="cpu", metrics_port=None, compile=True,
+                       default_resize_mode=mode, default_target_size=518, max_batch_size=4,
+                       target_fps=1.0, calibrate_frames=1).validate()
+    server = main.XsvServer(cfg, model=model)
+    try:
+        server.warm_up_compiled()
+    finally:
+        uncompile(model)
+    taken = to_model_input(np.zeros((*camera, 3), np.uint8), 518, "pad" if mode == "none" else mode)[0].shape[:2]
+    assert taken == ((392, 518) if mode == "crop" else (518, 518))
+    assert shapes == [(1, *taken), (4, *taken)]
+    # the compute limit's calibration streams frames of that size too
+    monkeypatch.setattr(session, "step_sessions", lambda model, sessions, frames: calibrated.extend(
+        tuple(f.shape) for f in frames))
+    server.calibrate()
+    assert calibrated and set(calibrated) == {(3, *taken)}
