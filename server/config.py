@@ -63,6 +63,8 @@ class ServerConfig:
     calibrate_frames: int = 8  # frames run at startup to measure throughput (compute limit)
     compile: bool = False  # torch.compile the step (CUDA graphs on CUDA), warmed up at start
     compile_cache_dir: Path | None = None  # torch.compile's artifacts, kept across restarts; None: torch's
+    # --compile: the batch sizes compiled at start (others run eagerly); empty: 1 and max_batch_size
+    compile_batch_sizes: tuple[int, ...] = ()
 
     # admission queue
     admission_queue_size: int = 16
@@ -158,6 +160,12 @@ class ServerConfig:
                 check_cache_dir(self.compile_cache_dir)
             except ValueError as e:
                 raise ValueError(f"--compile-cache-dir: {e}") from None
+        largest = self.max_batch_size if self.batching else 1
+        bad = [n for n in self.compile_batch_sizes if not 1 <= n <= largest]
+        if bad:
+            raise ValueError(f"--compile-batch-sizes must lie in [1, {largest}] (the largest batch the worker forms: "
+                             f"{'--max-batch-size' if self.batching else '1 without batching'}), got "
+                             f"{', '.join(map(str, bad))}")
         if self.default_resize_mode not in ("crop", "pad", "none"):
             raise ValueError(f"--resize must be crop, pad or none, got {self.default_resize_mode!r}")
         if self.default_cache.bounded and self.default_cache.max_tokens > self.max_cache_tokens:
@@ -165,6 +173,13 @@ class ServerConfig:
         if self.default_cache.policy == "full" and not self.allow_full_policy:
             raise ValueError("the default cache policy is full but --no-allow-full forbids it")
         return self
+
+    @property
+    def warm_batch_sizes(self) -> tuple[int, ...]:
+        """The batch sizes `--compile` compiles at start, ascending: --compile-batch-sizes, else 1 and the
+        largest batch the worker forms."""
+        sizes = self.compile_batch_sizes or (1, self.max_batch_size if self.batching else 1)
+        return tuple(sorted(set(sizes)))
 
     def with_(self, **changes) -> ServerConfig:
         return replace(self, **changes)

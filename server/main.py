@@ -301,8 +301,9 @@ class XsvServer:
                 "device_bytes": self.device_bytes}
 
     def warm_up_compiled(self) -> None:
-        """--compile: compile the step for batch sizes 1 and max_batch_size at the default frame size and
-        log the time as a `compile_warmup` event; other buckets then run eagerly (`warm_up_server`)."""
+        """--compile: compile the step for the warm batch sizes (`ServerConfig.warm_batch_sizes`) at the
+        default frame size and log the time as a `compile_warmup` event; other buckets then run eagerly
+        (`warm_up_server`)."""
         from xstreamvggt.compile import warm_up_server
         from xstreamvggt.compile_cache import use_compile_cache
 
@@ -312,7 +313,7 @@ class XsvServer:
             except ValueError as e:  # one the start-up check could not see: the flag named, as there
                 raise ValueError(f"--compile-cache-dir: {e}") from None
         event("compile_warmup", **warm_up_server(self.model, self.cfg.default_cache, self._default_hw(),
-                                                 self.cfg.max_batch_size if self.cfg.batching else 1,
+                                                 self.cfg.warm_batch_sizes,
                                                  max_slot_bytes=self.graph_slot_bytes or None))
 
     def _set_aside_graph_pools(self) -> None:

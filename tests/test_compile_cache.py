@@ -112,6 +112,35 @@ def test_serve_flag_env_and_validation(monkeypatch, tmp_path):
     assert config(["--compile-cache-dir", str(tmp_path / "file")]).compile_cache_dir == tmp_path / "file"
 
 
+def test_compile_batch_sizes_flag_env_and_validation(monkeypatch):
+    """--compile-batch-sizes (XSV_COMPILE_BATCH_SIZES): the batch sizes warmed at start, by default 1 and
+    --max-batch-size (1 alone without batching); each must be a batch the worker can form."""
+    import argparse
+
+    from xstreamvggt.cli import CLIError, serve
+
+    def config(argv, env=None):
+        monkeypatch.delenv("XSV_COMPILE_BATCH_SIZES", raising=False)
+        for key, value in (env or {}).items():
+            monkeypatch.setenv(key, value)
+        parser = argparse.ArgumentParser()
+        serve.register(parser.add_subparsers(dest="command"))
+        return serve.config_from_args(parser.parse_args(["serve", "--random-model", "tiny", *argv]))
+
+    assert config(["--compile"]).warm_batch_sizes == (1, 8)
+    assert config(["--compile", "--max-batch-size", "4"]).warm_batch_sizes == (1, 4)
+    assert config(["--compile", "--no-batching"]).warm_batch_sizes == (1,)
+    assert config(["--compile", "--compile-batch-sizes", "8,2,4,2"]).warm_batch_sizes == (2, 4, 8)
+    assert config(["--compile"], env={"XSV_COMPILE_BATCH_SIZES": "1,3"}).warm_batch_sizes == (1, 3)
+    with pytest.raises(CLIError, match=r"--compile-batch-sizes must lie in \[1, 8\] .*got 0, 9"):
+        config(["--compile", "--compile-batch-sizes", "0,4,9"])
+    with pytest.raises(CLIError, match=r"must lie in \[1, 1\] \(the largest batch the worker forms: 1 without "
+                                       r"batching\), got 2"):
+        config(["--compile", "--no-batching", "--compile-batch-sizes", "1,2"])
+    with pytest.raises(SystemExit):  # argparse: "not a list of batch sizes: 'four' (e.g. 1,4,8)"
+        config(["--compile", "--compile-batch-sizes", "four"])
+
+
 def test_server_warm_up_compiles_into_the_directory_and_logs_its_lookups(monkeypatch, tmp_path):
     """The server points the compiles at --compile-cache-dir before its warm-up compiles anything, and the
     `compile_warmup` event says where the artifacts went and what the warm-up found there."""

@@ -597,6 +597,12 @@ def test_compile_warm_up_compiles_the_buckets_a_4_3_cameras_frames_fall_in(monke
     taken = to_model_input(np.zeros((*camera, 3), np.uint8), 518, "pad" if mode == "none" else mode)[0].shape[:2]
     assert taken == ((392, 518) if mode == "crop" else (518, 518))
     assert shapes == [(1, *taken), (4, *taken)]
+    # --compile-batch-sizes: those batch sizes instead, at the same frame size
+    shapes.clear()
+    server.cfg = cfg.with_(compile_batch_sizes=(4, 2)).validate()
+    server.warm_up_compiled()
+    uncompile(model)
+    assert shapes == [(2, *taken), (4, *taken)]
     # the compute limit's calibration streams frames of that size too
     monkeypatch.setattr(session, "step_sessions", lambda model, sessions, frames: calibrated.extend(
         tuple(f.shape) for f in frames))

@@ -336,8 +336,8 @@ def graph_pool_bytes(device: torch.device, segments: Sequence[dict[str, Any]] | 
 
 
 def warm_up_server(model: Any, cache_config: CacheConfig, frame_hw: tuple[int, int],
-                   max_batch_size: int, max_slot_bytes: int | None = None) -> dict[str, Any]:
-    """Compile `model`'s step for batch sizes 1 and `max_batch_size` at `frame_hw` (H, W), then seal it
+                   batch_sizes: Iterable[int], max_slot_bytes: int | None = None) -> dict[str, Any]:
+    """Compile `model`'s step for `batch_sizes` at `frame_hw` (H, W), then seal it
     (`CompiledStep.seal`: nothing compiles inside live frames, other buckets run eagerly); returns the
     fields of the server's `compile_warmup` log event (mode, per-bucket and total seconds).
     max_slot_bytes: what the server reserved for the CUDA-graph slots (`graph_slots`).
@@ -346,7 +346,7 @@ def warm_up_server(model: Any, cache_config: CacheConfig, frame_hw: tuple[int, i
     (`xstreamvggt.compile_cache`)."""
     compiled = compile_step(model, max_slot_bytes=max_slot_bytes)
     h, w = frame_hw
-    shapes = sorted({(1, h, w), (max(1, max_batch_size), h, w)})
+    shapes = sorted({(b, h, w) for b in batch_sizes})
     before = CacheCounts.now()
     t0 = time.perf_counter()
     buckets = compiled.warm_up(cache_config, shapes)

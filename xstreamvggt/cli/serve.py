@@ -51,6 +51,17 @@ def _bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"not a boolean: {text!r}")
 
 
+def _batch_sizes(text: str) -> tuple[int, ...]:
+    """'1,4,8' -> (1, 4, 8)."""
+    try:
+        sizes = tuple(int(part) for part in str(text).split(",") if part.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a list of batch sizes: {text!r} (e.g. 1,4,8)") from None
+    if not sizes:
+        raise argparse.ArgumentTypeError(f"not a list of batch sizes: {text!r} (e.g. 1,4,8)")
+    return sizes
+
+
 def _port_or_off(text: str) -> int | None:
     if str(text).lower() in ("off", "none", "-1"):
         return None
@@ -132,6 +143,9 @@ def register(subparsers) -> None:
     add(g, "--calibrate-frames", type=int, default=8, help="frames timed at startup for --target-fps")
     add.switch(g, "--compile", default=False,
                help="torch.compile the streaming step (CUDA graphs on CUDA), warmed up at start (logged)")
+    add(g, "--compile-batch-sizes", type=_batch_sizes, default=(),
+        help="with --compile: the batch sizes compiled at start, e.g. 1,4,8 (default: 1 and --max-batch-size); "
+             "batches of other sizes run eagerly, since a compile would stall live frames")
     add(g, "--compile-cache-dir",
         help="with --compile: keep torch.compile's artifacts (generated kernels, traced graphs, Triton binaries) "
              "in this directory, so that a restarted server's warm-up loads them instead of compiling again "
@@ -208,7 +222,7 @@ def config_from_args(args):
             metrics_host=args.metrics_host, metrics_port=args.metrics_port, health_port=args.health_port,
             capacity_bytes=args.capacity_bytes, memory_reserve_bytes=args.memory_reserve_bytes,
             max_sessions=args.max_sessions, target_fps=args.target_fps, calibrate_frames=args.calibrate_frames,
-            compile=args.compile,
+            compile=args.compile, compile_batch_sizes=args.compile_batch_sizes,
             compile_cache_dir=Path(args.compile_cache_dir) if args.compile_cache_dir else None,
             admission_queue_size=args.admission_queue_size, admission_timeout_s=args.admission_timeout,
             max_admission_timeout_s=args.max_admission_timeout, retry_after_s=args.retry_after,
