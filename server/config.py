@@ -160,11 +160,10 @@ class ServerConfig:
                 check_cache_dir(self.compile_cache_dir)
             except ValueError as e:
                 raise ValueError(f"--compile-cache-dir: {e}") from None
-        largest = self.max_batch_size if self.batching else 1
-        bad = [n for n in self.compile_batch_sizes if not 1 <= n <= largest]
+        bad = [n for n in self.compile_batch_sizes if not 1 <= n <= self.largest_batch]
         if bad:
-            raise ValueError(f"--compile-batch-sizes must lie in [1, {largest}] (the largest batch the worker forms: "
-                             f"{'--max-batch-size' if self.batching else '1 without batching'}), got "
+            raise ValueError(f"--compile-batch-sizes must lie in [1, {self.largest_batch}] (the largest batch the "
+                             f"worker forms: {'--max-batch-size' if self.batching else '1 without batching'}), got "
                              f"{', '.join(map(str, bad))}")
         if self.default_resize_mode not in ("crop", "pad", "none"):
             raise ValueError(f"--resize must be crop, pad or none, got {self.default_resize_mode!r}")
@@ -175,10 +174,15 @@ class ServerConfig:
         return self
 
     @property
+    def largest_batch(self) -> int:
+        """Most frames the worker puts in one forward pass: --max-batch-size, or 1 without batching."""
+        return self.max_batch_size if self.batching else 1
+
+    @property
     def warm_batch_sizes(self) -> tuple[int, ...]:
-        """The batch sizes `--compile` compiles at start, ascending: --compile-batch-sizes, else 1 and the
-        largest batch the worker forms."""
-        sizes = self.compile_batch_sizes or (1, self.max_batch_size if self.batching else 1)
+        """The batch sizes `--compile` compiles at start, ascending: --compile-batch-sizes, else 1 and
+        `largest_batch`."""
+        sizes = self.compile_batch_sizes or (1, self.largest_batch)
         return tuple(sorted(set(sizes)))
 
     def with_(self, **changes) -> ServerConfig:

@@ -338,7 +338,7 @@ class XsvServer:
         from xstreamvggt.session import StreamingSession, step_sessions
 
         h, w = self._default_hw()
-        n = max(1, min(4, self.cfg.max_sessions, self.cfg.max_batch_size if self.cfg.batching else 1))
+        n = max(1, min(4, self.cfg.max_sessions, self.cfg.largest_batch))
         sessions = [StreamingSession(self.model, cache_config=self.cfg.default_cache, dtype=self.cfg.dtype)
                      for _ in range(n)]
         frames = [self._torch.rand(3, h, w) for _ in range(n)]

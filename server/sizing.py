@@ -151,7 +151,7 @@ def estimate_batch_workspace(model_cfg: ModelConfig, cfg: ServerConfig) -> Batch
     cached = attended_tokens(cfg.default_cache, model_cfg.tokens_per_frame(h, w), cfg.max_full_frames)
     slot = frame_workspace_bytes(model_cfg, h, w, cached, cfg.dtype_bytes)
     return BatchWorkspace(slot_hw=(h, w), cached_tokens=cached, slot_bytes=slot,
-                          batch_size=cfg.max_batch_size if cfg.batching else 1)
+                          batch_size=cfg.largest_batch)
 
 
 def session_reservation(model_cfg: ModelConfig, cache_cfg: CacheConfig, input_hw: tuple[int, int],
@@ -184,9 +184,8 @@ def session_reservation(model_cfg: ModelConfig, cache_cfg: CacheConfig, input_hw
 def graph_slot_bytes(model_cfg: ModelConfig, cfg: ServerConfig) -> int:
     """Bytes the CUDA-graph slots may hold (`--compile` on CUDA): one default session's cache budget at
     the slot size per batch row."""
-    rows = cfg.max_batch_size if cfg.batching else 1
     one = session_reservation(model_cfg, cfg.default_cache, slot_size(cfg), cfg.dtype_bytes, host_buffers=False)
-    return rows * one.cache_bytes
+    return cfg.largest_batch * one.cache_bytes
 
 
 def sessions_fit(capacity_bytes: int, weights_bytes: int, workspace: BatchWorkspace | int,
