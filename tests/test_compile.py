@@ -573,6 +573,98 @@ def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
         torch._dynamo.reset()
 
 
+@pytest.mark.parametrize("policy,bounded", [("xstream", True), ("full", False)])
+def test_a_stream_cache_is_bounded_when_every_layer_keeps_a_fixed_number_of_tokens(policy, bounded):
+    """`StreamCache.bounded`, which the sealed step's split by cache phase asks first: a bounded cache
+    reaches `steady` (its shapes until then follow its frame count), an unbounded one never does."""
+    model = _model()
+    cache = build_stream_cache(model.cfg, CacheConfig(policy=policy, max_tokens=16, kv_bits=4, group_size=16,
+                                                      pool_size=4))
+    assert cache.bounded is bounded
+    assert len(cache.layers) == model.cfg.aggregator.depth + model.cfg.camera_head.trunk_depth
+    frames = torch.rand(8, 1, 3, H, W, generator=torch.Generator().manual_seed(0))
+    for x in frames:
+        model.step(x, [cache])
+    assert cache.steady is bounded
+
+
+@pytest.mark.slow  # two buckets warmed up (about 10 graphs traced)
+def test_a_sealed_step_runs_a_new_session_beside_steady_ones_as_two_warmed_batches():
+    """The warm-up streams each bucket's sessions in lockstep, so a graph serves sessions of one cache phase.
+    A new stream beside a steady one (its camera-trunk caches fill for L_max / 4 frames, 514 at the 1B
+    model's shapes) fails every graph's guards, and the sealed step ran the pair eagerly until the newcomer
+    was steady. Now each phase's rows run as a batch of their own through their warmed bucket, the steady
+    row on the graph slots: every frame compiled, nothing compiled anew, outputs (in the batch's row order)
+    and caches exactly those of eager steps of the same parts (a batch of mixed window lengths attends with
+    padding and a mask, so its float32 rounding differs from that of the parts). A split whose part has a batch size the warm-up did not compile, or one of
+    more than `MAX_COHORTS` parts, runs the batch as before."""
+    from xstreamvggt.compile import MAX_COHORTS, compile_step, steady_state_frames
+
+    model = _model()
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    calls: list[int] = []
+
+    def counting_backend(gm, example_inputs):
+        graph = len(calls)
+        calls.append(0)
+
+        def run(*args):
+            calls[graph] += 1
+            return gm.forward(*args)
+        return run
+
+    def pair():
+        return build_stream_cache(model.cfg, cache), build_stream_cache(model.cfg, cache)  # (mine, eager's)
+
+    g = torch.Generator().manual_seed(0)
+    steady = [pair() for _ in range(3)]
+    for _ in range(steady_state_frames(model.cfg, cache, H, W)):
+        frames = torch.rand(3, 3, H, W, generator=g)
+        model.step(frames, [m for m, _ in steady])
+        model.step(frames, [r for _, r in steady])
+    assert all(m.steady for m, _ in steady)
+
+    def run(batch, parts=None):
+        """Step `batch` (pairs of caches) compiled, and eagerly in `parts` (lists of rows; default: the whole
+        batch at once): the same outputs row for row, and the same caches; returns the graph calls made."""
+        frames = torch.rand(len(batch), 3, H, W, generator=g)
+        ran = sum(calls)
+        got = step(frames, [m for m, _ in batch])
+        rows = [r for part in parts or [list(range(len(batch)))] for r in part]
+        eager = [model.step(frames[part], [batch[r][1] for r in part]) for part in parts or [rows]]
+        for name in ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc", "pose_enc_iters"):
+            want = torch.cat([getattr(out, name) for out in eager])
+            assert torch.equal(getattr(got, name)[rows], want), name
+        for m, r in batch:
+            _assert_same(_state(m), _state(r))
+        return sum(calls) - ran
+
+    torch._dynamo.reset()
+    step = compile_step(model, backend=counting_backend, graph_slots=True)
+    try:
+        step.warm_up(cache, [(1, H, W), (2, H, W)])
+        step.seal()
+        graphs = len(calls)
+        new = pair()
+        on_slots = step.buckets[(1, H, W)].graph_frames
+        mixed = 0
+        while not new[0].steady:
+            assert run([new, steady[0]], parts=[[0], [1]]) == 2  # the newcomer's bucket of 1, the steady row's
+            mixed += 1
+        assert 1 < mixed <= steady_state_frames(model.cfg, cache, H, W)  # its fill, every frame split
+        assert step.buckets[(1, H, W)].graph_frames == on_slots + mixed  # the steady row replayed on the slots
+        assert run([new, steady[0]]) == 1  # both steady: one batch of 2 again
+        assert (2, H, W) in step.buckets and step.buckets[(2, H, W)].eager_frames == 0
+
+        late, later = pair(), pair()
+        assert run([steady[0], steady[1], late, steady[2]]) == 0  # 3 steady rows: not warmed, so eagerly
+        assert run([later, steady[1], late]) == 0  # three phases, more than MAX_COHORTS == 2
+        assert MAX_COHORTS == 2
+        assert len(calls) == graphs  # nothing compiled after the seal
+    finally:
+        torch._dynamo.reset()
+
+
 @pytest.mark.slow  # four graphs traced
 def test_a_batch_runs_its_cache_code_once_in_the_graph(monkeypatch):
     """From 2 streams on the compiled step runs each layer's cache code as one vmapped pass

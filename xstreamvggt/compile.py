@@ -13,7 +13,8 @@ graphs on bucket-owned slots whose tensors are static addresses (`graph_slots`),
 run inductor's kernels without CUDA graphs; on CPU the mode is inductor's "default" (fused C++ kernels).
 `warm_up` pays the compiles once, e.g. at server start, with throw-away sessions; `seal` then keeps
 compiles out of live frames (a compile of the 1B model's step takes minutes, bench/results/compile_time.md):
-what the warm-up did not compile runs eagerly.
+what the warm-up did not compile runs eagerly, except a batch that mixes cache phases (a new stream beside
+steady ones), which runs as one warmed batch per phase (`MAX_COHORTS`).
 
 What CUDA graphs need from the steady state, and tests/test_compile.py checks on the CPU: the graph reads
 no count that changes every frame (cudagraph trees record a graph per distinct set of int inputs), so the
@@ -30,7 +31,7 @@ import logging
 import math
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import torch
@@ -51,6 +52,10 @@ RECOMPILE_LIMIT = 32
 # Steady frames a bucket's slots take to reach CUDA-graph replay: cudagraph trees run a graph's first
 # call as a warm-up and record it on the second; the third replays.
 GRAPH_WARM_UP_FRAMES = 3
+# Most cohorts a sealed step splits a batch into (`CompiledStep._cohorts`), each run as a pass of its own.
+# Two cover the common case, steady sessions beside one that joined lately; every further pass adds its
+# launches, and whether several beat one eager pass of the whole batch has not been measured.
+MAX_COHORTS = 2
 
 
 def default_mode(device: torch.device) -> str:
@@ -123,6 +128,10 @@ class CompiledStep:
         if return_tokens:
             return self.model.step(images, caches, return_tokens=True, dtype=dtype)
         b, _, h, w = images.shape
+        if self.sealed:
+            cohorts = self._cohorts(caches, h, w)
+            if cohorts is not None:
+                return self._run_cohorts(cohorts, images, caches, dtype)
         bucket = self.buckets.get((b, h, w))
         if bucket is None:
             bucket = self.buckets[(b, h, w)] = Bucket(b, h, w)
@@ -138,6 +147,42 @@ class CompiledStep:
         bucket.frames += 1
         with _eager_on_recompile() if self.sealed else contextlib.nullcontext():
             return self._step(bucket, images, caches, dtype)
+
+    def _cohorts(self, caches: Sequence[Any], h: int, w: int) -> list[list[int]] | None:
+        """The batch's rows split by cache phase (steady, or the frame count of a cache still filling), where
+        the batch mixes phases and each phase's rows form a bucket that ran compiled; else None.
+
+        A warmed graph serves sessions in one phase: the warm-up streams its sessions in lockstep. A batch
+        that mixes phases (a new stream beside steady ones; its camera-trunk caches fill for
+        L_max / 4 frames, 514 at the 1B model's shapes) fails every graph's guards, and a sealed step would run
+        the whole batch eagerly, off the CUDA graphs, until the newcomer is steady. Split, each cohort runs the
+        graphs of its own bucket instead (the steady ones on the graph slots)."""
+        if not all(c.bounded for c in caches):  # an unbounded cache's shapes change every frame anyway
+            return None
+        phases: dict[Any, list[int]] = {}
+        for row, cache in enumerate(caches):
+            phases.setdefault("steady" if cache.steady else cache.frames_seen, []).append(row)
+        cohorts = list(phases.values())
+        if not 2 <= len(cohorts) <= MAX_COHORTS:
+            return None
+        for rows in cohorts:
+            bucket = self.buckets.get((len(rows), h, w))
+            if bucket is None or not bucket.ran_compiled:
+                return None
+        return cohorts
+
+    def _run_cohorts(self, cohorts: list[list[int]], images: torch.Tensor, caches: Sequence[Any],
+                     dtype: torch.dtype) -> Any:
+        """Each cohort's rows as a batch of their own, outputs put back in the batch's row order."""
+        outs = [self(torch.stack([images[r] for r in rows]), [caches[r] for r in rows], dtype=dtype)
+                for rows in cohorts]
+        # (cohort, position in it) of each batch row; stacking views copies once per output, no index tensor
+        where = sorted((r, c, i) for c, rows in enumerate(cohorts) for i, r in enumerate(rows))
+        merged = {}
+        for f in fields(outs[0]):
+            parts = [getattr(o, f.name) for o in outs]
+            merged[f.name] = None if parts[0] is None else torch.stack([parts[c][i] for _, c, i in where])
+        return type(outs[0])(**merged)
 
     def _step(self, bucket: Bucket, images: torch.Tensor, caches: Sequence[Any], dtype: torch.dtype) -> Any:
         h, w = images.shape[-2:]

@@ -87,6 +87,11 @@ class LayerCache(ABC):
         lengths (a bounded layer that has pruned twice). What CUDA-graph replay needs (`graph_slots`)."""
         return False
 
+    @property
+    def bounded(self) -> bool:
+        """Whether the layer keeps at most a fixed number of tokens, so that it reaches `steady`."""
+        return False
+
     def end_frame(self) -> None:  # noqa: B027 (a hook: most layers count nothing)
         """Called on the host after each step, outside any compiled graph: fold this frame's counts
         (`FrameCounter`)."""
@@ -141,6 +146,12 @@ class StreamCache:
     def steady(self) -> bool:
         """Every layer at its steady state (`LayerCache.steady`)."""
         return self.frames_seen > 0 and all(c.steady for c in self.layers)
+
+    @property
+    def bounded(self) -> bool:
+        """Every layer bounded (`LayerCache.bounded`): the stream's cache reaches `steady`, and until then its
+        shapes are a function of `frames_seen` (and the frame size) alone."""
+        return all(c.bounded for c in self.layers)
 
     def end_frame(self) -> None:
         """Close a step on the host (after the step, outside any compiled graph): `frames_seen` and the

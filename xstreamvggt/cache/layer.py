@@ -121,6 +121,10 @@ class PolicyCache(LayerCache):
         # the first prune brings a bounded layer to its bound; from the second on nothing changes shape
         return self.prunes.value >= 2
 
+    @property
+    def bounded(self) -> bool:
+        return self.policy.max_stored(1) is not None
+
     def end_frame(self) -> None:
         self.prunes.end_frame()
         self.storage.end_frame()
