@@ -224,6 +224,19 @@ def _state(cache):
     return out
 
 
+def _call_counting_backend(calls: list[int]):
+    """A torch.compile backend that runs each graph as traced and counts its runs: `calls[i]` for graph i."""
+    def backend(gm, example_inputs):
+        graph = len(calls)
+        calls.append(0)
+
+        def run(*args):
+            calls[graph] += 1
+            return gm.forward(*args)
+        return run
+    return backend
+
+
 def _assert_same(a, b):
     assert len(a) == len(b)
     for x, y in zip(a, b, strict=True):
@@ -537,15 +550,7 @@ def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
     cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
     other = replace(cache, max_tokens=32)
     calls: list[int] = []
-
-    def counting_backend(gm, example_inputs):
-        graph = len(calls)
-        calls.append(0)
-
-        def run(*args):
-            calls[graph] += 1
-            return gm.forward(*args)
-        return run
+    counting_backend = _call_counting_backend(calls)
 
     torch._dynamo.reset()
     step = compile_step(model, backend=counting_backend, graph_slots=True)
@@ -603,15 +608,7 @@ def test_a_sealed_step_runs_a_new_session_beside_steady_ones_as_two_warmed_batch
     model = _model()
     cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
     calls: list[int] = []
-
-    def counting_backend(gm, example_inputs):
-        graph = len(calls)
-        calls.append(0)
-
-        def run(*args):
-            calls[graph] += 1
-            return gm.forward(*args)
-        return run
+    counting_backend = _call_counting_backend(calls)
 
     def pair():
         return build_stream_cache(model.cfg, cache), build_stream_cache(model.cfg, cache)  # (mine, eager's)
