@@ -645,10 +645,12 @@ def test_a_sealed_step_runs_a_new_session_beside_steady_ones_as_two_warmed_batch
         new = pair()
         on_slots = step.buckets[(1, H, W)].graph_frames
         mixed = 0
-        while not new[0].steady:
+        for _ in range(steady_state_frames(model.cfg, cache, H, W)):  # the newcomer's fill, every frame split
             assert run([new, steady[0]], parts=[[0], [1]]) == 2  # the newcomer's bucket of 1, the steady row's
             mixed += 1
-        assert 1 < mixed <= steady_state_frames(model.cfg, cache, H, W)  # its fill, every frame split
+            if new[0].steady:
+                break
+        assert new[0].steady and mixed > 1
         assert step.buckets[(1, H, W)].graph_frames == on_slots + mixed  # the steady row replayed on the slots
         assert run([new, steady[0]]) == 1  # both steady: one batch of 2 again
         assert (2, H, W) in step.buckets and step.buckets[(2, H, W)].eager_frames == 0
