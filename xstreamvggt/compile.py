@@ -157,13 +157,13 @@ class CompiledStep:
         L_max / 4 frames, 514 at the 1B model's shapes) fails every graph's guards, and a sealed step would run
         the whole batch eagerly, off the CUDA graphs, until the newcomer is steady. Split, each cohort runs the
         graphs of its own bucket instead (the steady ones on the graph slots)."""
-        if not all(c.bounded for c in caches):  # an unbounded cache's shapes change every frame anyway
-            return None
         phases: dict[Any, list[int]] = {}
         for row, cache in enumerate(caches):
             phases.setdefault("steady" if cache.steady else cache.frames_seen, []).append(row)
         cohorts = list(phases.values())
-        if not 2 <= len(cohorts) <= MAX_COHORTS:
+        if not 2 <= len(cohorts) <= MAX_COHORTS:  # one phase (every lockstep batch): nothing more to ask
+            return None
+        if not all(c.bounded for c in caches):  # an unbounded cache's shapes change every frame anyway
             return None
         for rows in cohorts:
             bucket = self.buckets.get((len(rows), h, w))

@@ -123,7 +123,7 @@ class PolicyCache(LayerCache):
 
     @property
     def bounded(self) -> bool:
-        return self.policy.max_stored(1) is not None
+        return self.policy.spec.bounded
 
     def end_frame(self) -> None:
         self.prunes.end_frame()
