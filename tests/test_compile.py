@@ -7,7 +7,7 @@ inductor does, at a fraction of the compile time."""
 from __future__ import annotations
 
 import functools
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import pytest
 import torch
@@ -594,16 +594,16 @@ def test_a_stream_cache_is_bounded_when_every_layer_keeps_a_fixed_number_of_toke
 
 
 @pytest.mark.slow  # two buckets warmed up (about 10 graphs traced)
-def test_a_sealed_step_runs_a_new_session_beside_steady_ones_as_two_warmed_batches():
+def test_a_sealed_step_runs_a_new_session_beside_steady_ones_as_two_warmed_batches(monkeypatch):
     """The warm-up streams each bucket's sessions in lockstep, so a graph serves sessions of one cache phase.
     A new stream beside a steady one (its camera-trunk caches fill for L_max / 4 frames, 514 at the 1B
     model's shapes) fails every graph's guards, and the sealed step ran the pair eagerly until the newcomer
     was steady. Now each phase's rows run as a batch of their own through their warmed bucket, the steady
     row on the graph slots: every frame compiled, nothing compiled anew, outputs (in the batch's row order)
     and caches exactly those of eager steps of the same parts (a batch of mixed window lengths attends with
-    padding and a mask, so its float32 rounding differs from that of the parts). A split whose part has a batch size the warm-up did not compile, or one of
-    more than `MAX_COHORTS` parts, runs the batch as before."""
-    from xstreamvggt.compile import MAX_COHORTS, compile_step, steady_state_frames
+    padding and a mask, so its float32 rounding differs from that of the parts). A phase whose rows are not a
+    sum of warmed batch sizes, or a split into more than `MAX_PARTS` parts, runs the batch as before."""
+    from xstreamvggt.compile import compile_step, steady_state_frames
 
     model = _model()
     cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
@@ -656,12 +656,58 @@ def test_a_sealed_step_runs_a_new_session_beside_steady_ones_as_two_warmed_batch
         assert (2, H, W) in step.buckets and step.buckets[(2, H, W)].eager_frames == 0
 
         late, later = pair(), pair()
-        assert run([steady[0], steady[1], late, steady[2]]) == 0  # 3 steady rows: not warmed, so eagerly
-        assert run([later, steady[1], late]) == 0  # three phases, more than MAX_COHORTS == 2
-        assert MAX_COHORTS == 2
+        assert run(steady, parts=[[0, 1], [2]]) == 2  # a size the warm-up skipped: warmed batches of 2 and 1
+        # the 3 steady rows as warmed batches of 2 and 1, the newcomer as one of 1
+        assert run([steady[0], steady[1], late, steady[2]], parts=[[0, 1], [3], [2]]) == 3
+        assert run([later, steady[1], late], parts=[[0], [1], [2]]) == 3  # three phases, one part each
+        splits = step.split_batches
+        with monkeypatch.context() as m:
+            m.setattr("xstreamvggt.compile.MAX_PARTS", 2)
+            assert run([later, steady[1], late]) == 0  # more parts than MAX_PARTS: eagerly, as one batch
+        assert step.split_batches == splits
         assert len(calls) == graphs  # nothing compiled after the seal
     finally:
         torch._dynamo.reset()
+
+
+@pytest.mark.parametrize("n,sizes,want", [
+    (5, (8, 1), (1, 1, 1, 1, 1)), (7, (8, 4, 2, 1), (4, 2, 1)), (6, (4, 3, 1), (3, 3)), (8, (8, 1), (8,)),
+    (3, (4, 2), None), (0, (1,), ())])
+def test_split_sizes_finds_the_fewest_warmed_batches(n, sizes, want):
+    """How a sealed step splits a batch size the warm-up skipped: the fewest warmed sizes adding up to it
+    (not greedily: 6 from (4, 3, 1) is 3 + 3), None where no sum of them does."""
+    from xstreamvggt.compile import split_sizes
+
+    assert split_sizes(n, sizes) == want
+
+
+def test_split_batches_copy_each_parts_outputs_before_the_next_part_runs():
+    """cudagraph trees hand a graph's outputs back to the pool when the next call of the compiled step
+    starts a new generation, so a split batch must copy each part's rows out before the next part runs:
+    here every part's outputs live in one buffer that the next part overwrites, as a replay's would."""
+    from xstreamvggt.compile import Bucket, CompiledStep
+    from xstreamvggt.model.streamvggt import StepOutput
+
+    class Cache:
+        steady, bounded, frames_seen = True, True, 9
+
+    class Recycling(CompiledStep):
+        def __init__(self):  # no model: the parts' step below stands in for the graphs
+            self.buckets = {(b, 1, 1): Bucket(b, 1, 1, frames=1) for b in (1, 2)}
+            self.sealed, self.split_batches = True, 0
+            self.pool = torch.empty(8)
+
+        def __call__(self, images, caches, return_tokens=False, dtype=torch.float32):
+            if len(caches) == 3:
+                return super().__call__(images, caches, dtype=dtype)
+            out = self.pool[:len(caches)]
+            out.copy_(images.flatten())  # overwrites the previous part's outputs
+            return StepOutput(**{f.name: None for f in fields(StepOutput)} | {"depth": out})
+
+    step = Recycling()
+    got = step(torch.tensor([10.0, 20.0, 30.0]).view(3, 1, 1, 1), [Cache()] * 3)
+    assert step.split_batches == 1
+    assert got.depth.tolist() == [10.0, 20.0, 30.0] and got.world_points is None
 
 
 @pytest.mark.slow  # four graphs traced

@@ -13,8 +13,9 @@ graphs on bucket-owned slots whose tensors are static addresses (`graph_slots`),
 run inductor's kernels without CUDA graphs; on CPU the mode is inductor's "default" (fused C++ kernels).
 `warm_up` pays the compiles once, e.g. at server start, with throw-away sessions; `seal` then keeps
 compiles out of live frames (a compile of the 1B model's step takes minutes, bench/results/compile_time.md):
-what the warm-up did not compile runs eagerly, except a batch that mixes cache phases (a new stream beside
-steady ones), which runs as one warmed batch per phase (`MAX_COHORTS`).
+what the warm-up did not compile runs eagerly, except where a batch splits into warmed ones
+(`CompiledStep._parts`): a batch size between the warmed ones runs as a few warmed batches, and a batch
+that mixes cache phases (a new stream beside steady ones) as warmed batches per phase.
 
 What CUDA graphs need from the steady state, and tests/test_compile.py checks on the CPU: the graph reads
 no count that changes every frame (cudagraph trees record a graph per distinct set of int inputs), so the
@@ -52,10 +53,13 @@ RECOMPILE_LIMIT = 32
 # Steady frames a bucket's slots take to reach CUDA-graph replay: cudagraph trees run a graph's first
 # call as a warm-up and record it on the second; the third replays.
 GRAPH_WARM_UP_FRAMES = 3
-# Most cohorts a sealed step splits a batch into (`CompiledStep._cohorts`), each run as a pass of its own.
-# Two cover the common case, steady sessions beside one that joined lately; every further pass adds its
-# launches, and whether several beat one eager pass of the whole batch has not been measured.
-MAX_COHORTS = 2
+# Most warmed batches a sealed step splits a batch into (`CompiledStep._parts`), each run as a pass of its own.
+# Each further part costs one more replay or compiled pass (its guards and host bookkeeping, the replay
+# itself asynchronous), against an eager pass of the whole batch: at the 1B model's depths about 6,100
+# kernel launches, 30-60 ms of host time (bench/results/step_ops.md), as long as several batch-1 frames of
+# GPU compute. A part holds one row at least, so this only bounds batches larger than the default
+# --max-batch-size; whether many small parts beat one eager pass on a GPU is for the GPU run to show.
+MAX_PARTS = 8
 
 
 def default_mode(device: torch.device) -> str:
@@ -115,6 +119,7 @@ class CompiledStep:
             self._graphed = compiled(self.mode)
         self.buckets: dict[tuple[int, int, int], Bucket] = {}
         self.sealed = False
+        self.split_batches = 0  # batches a sealed step ran as warmed parts (`_parts`)
 
     def seal(self) -> None:
         """Compile nothing more: buckets that have not run yet run eagerly (`model.step`), and the others
@@ -129,9 +134,10 @@ class CompiledStep:
             return self.model.step(images, caches, return_tokens=True, dtype=dtype)
         b, _, h, w = images.shape
         if self.sealed:
-            cohorts = self._cohorts(caches, h, w)
-            if cohorts is not None:
-                return self._run_cohorts(cohorts, images, caches, dtype)
+            parts = self._parts(caches, h, w)
+            if parts is not None:
+                self.split_batches += 1
+                return self._run_parts(parts, images, caches, dtype)
         bucket = self.buckets.get((b, h, w))
         if bucket is None:
             bucket = self.buckets[(b, h, w)] = Bucket(b, h, w)
@@ -148,41 +154,64 @@ class CompiledStep:
         with _eager_on_recompile() if self.sealed else contextlib.nullcontext():
             return self._step(bucket, images, caches, dtype)
 
-    def _cohorts(self, caches: Sequence[Any], h: int, w: int) -> list[list[int]] | None:
-        """The batch's rows split by cache phase (steady, or the frame count of a cache still filling), where
-        the batch mixes phases and each phase's rows form a bucket that ran compiled; else None.
+    def _parts(self, caches: Sequence[Any], h: int, w: int) -> list[list[int]] | None:
+        """The batch's rows as warmed batches (lists of rows), where it is not a warmed batch itself but splits
+        into at most `MAX_PARTS` of them; else None (it runs whole: through its bucket, or eagerly).
 
-        A warmed graph serves sessions in one phase: the warm-up streams its sessions in lockstep. A batch
-        that mixes phases (a new stream beside steady ones; its camera-trunk caches fill for
-        L_max / 4 frames, 514 at the 1B model's shapes) fails every graph's guards, and a sealed step would run
-        the whole batch eagerly, off the CUDA graphs, until the newcomer is steady. Split, each cohort runs the
-        graphs of its own bucket instead (the steady ones on the graph slots)."""
+        The warm-up streams each bucket's sessions in lockstep, so a warmed graph serves a batch of its own
+        size whose sessions share one cache phase (steady, or the frame count of caches still filling). Two
+        kinds of batch miss them, and a sealed step would run them eagerly, off the CUDA graphs:
+        - a batch size between the warmed ones (the worker batches whichever sessions have a frame ready, so
+          most sizes up to --max-batch-size occur): it splits into the fewest warmed sizes (`split_sizes`);
+        - a batch that mixes phases, e.g. a new stream beside steady ones (its camera-trunk caches fill for
+          L_max / 4 frames, 514 at the 1B model's shapes), which fails every graph's guards until the
+          newcomer is steady: each phase's rows split on their own, the steady ones running on the slots."""
         phases: dict[Any, list[int]] = {}
         for row, cache in enumerate(caches):
             phases.setdefault("steady" if cache.steady else cache.frames_seen, []).append(row)
-        cohorts = list(phases.values())
-        if not 2 <= len(cohorts) <= MAX_COHORTS:  # one phase (every lockstep batch): nothing more to ask
-            return None
+        if len(phases) == 1:  # the common case, a lockstep batch: split only if its size was not warmed
+            bucket = self.buckets.get((len(caches), h, w))
+            if bucket is not None and bucket.ran_compiled:
+                return None
         if not all(c.bounded for c in caches):  # an unbounded cache's shapes change every frame anyway
             return None
-        for rows in cohorts:
-            bucket = self.buckets.get((len(rows), h, w))
-            if bucket is None or not bucket.ran_compiled:
+        warmed = tuple(sorted((b for (b, bh, bw), bucket in self.buckets.items()
+                               if (bh, bw) == (h, w) and bucket.ran_compiled), reverse=True))
+        parts = []
+        for rows in phases.values():
+            sizes = split_sizes(len(rows), warmed)
+            if sizes is None:
                 return None
-        return cohorts
+            for n in sizes:
+                parts.append(rows[:n])
+                rows = rows[n:]
+        return parts if len(parts) <= MAX_PARTS else None
 
-    def _run_cohorts(self, cohorts: list[list[int]], images: torch.Tensor, caches: Sequence[Any],
-                     dtype: torch.dtype) -> Any:
-        """Each cohort's rows as a batch of their own, outputs put back in the batch's row order."""
-        outs = [self(torch.stack([images[r] for r in rows]), [caches[r] for r in rows], dtype=dtype)
-                for rows in cohorts]
-        # (cohort, position in it) of each batch row; stacking views copies once per output, no index tensor
-        where = sorted((r, c, i) for c, rows in enumerate(cohorts) for i, r in enumerate(rows))
-        merged = {}
-        for f in fields(outs[0]):
-            parts = [getattr(o, f.name) for o in outs]
-            merged[f.name] = None if parts[0] is None else torch.stack([parts[c][i] for _, c, i in where])
-        return type(outs[0])(**merged)
+    def _run_parts(self, parts: list[list[int]], images: torch.Tensor, caches: Sequence[Any],
+                   dtype: torch.dtype) -> Any:
+        """Each part's rows as a batch of their own, outputs put back in the batch's row order.
+
+        Each part's outputs are copied out before the next part runs: cudagraph trees start a new generation
+        at every call of the compiled step and hand the previous graph outputs' memory back to the pool."""
+        merged: dict[str, torch.Tensor | None] = {}
+        out = None
+        for rows in parts:
+            out = self(torch.stack([images[r] for r in rows]), [caches[r] for r in rows], dtype=dtype)
+            by_dtype: dict[torch.dtype, tuple[list[torch.Tensor], list[torch.Tensor]]] = {}
+            for f in fields(out):
+                part = getattr(out, f.name)
+                if part is None:
+                    merged[f.name] = None
+                    continue
+                whole = merged.get(f.name)
+                if whole is None:
+                    whole = merged[f.name] = part.new_empty((len(caches), *part.shape[1:]))
+                dst, src = by_dtype.setdefault(part.dtype, ([], []))
+                dst += [whole[r] for r in rows]
+                src += list(part.unbind(0))
+            for dst, src in by_dtype.values():  # one multi-tensor copy per dtype, no index tensor
+                torch._foreach_copy_(dst, src)
+        return type(out)(**merged)
 
     def _step(self, bucket: Bucket, images: torch.Tensor, caches: Sequence[Any], dtype: torch.dtype) -> Any:
         h, w = images.shape[-2:]
@@ -227,6 +256,20 @@ class CompiledStep:
             bucket.warmup_s = time.perf_counter() - t0
             done.append(bucket)
         return done
+
+
+@functools.lru_cache(maxsize=1024)
+def split_sizes(n: int, sizes: tuple[int, ...]) -> tuple[int, ...] | None:
+    """The fewest batch sizes from `sizes` that add up to `n` (repeats allowed), largest first; None where
+    none do (e.g. 3 from (2, 4)). For `sizes` (1, 8): n ones below 8; for (1, 2, 4, 8): the binary digits
+    of n, at most 3 parts below 8."""
+    best: list[tuple[int, ...] | None] = [()] + [None] * n
+    for m in range(1, n + 1):
+        for s in sizes:
+            rest = best[m - s] if 0 < s <= m else None
+            if rest is not None and (best[m] is None or len(rest) + 1 < len(best[m])):
+                best[m] = tuple(sorted((s, *rest), reverse=True))
+    return best[n]
 
 
 def steady_state_frames(model_cfg: Any, cache_config: CacheConfig, height: int, width: int,
