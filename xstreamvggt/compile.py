@@ -194,7 +194,7 @@ class CompiledStep:
         Each part's outputs are copied out before the next part runs: cudagraph trees start a new generation
         at every call of the compiled step and hand the previous graph outputs' memory back to the pool."""
         merged: dict[str, torch.Tensor | None] = {}
-        out = None
+        out: Any = None
         for rows in parts:
             out = self(torch.stack([images[r] for r in rows]), [caches[r] for r in rows], dtype=dtype)
             by_dtype: dict[torch.dtype, tuple[list[torch.Tensor], list[torch.Tensor]]] = {}
@@ -267,7 +267,8 @@ def split_sizes(n: int, sizes: tuple[int, ...]) -> tuple[int, ...] | None:
     for m in range(1, n + 1):
         for s in sizes:
             rest = best[m - s] if 0 < s <= m else None
-            if rest is not None and (best[m] is None or len(rest) + 1 < len(best[m])):
+            here = best[m]
+            if rest is not None and (here is None or len(rest) + 1 < len(here)):
                 best[m] = tuple(sorted((s, *rest), reverse=True))
     return best[n]
 
