@@ -22,7 +22,7 @@ from typing import Any
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
-from xstreamvggt.compile import graph_pool_bytes
+from xstreamvggt.compile import compiled_step_of, graph_pool_bytes
 from xstreamvggt.images import model_input_size
 from xstreamvggt.torch_support import usable_cores
 from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
@@ -209,6 +209,8 @@ class XsvServer:
         self.sizer = Sizer(self.model.cfg, cfg.dtype_bytes, cfg.max_pending_frames, self.workspace,
                            host_buffers=self.device.type != "cuda")
         self.metrics = Metrics()
+        if cfg.compile:  # the step's pass counts, read at scrape time (the step exists after the warm-up)
+            self.metrics.follow_compiled_step(lambda: compiled_step_of(self.model))
         self.registry = SessionRegistry()
         self.measured_fps = 0.0
         self._plan_sessions()

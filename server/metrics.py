@@ -9,10 +9,11 @@ CPU, memory and file-descriptor metrics (`process_*`, Linux) come from prometheu
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, generate_latest
-from prometheus_client.core import GaugeMetricFamily, Metric
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 
 from xstreamvggt import wire
@@ -62,6 +63,30 @@ class _DeprecatedGaugeAliases(Collector):
                 for sample in family.samples:
                     alias.add_metric([], sample.value)
                 yield alias
+
+
+class _CompiledStepPasses(Collector):
+    """`--compile`: the compiled step's passes by path and its split batches, read at scrape time from the
+    step's own counts (`xstreamvggt.compile.CompiledStep.pass_counts`, `split_batches`); zeros without one."""
+
+    PATHS = ("graph", "compiled", "eager")  # the keys of `CompiledStep.pass_counts`
+
+    def __init__(self) -> None:
+        self.step: Callable[[], Any] = lambda: None  # set by `Metrics.follow_compiled_step`
+
+    def collect(self) -> Iterator[Metric]:
+        step = self.step()
+        counts = {} if step is None else step.pass_counts()
+        passes = CounterMetricFamily(
+            "xstreamvggt_compiled_passes", "Forward passes of the compiled step (--compile), by how they ran: "
+            "graph (CUDA-graph replay), compiled (compiled kernels, no CUDA graphs), eager (not warmed up).",
+            labels=["path"])
+        for path in self.PATHS:
+            passes.add_metric([path], counts.get(path, 0))
+        yield passes
+        yield CounterMetricFamily(
+            "xstreamvggt_split_batches", "Batches the compiled step ran as several warmed batches (a batch size "
+            "or a mix of cache phases the warm-up did not compile).", value=0 if step is None else step.split_batches)
 
 
 class Metrics:
@@ -131,6 +156,8 @@ class Metrics:
         self.snapshot_latency = Histogram(
             p + "snapshot_seconds", "Time to snapshot one session and write it to the store.",
             buckets=LATENCY_BUCKETS, registry=r)
+        self._compiled_passes = _CompiledStepPasses()
+        r.register(self._compiled_passes)
         r.register(_DeprecatedGaugeAliases({"xstreamvggt_cache_bytes_reserved": self.cache_reserved_bytes,
                                             "xstreamvggt_cache_bytes_in_use": self.cache_in_use_bytes}))
         # process_cpu_seconds_total, process_resident_memory_bytes, process_open_fds, ... (from /proc; the
@@ -151,6 +178,11 @@ class Metrics:
         if reason not in END_REASONS:
             raise ValueError(f"unknown end reason {reason!r}")
         self.sessions_ended.labels(reason=reason).inc()
+
+    def follow_compiled_step(self, step: Callable[[], Any]) -> None:
+        """Export the pass counts of the `CompiledStep` that `step()` returns (None: none yet):
+        `xstreamvggt_compiled_passes_total{path}` and `xstreamvggt_split_batches_total`."""
+        self._compiled_passes.step = step
 
     def exposition(self) -> bytes:
         """The text format, as served on /metrics."""

@@ -574,6 +574,8 @@ def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
             elif batch == 1:
                 assert sum(calls) == ran  # guards failed: eagerly
         assert step.buckets[(2, H, W)].eager_frames == 3 and not step.buckets[(2, H, W)].ran_compiled
+        counts = step.pass_counts()  # what the server exports: the failed guards' passes count as compiled
+        assert counts["eager"] == 3 and sum(counts.values()) == sum(b.frames for b in step.buckets.values())
     finally:
         torch._dynamo.reset()
 

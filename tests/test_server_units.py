@@ -236,6 +236,7 @@ EXPECTED_METRICS = [
     'xstreamvggt_sessions_ended_total{reason="idle_timeout"}', "xstreamvggt_queue_latency_seconds_bucket",
     "xstreamvggt_compute_latency_seconds_count", "xstreamvggt_end_to_end_latency_seconds_sum",
     "xstreamvggt_batch_size_bucket", "xstreamvggt_pending_frames", "xstreamvggt_graph_pool_bytes",
+    'xstreamvggt_compiled_passes_total{path="graph"} 0.0', "xstreamvggt_split_batches_total 0.0",
     "xstreamvggt_device_memory_reserved_bytes", "xstreamvggt_device_bytes",
 ]
 
@@ -564,7 +565,19 @@ def test_serve_compile_flag_reaches_the_config_and_warm_up_logs_its_buckets(tiny
     assert [b["batch_size"] for b in events[0][1]["buckets"]] == [] and events[0][1]["seconds"] >= 0
     from xstreamvggt.compile import compiled_step_of
 
-    assert compiled_step_of(server.model).sealed  # nothing compiles inside live frames
+    step = compiled_step_of(server.model)
+    assert step.sealed  # nothing compiles inside live frames
+    # /metrics follows the step's passes by path, and its split batches, from its own counts
+    text = server.metrics.exposition().decode()
+    assert 'xstreamvggt_compiled_passes_total{path="graph"} 0.0' in text and "xstreamvggt_split_batches_total 0.0" in text
+    from xstreamvggt.compile import Bucket
+
+    step.buckets[(1, 42, 56)] = Bucket(1, 42, 56, frames=6, graph_frames=3, eager_frames=1)
+    step.split_batches = 2
+    text = server.metrics.exposition().decode()
+    for path, n in (("graph", 3), ("compiled", 2), ("eager", 1)):
+        assert f'xstreamvggt_compiled_passes_total{{path="{path}"}} {n}.0' in text, path
+    assert "xstreamvggt_split_batches_total 2.0" in text
 
 
 # ---------------------------------------------------------------- compile warm-up

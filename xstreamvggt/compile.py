@@ -121,6 +121,16 @@ class CompiledStep:
         self.sealed = False
         self.split_batches = 0  # batches a sealed step ran as warmed parts (`_parts`)
 
+    def pass_counts(self) -> dict[str, int]:
+        """Passes of the step so far (a batch is one, a split batch one per part), by how they ran:
+        "graph" (replayed on the CUDA-graph slots), "compiled" (the compiled step without CUDA graphs; also a
+        sealed bucket's pass whose guards failed and that ran eagerly, which dynamo does not report) and
+        "eager" (a sealed step's batch of a size or frame size the warm-up did not compile, and no split)."""
+        graph = sum(b.graph_frames for b in self.buckets.values())
+        eager = sum(b.eager_frames for b in self.buckets.values())
+        total = sum(b.frames for b in self.buckets.values())
+        return {"graph": graph, "compiled": total - graph - eager, "eager": eager}
+
     def seal(self) -> None:
         """Compile nothing more: buckets that have not run yet run eagerly (`model.step`), and the others
         run their compiled graphs where the guards pass, else eagerly (a cache config or fill level the
