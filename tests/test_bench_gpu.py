@@ -151,3 +151,16 @@ def test_the_plot_draws_what_a_gpu_run_measures(tmp_path, monkeypatch):
     bench.plot(rows[-1:], tmp_path / "gpu.png", "a test", targets=False)
     fps, mem = figures[-1].axes
     assert [t.get_text() for t in fps.texts + mem.texts] == ["no row measured yet", "memory is measured on CUDA only"]
+
+
+def test_the_grpc_rows_note_says_how_the_compiled_step_ran_its_passes(monkeypatch):
+    """A compile row over gRPC says how its passes ran (CUDA-graph replays, compiled kernels, eager) and how
+    many batches the sealed step split, counted over the row alone; an eager row says nothing of it."""
+    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
+    bench = importlib.import_module("bench_gpu")
+
+    assert bench.passes_note(None, None) == ""
+    before = {"graph": 1, "compiled": 2, "eager": 0, "split": 0}
+    after = {"graph": 41, "compiled": 5, "eager": 1, "split": 2}
+    assert bench.passes_note(before, after) == "passes: 40 graph, 3 compiled, 1 eager; 2 batches split"
+    assert bench.passes_note(None, after) == "passes: 41 graph, 5 compiled, 1 eager; 2 batches split"

@@ -314,6 +314,21 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
     return row
 
 
+def compiled_passes(model) -> dict[str, int] | None:
+    """The model's compiled step's passes by path and its split batches so far (None: not compiled)."""
+    step = compiled_step_of(model)
+    return None if step is None else {**step.pass_counts(), "split": step.split_batches}
+
+
+def passes_note(before: dict[str, int] | None, after: dict[str, int] | None) -> str:
+    """How the compiled step ran a row's passes (`CompiledStep.pass_counts`), e.g. "passes: 40 graph, 3
+    compiled, 0 eager; 2 batches split" ("" for an eager row)."""
+    if after is None:
+        return ""
+    d = {k: v - (before or {}).get(k, 0) for k, v in after.items()}
+    return f"passes: {d['graph']} graph, {d['compiled']} compiled, {d['eager']} eager; {d['split']} batches split"
+
+
 def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float, end: float) -> Row:
     """n clients, one thread each, lockstep (next frame after the previous result) through XsvServer;
     the clients stop sending warm-up frames at `end`, measured ones at `deadline` (after `MIN_MEASURED`),
@@ -386,11 +401,13 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
     try:
         threads = [threading.Thread(target=client, name=f"bench-client-{i}") for i in range(n)]
         reset_peak(device)
+        before = compiled_passes(model)
         for t in threads:
             t.start()
         for t in threads:
             t.join(timeout=max(1.0, end - time.perf_counter()) + 60.0)
-        passes = f"{server.worker.frames / max(1, server.worker.batches):.2f} frames per pass"
+        passes = "; ".join(filter(None, [f"{server.worker.frames / max(1, server.worker.batches):.2f} frames per pass",
+                                         passes_note(before, compiled_passes(model))]))
     finally:
         server.stop()
     row.note = passes  # the worker's batching (--max-batch-delay-ms at its default)
