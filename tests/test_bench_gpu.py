@@ -31,11 +31,12 @@ def _rows(text: str) -> list[list[str]]:
 
 @pytest.mark.slow  # the tiny model streams ~30 frames in all; ~10 s
 def test_gpu_benchmark_smoke_writes_every_row(tmp_path):
-    r = _run(tmp_path, "--sessions", "1,2", "--grpc-sessions", "2")
+    r = _run(tmp_path, "--sessions", "1,2", "--grpc-sessions", "2", "--split-sessions", "3")
     assert r.returncode == 0, r.stderr[-3000:]
     text = (tmp_path / "gpu_smoke.md").read_text()
     rows = _rows(text)
-    assert [(row[1], row[2]) for row in rows] == [("in-process", "1"), ("in-process", "2"), ("gRPC", "2")]
+    assert [(row[1], row[2]) for row in rows] == [("in-process", "1"), ("in-process", "2"), ("sealed", "3"),
+                                                  ("gRPC", "2")]
     for row in rows:
         assert float(row[3]) > 0 and float(row[4]) >= float(row[3]), row  # frames/s per session, aggregate
         assert float(row[6]) >= float(row[5]) > 0, row  # p99 >= p50
@@ -53,11 +54,13 @@ def test_gpu_benchmark_skips_rows_past_its_budget_and_rejects_bad_counts(tmp_pat
     r = _run(tmp_path, "--sessions", "1", "--grpc-sessions", "2", "--budget-s", "0.001")
     assert r.returncode == 0, r.stderr[-3000:]
     rows = _rows((tmp_path / "gpu_smoke.md").read_text())
-    assert len(rows) == 2 and all("skipped: 0 s time budget spent" in row[-1] for row in rows), rows
+    assert len(rows) == 3 and all("skipped: 0 s time budget spent" in row[-1] for row in rows), rows
+    assert [row[1] for row in rows] == ["in-process", "sealed", "gRPC"]  # --smoke's sealed row: 3 sessions
 
     for flags, message in ((["--sessions", "0,8"], "session counts must be >= 1"),
                            (["--budget-s", "-5"], "--budget-s must be > 0, got -5.0"),
-                           (["--grpc-sessions", "-1"], "--grpc-sessions must be >= 0, got -1")):
+                           (["--grpc-sessions", "-1"], "--grpc-sessions must be >= 0, got -1"),
+                           (["--split-sessions", "2"], "--split-sessions must be >= 0 and not one of --sessions")):
         bad = _run(tmp_path, *flags)
         assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
 

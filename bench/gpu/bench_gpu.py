@@ -83,13 +83,19 @@ class Plan:
     # too: 4 tokens a frame, 514 frames at L_max 2048), restored into every session: the compiled step's
     # CUDA graphs replay only steady caches (xstreamvggt/graph_slots.py)
     prefill: bool = True
+    # sessions of the "sealed" rows (0: none), a batch size that `sessions` does not warm: in compile mode the
+    # step is sealed before them, as a server's is after its warm-up, so the batch runs as warmed parts
+    # (`CompiledStep._parts`); the eager row of that size beside it is the baseline
+    split_sessions: int = 0
 
 
 FULL_PLAN = Plan("streamvggt-1b", "bfloat16", 392, 518, CacheConfig(policy="xstream", max_tokens=2048, kv_bits=4),
-                 sessions=(1, 8, 32), grpc_sessions=8, frames=16, budget_s=450.0, out="gpu")
+                 sessions=(1, 8, 32), grpc_sessions=8, frames=16, budget_s=450.0, out="gpu",
+                 split_sessions=5)
 SMOKE_PLAN = Plan("tiny", "bfloat16", 28, 42, CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16,
                                                           pool_size=4),
-                  sessions=(1, 2), grpc_sessions=2, frames=2, budget_s=1500.0, out="gpu_smoke")
+                  sessions=(1, 2), grpc_sessions=2, frames=2, budget_s=1500.0, out="gpu_smoke",
+                  split_sessions=3)
 
 
 @dataclass
@@ -246,7 +252,7 @@ def _shown(path: str) -> str:
 
 
 def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline: float, end: float,
-                   seed: tuple[bytes, int] | None = None) -> Row:
+                   seed: tuple[bytes, int] | None = None, path: str = "in-process") -> Row:
     """n sessions in lockstep through step_sessions, new or restored from `seed` (`prefill`): warm-up, then
     plan.frames steps. The warm-up stops between frames past `end` (the whole budget's end), the measured
     frames past `deadline` (this row's share; after `MIN_MEASURED` of them), both perf_counter seconds; the
@@ -259,7 +265,7 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
     seen = seed[1] if seed is not None else 0
     gen = torch.Generator().manual_seed(n)
     frames = torch.rand(total, n, 3, plan.height, plan.width, generator=gen)
-    row = Row(mode, "in-process", n, frames_per_session=plan.frames)
+    row = Row(mode, path, n, frames_per_session=plan.frames)
     try:
         t0 = time.perf_counter()
         for i in range(warm):  # in compile mode this compiles the bucket
@@ -288,6 +294,7 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
             row.note = f"host syncs at {row.syncs}"
         reset_peak(device)
         graphed = graph_frames(model, n, plan)
+        before = compiled_passes(model)
         t_start = time.perf_counter()
         for i in range(warm, total):
             if i - warm >= MIN_MEASURED and time.perf_counter() > deadline:
@@ -299,10 +306,12 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
             row.latencies.append(time.perf_counter() - t0)
         row.frames_per_session = len(row.latencies)
         row.wall_s = time.perf_counter() - t_start
-        if graphed is not None:
+        if graphed is not None and path == "in-process":
             replayed = graph_frames(model, n, plan) - graphed
             row.note = "; ".join(filter(None, [row.note, f"{replayed} of {row.frames_per_session} measured frames "
                                                          "on the CUDA-graph slots"]))
+        if path == "sealed":  # its batch size has no bucket of its own: how the sealed step ran it
+            row.note = "; ".join(filter(None, [row.note, passes_note(before, compiled_passes(model))]))
         row.peak = peak(device)
         row.graph_pool = pool_held(device)
         if row.workspace is not None:
@@ -569,6 +578,9 @@ Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)}
 (at least {MIN_MEASURED} where a row runs out of its share of the time budget; lockstep: every session sends
 its next frame when its previous result is back). In process: one
 `step_sessions` call per frame for all sessions; gRPC: `XsvServer` on 127.0.0.1 with the batching worker.
+Sealed: in process, {plan.split_sessions} sessions, a batch size the rows above do not compile; in compile mode the step
+is sealed first, as a server's is after its warm-up, so it runs the batch as the fewest warmed batches that add
+up to it (`CompiledStep._parts`; the note counts the passes), against the eager row of that size.
 Predicted memory = weights + sessions x cache budget (closed form) + the CUDA-graph slots made so far
 (compile rows: one cache copy per batch row, `graph_slots`) + the workspace: the peak of one steady-state
 step at that batch size above the weights, the caches and the slots (GPU only; compile rows: the CUDA graphs'
@@ -608,6 +620,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sessions", type=_counts, default=None,
                    help="in-process session counts, e.g. 1,8 (default: 1,8,32; --smoke: 1,2)")
     p.add_argument("--grpc-sessions", type=int, default=None, help="sessions of the gRPC rows (0: no gRPC rows)")
+    p.add_argument("--split-sessions", type=int, default=None,
+                   help="sessions of the sealed rows, a batch size --sessions does not warm (0: none; default 5, "
+                        "--smoke: 3)")
     p.add_argument("--compile-mode", default=None,
                    help="torch.compile mode (default: reduce-overhead on CUDA, default on CPU)")
     p.add_argument("--backend", default=None,
@@ -621,6 +636,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.grpc_sessions < 0:
             p.error(f"--grpc-sessions must be >= 0, got {args.grpc_sessions}")
         plan = replace(plan, grpc_sessions=args.grpc_sessions)
+    if args.split_sessions is not None:
+        if args.split_sessions < 0 or args.split_sessions in plan.sessions:
+            p.error(f"--split-sessions must be >= 0 and not one of --sessions, got {args.split_sessions}")
+        plan = replace(plan, split_sessions=args.split_sessions)
     if args.budget_s is not None and not args.budget_s > 0:
         p.error(f"--budget-s must be > 0, got {args.budget_s}")
     budget = args.budget_s if args.budget_s is not None else plan.budget_s
@@ -642,7 +661,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[{time.perf_counter() - t_begin:6.1f}s] prefill: {prefill_s:.1f}s", file=sys.stderr, flush=True)
     modes = ["eager"] if args.no_compile else ["eager", "compile"]
     backend = args.backend or ("eager" if args.smoke else "inductor")
-    runs = [("in-process", n) for n in plan.sessions] + ([("gRPC", plan.grpc_sessions)] if plan.grpc_sessions else [])
+    # the sealed rows before the gRPC ones, whose worker (the step not sealed there) may compile their size
+    runs = [("in-process", n) for n in plan.sessions]
+    runs += [("sealed", plan.split_sessions)] if plan.split_sessions else []
+    runs += [("gRPC", plan.grpc_sessions)] if plan.grpc_sessions else []
     out = RESULTS / f"{plan.out}.md"
     what = (f"{plan.preset}, {plan.dtype}, {plan.height}x{plan.width}, {plan.cache.policy} INT{plan.cache.kv_bits} "
             f"L_max {plan.cache.max_tokens}, "
@@ -677,8 +699,15 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             lookups = CacheCounts.now()
             try:
-                if path == "in-process":
-                    rows.append(run_in_process(model, plan, mode, n, weights, deadline, end, seed))
+                if path in ("in-process", "sealed"):
+                    step = compiled_step_of(model) if path == "sealed" else None
+                    if step is not None:
+                        step.seal()  # nothing compiles, as in a server after its warm-up
+                    try:
+                        rows.append(run_in_process(model, plan, mode, n, weights, deadline, end, seed, path))
+                    finally:
+                        if step is not None:  # the gRPC row's new sessions compile their fill levels
+                            step.sealed = False
                 else:
                     rows.append(run_grpc(model, plan, mode, n, weights, deadline, end))
             except torch.OutOfMemoryError:
