@@ -541,9 +541,11 @@ def test_a_bucket_compiles_its_slot_graph_once_from_restored_sessions():
 
 @pytest.mark.slow  # one bucket warmed up (about 5 graphs traced)
 def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
-    """After `seal` (the server's, after its warm-up), a batch size the warm-up did not compile runs
-    eagerly, and so does a warmed bucket whose guards fail (a cache config it did not see); the warmed
-    bucket with its own cache config still runs its graphs. Outputs equal eager's exactly (backend eager)."""
+    """After `seal` (the server's, after its warm-up), a batch size the warm-up did not compile and that no
+    sum of warmed sizes makes (3 from 2s) runs eagerly, and so does a warmed bucket whose guards fail (a
+    cache config it did not see); the warmed bucket with its own cache config still runs its graphs. Outputs
+    equal eager's exactly (backend eager). Sizes that split into warmed ones:
+    test_a_sealed_step_runs_a_new_session_beside_steady_ones_as_two_warmed_batches."""
     from xstreamvggt.compile import compile_step
 
     model = _model()
@@ -555,11 +557,11 @@ def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
     torch._dynamo.reset()
     step = compile_step(model, backend=counting_backend, graph_slots=True)
     try:
-        step.warm_up(cache, [(1, H, W)])
+        step.warm_up(cache, [(2, H, W)])
         graphs = len(calls)
         step.seal()
         g = torch.Generator().manual_seed(0)
-        for caches_of, batch in ((cache, 2), (other, 1), (cache, 1)):
+        for caches_of, batch in ((cache, 3), (other, 2), (cache, 2)):
             mine = [build_stream_cache(model.cfg, caches_of) for _ in range(batch)]
             ref = [build_stream_cache(model.cfg, caches_of) for _ in range(batch)]
             ran = sum(calls)
@@ -569,11 +571,12 @@ def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
                 want = model.step(frames, ref)
                 assert torch.equal(got.world_points, want.world_points) and torch.equal(got.pose_enc, want.pose_enc)
             assert len(calls) == graphs  # nothing compiled
-            if caches_of is cache and batch == 1:
+            if caches_of is cache and batch == 2:
                 assert sum(calls) == ran + 3  # the warmed bucket ran its graphs
-            elif batch == 1:
-                assert sum(calls) == ran  # guards failed: eagerly
-        assert step.buckets[(2, H, W)].eager_frames == 3 and not step.buckets[(2, H, W)].ran_compiled
+            else:
+                assert sum(calls) == ran  # not warmed, or guards failed: eagerly
+        assert step.buckets[(3, H, W)].eager_frames == 3 and not step.buckets[(3, H, W)].ran_compiled
+        assert step.split_batches == 0
         counts = step.pass_counts()  # what the server exports: the failed guards' passes count as compiled
         assert counts["eager"] == 3 and sum(counts.values()) == sum(b.frames for b in step.buckets.values())
     finally:
