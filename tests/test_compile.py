@@ -606,8 +606,9 @@ def test_a_sealed_step_runs_a_new_session_beside_steady_ones_as_two_warmed_batch
     was steady. Now each phase's rows run as a batch of their own through their warmed bucket, the steady
     row on the graph slots: every frame compiled, nothing compiled anew, outputs (in the batch's row order)
     and caches exactly those of eager steps of the same parts (a batch of mixed window lengths attends with
-    padding and a mask, so its float32 rounding differs from that of the parts). A phase whose rows are not a
-    sum of warmed batch sizes, or a split into more than `MAX_PARTS` parts, runs the batch as before."""
+    padding and a mask, so its float32 rounding differs from that of the parts). Filling rows that would make
+    more than `MAX_FILLING_PARTS` parts run as one eager pass beside the steady rows' graphs; a split into more
+    than `MAX_PARTS` parts runs the batch as before."""
     from xstreamvggt.compile import compile_step, steady_state_frames
 
     model = _model()
@@ -670,6 +671,12 @@ def test_a_sealed_step_runs_a_new_session_beside_steady_ones_as_two_warmed_batch
             m.setattr("xstreamvggt.compile.MAX_PARTS", 2)
             assert run([later, steady[1], late]) == 0  # more parts than MAX_PARTS: eagerly, as one batch
         assert step.split_batches == splits
+        # three newcomers at three fill levels, more filling parts than MAX_FILLING_PARTS (2): they run as one
+        # eager pass, and the steady rows still replay their graph
+        a, b, c = pair(), pair(), pair()
+        assert run([a]) == 1
+        assert run([a, b], parts=[[0], [1]]) == 2  # two fill levels: a part each
+        assert run([steady[0], a, b, steady[1], c], parts=[[0, 3], [1, 2, 4]]) == 1
         assert len(calls) == graphs  # nothing compiled after the seal
     finally:
         torch._dynamo.reset()
@@ -684,6 +691,48 @@ def test_split_sizes_finds_the_fewest_warmed_batches(n, sizes, want):
     from xstreamvggt.compile import split_sizes
 
     assert split_sizes(n, sizes) == want
+
+
+class _PhaseCache:
+    """What `CompiledStep._parts` asks of a stream cache: its phase ("S": steady, else frames seen) and bound."""
+
+    def __init__(self, phase, bounded=True):
+        self.steady, self.frames_seen, self.bounded = phase == "S", 0 if phase == "S" else phase, bounded
+
+
+def _planner(warmed):
+    """A sealed `CompiledStep` whose buckets `warmed` (batch sizes at 1x1) ran compiled; no model."""
+    from xstreamvggt.compile import Bucket, CompiledStep
+
+    step = CompiledStep.__new__(CompiledStep)
+    step.buckets = {(b, 1, 1): Bucket(b, 1, 1, frames=1) for b in warmed}
+    step.sealed, step.split_batches = True, 0
+    return step
+
+
+@pytest.mark.parametrize("warmed,phases,want", [
+    ((1, 2), "SS", None),                               # a warmed lockstep batch runs whole
+    ((1, 2), "SSS", [[0, 1], [2]]),                     # a size in between: warmed batches of 2 and 1
+    ((1, 2), ["S", 0, "S", 1], [[0, 2], [1], [3]]),     # steady rows together, a part per fill level
+    ((1, 2), ["S", 0, 1, 2], [[0], [1, 2, 3]]),         # three fill levels: one eager pass beside the replay
+    ((1, 2), [0, 1, 2], None),                          # nothing would replay: the batch runs whole
+    ((2,), "SSS", None),                                # no sum of 2s makes 3
+    ((2,), ["S", "S", 0, 0], [[0, 1], [2, 3]]),
+    ((2,), ["S", "S", "S", 0, 0], [[3, 4], [0, 1, 2]]),  # the steady rows no warmed batch takes: eagerly
+    ((1,), "S" * 9, None),                              # more than MAX_PARTS (8) parts
+])
+def test_a_sealed_step_plans_its_parts_from_the_warmed_sizes_and_the_cache_phases(warmed, phases, want):
+    """How `CompiledStep._parts` cuts a batch: steady rows into the fewest warmed batches (on the CUDA-graph
+    slots), each fill level likewise up to `MAX_FILLING_PARTS` (2) parts, and the rows no warmed batch
+    takes as one last part, run eagerly; None where the batch runs whole."""
+    step = _planner(warmed)
+    assert step._parts([_PhaseCache(p) for p in phases], 1, 1) == want
+
+
+def test_a_sealed_step_does_not_split_unbounded_caches():
+    step = _planner((1,))
+    assert step._parts([_PhaseCache("S"), _PhaseCache(3, bounded=False)], 1, 1) is None
+    assert step._parts([_PhaseCache("S"), _PhaseCache(3)], 1, 1) == [[0], [1]]
 
 
 def test_split_batches_copy_each_parts_outputs_before_the_next_part_runs():

@@ -60,6 +60,10 @@ GRAPH_WARM_UP_FRAMES = 3
 # GPU compute. A part holds one row at least, so this only bounds batches larger than the default
 # --max-batch-size; whether many small parts beat one eager pass on a GPU is for the GPU run to show.
 MAX_PARTS = 8
+# Most parts of caches still filling (`CompiledStep._parts`): those run compiled kernels without CUDA graphs (a
+# replay needs steady caches), each part a pass with all its launches, so beyond this the filling rows run as
+# one eager pass instead, beside the steady rows' replays.
+MAX_FILLING_PARTS = 2
 
 
 def default_mode(device: torch.device) -> str:
@@ -165,8 +169,11 @@ class CompiledStep:
             return self._step(bucket, images, caches, dtype)
 
     def _parts(self, caches: Sequence[Any], h: int, w: int) -> list[list[int]] | None:
-        """The batch's rows as warmed batches (lists of rows), where it is not a warmed batch itself but splits
-        into at most `MAX_PARTS` of them; else None (it runs whole: through its bucket, or eagerly).
+        """The batch's rows as warmed batches (lists of rows), where it is not a warmed batch itself but
+        splits into them, at most `MAX_PARTS` parts; else None (it runs whole: through its bucket, or eagerly).
+        Rows that no warmed batch takes form one last part, which runs eagerly; so do the filling rows when
+        they would make more than `MAX_FILLING_PARTS` parts: the steady rows replay their graphs whatever
+        joins them.
 
         The warm-up streams each bucket's sessions in lockstep, so a warmed graph serves a batch of its own
         size whose sessions share one cache phase (steady, or the frame count of caches still filling). Two
@@ -187,14 +194,21 @@ class CompiledStep:
             return None
         warmed = tuple(sorted((b for (b, bh, bw), bucket in self.buckets.items()
                                if (bh, bw) == (h, w) and bucket.ran_compiled), reverse=True))
-        parts = []
+        steady = phases.pop("steady", [])
+        parts = _split_rows(steady, warmed)
+        eager = steady if parts is None else []  # rows that no warmed batch takes: one pass of their own
+        parts = parts or []
+        filling: list[list[int]] | None = []
         for rows in phases.values():
-            sizes = split_sizes(len(rows), warmed)
-            if sizes is None:
-                return None
-            for n in sizes:
-                parts.append(rows[:n])
-                rows = rows[n:]
+            split = _split_rows(rows, warmed)
+            filling = None if split is None or filling is None else filling + split
+        if filling is not None and len(filling) <= MAX_FILLING_PARTS:
+            parts += filling
+        else:
+            eager += [row for rows in phases.values() for row in rows]
+        if not parts:  # nothing would run compiled: the batch runs whole
+            return None
+        parts += [eager] if eager else []
         return parts if len(parts) <= MAX_PARTS else None
 
     def _run_parts(self, parts: list[list[int]], images: torch.Tensor, caches: Sequence[Any],
@@ -281,6 +295,19 @@ def split_sizes(n: int, sizes: tuple[int, ...]) -> tuple[int, ...] | None:
             if rest is not None and (here is None or len(rest) + 1 < len(here)):
                 best[m] = tuple(sorted((s, *rest), reverse=True))
     return best[n]
+
+
+def _split_rows(rows: list[int], warmed: tuple[int, ...]) -> list[list[int]] | None:
+    """`rows` cut into batches of the fewest warmed sizes (`split_sizes`), largest first; None where none add
+    up to their count."""
+    sizes = split_sizes(len(rows), warmed)
+    if sizes is None:
+        return None
+    out, start = [], 0
+    for n in sizes:
+        out.append(rows[start:start + n])
+        start += n
+    return out
 
 
 def steady_state_frames(model_cfg: Any, cache_config: CacheConfig, height: int, width: int,
