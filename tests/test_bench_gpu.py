@@ -60,7 +60,8 @@ def test_gpu_benchmark_skips_rows_past_its_budget_and_rejects_bad_counts(tmp_pat
     for flags, message in ((["--sessions", "0,8"], "session counts must be >= 1"),
                            (["--budget-s", "-5"], "--budget-s must be > 0, got -5.0"),
                            (["--grpc-sessions", "-1"], "--grpc-sessions must be >= 0, got -1"),
-                           (["--split-sessions", "2"], "--split-sessions must be >= 0 and not one of --sessions")):
+                           (["--split-sessions", "2"], "--split-sessions must be >= 0 and not one of --sessions"),
+                           (["--sessions", "1,3"], "not one of --sessions, got 3")):  # --smoke's default, 3
         bad = _run(tmp_path, *flags)
         assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
 

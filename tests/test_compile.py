@@ -560,6 +560,7 @@ def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
         step.warm_up(cache, [(2, H, W)])
         graphs = len(calls)
         step.seal()
+        warmed = step.pass_counts()
         g = torch.Generator().manual_seed(0)
         for caches_of, batch in ((cache, 3), (other, 2), (cache, 2)):
             mine = [build_stream_cache(model.cfg, caches_of) for _ in range(batch)]
@@ -577,8 +578,11 @@ def test_a_sealed_step_compiles_nothing_more_and_runs_the_rest_eagerly():
                 assert sum(calls) == ran  # not warmed, or guards failed: eagerly
         assert step.buckets[(3, H, W)].eager_frames == 3 and not step.buckets[(3, H, W)].ran_compiled
         assert step.split_batches == 0
-        counts = step.pass_counts()  # what the server exports: the failed guards' passes count as compiled
-        assert counts["eager"] == 3 and sum(counts.values()) == sum(b.frames for b in step.buckets.values())
+        # what the server exports: the failed guards' passes count as compiled, and so do the new caches' 3
+        # filling frames through the warmed bucket (the slots replay steady caches only)
+        counts = step.pass_counts()
+        assert {k: counts[k] - warmed[k] for k in counts} == {"graph": 0, "compiled": 6, "eager": 3}
+        assert warmed["graph"] > 0 and sum(warmed.values()) == sum(b.frames for b in step.buckets.values()) - 9
     finally:
         torch._dynamo.reset()
 

@@ -124,16 +124,15 @@ class CompiledStep:
         self.buckets: dict[tuple[int, int, int], Bucket] = {}
         self.sealed = False
         self.split_batches = 0  # batches a sealed step ran as warmed parts (`_parts`)
+        self._passes = {"graph": 0, "compiled": 0, "eager": 0}  # see `pass_counts`
 
     def pass_counts(self) -> dict[str, int]:
         """Passes of the step so far (a batch is one, a split batch one per part), by how they ran:
         "graph" (replayed on the CUDA-graph slots), "compiled" (the compiled step without CUDA graphs; also a
-        sealed bucket's pass whose guards failed and that ran eagerly, which dynamo does not report) and
-        "eager" (a sealed step's batch of a size or frame size the warm-up did not compile, and no split)."""
-        graph = sum(b.graph_frames for b in self.buckets.values())
-        eager = sum(b.eager_frames for b in self.buckets.values())
-        total = sum(b.frames for b in self.buckets.values())
-        return {"graph": graph, "compiled": total - graph - eager, "eager": eager}
+        pass through a sealed bucket whose guards failed and that ran eagerly, which dynamo does not report)
+        and "eager" (a sealed step's pass through a bucket the warm-up did not compile). A copy, safe to read
+        from another thread (the metrics' scrape): each count only grows."""
+        return dict(self._passes)
 
     def seal(self) -> None:
         """Compile nothing more: buckets that have not run yet run eagerly (`model.step`), and the others
@@ -161,7 +160,9 @@ class CompiledStep:
         if self.sealed and not bucket.ran_compiled:
             bucket.frames += 1
             bucket.eager_frames += 1
-            return self.model.step(images, caches, dtype=dtype)
+            out = self.model.step(images, caches, dtype=dtype)
+            self._passes["eager"] += 1
+            return out
         if bucket.frames == 0:
             self.model.aggregator.prepare(h, w)  # RoPE tables built here, not inside the graph
         bucket.frames += 1
@@ -244,11 +245,14 @@ class CompiledStep:
             try:
                 out = stream_step(functools.partial(self.slots.run, self._graphed), images, caches, False, dtype)
                 bucket.graph_frames += 1
+                self._passes["graph"] += 1
                 return out
             except GraphReplayError as e:  # the caches are untouched: serve on without CUDA graphs
                 log.error("the CUDA-graph step failed (%s); this model runs without CUDA graphs from now on", e)
                 self.slots, self.slots_error = None, str(e)
-        return stream_step(self._fn, images, caches, False, dtype)
+        out = stream_step(self._fn, images, caches, False, dtype)
+        self._passes["compiled"] += 1
+        return out
 
     def warm_up_frames(self, cache_config: CacheConfig, height: int, width: int) -> int:
         """Frames `warm_up` streams through a bucket: to the steady state, and with slots

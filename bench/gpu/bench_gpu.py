@@ -637,9 +637,9 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--grpc-sessions must be >= 0, got {args.grpc_sessions}")
         plan = replace(plan, grpc_sessions=args.grpc_sessions)
     if args.split_sessions is not None:
-        if args.split_sessions < 0 or args.split_sessions in plan.sessions:
-            p.error(f"--split-sessions must be >= 0 and not one of --sessions, got {args.split_sessions}")
         plan = replace(plan, split_sessions=args.split_sessions)
+    if plan.split_sessions < 0 or plan.split_sessions in plan.sessions:  # the default checked too
+        p.error(f"--split-sessions must be >= 0 and not one of --sessions, got {plan.split_sessions}")
     if args.budget_s is not None and not args.budget_s > 0:
         p.error(f"--budget-s must be > 0, got {args.budget_s}")
     budget = args.budget_s if args.budget_s is not None else plan.budget_s
@@ -701,13 +701,14 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 if path in ("in-process", "sealed"):
                     step = compiled_step_of(model) if path == "sealed" else None
+                    was_sealed = step is not None and step.sealed
                     if step is not None:
                         step.seal()  # nothing compiles, as in a server after its warm-up
                     try:
                         rows.append(run_in_process(model, plan, mode, n, weights, deadline, end, seed, path))
                     finally:
                         if step is not None:  # the gRPC row's new sessions compile their fill levels
-                            step.sealed = False
+                            step.sealed = was_sealed
                 else:
                     rows.append(run_grpc(model, plan, mode, n, weights, deadline, end))
             except torch.OutOfMemoryError:
