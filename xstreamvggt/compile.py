@@ -62,7 +62,9 @@ GRAPH_WARM_UP_FRAMES = 3
 MAX_PARTS = 8
 # Most parts of caches still filling (`CompiledStep._parts`): those run compiled kernels without CUDA graphs (a
 # replay needs steady caches), each part a pass with all its launches, so beyond this the filling rows run as
-# one eager pass instead, beside the steady rows' replays.
+# one eager pass instead, beside the steady rows' replays. At the 1B model's depths a compiled pass launches
+# about 1,873 kernels and the eager step 6,100 (bench/results/compiled_ops.md, INT4): 3 compiled passes would
+# launch about as many as one eager pass, 2 fewer.
 MAX_FILLING_PARTS = 2
 
 
