@@ -570,6 +570,9 @@ def test_serve_compile_flag_reaches_the_config_and_warm_up_logs_its_buckets(tiny
     # /metrics follows the step's passes by path, and its split batches, from its own counts
     text = server.metrics.exposition().decode()
     assert 'xstreamvggt_compiled_passes_total{path="graph"} 0.0' in text and "xstreamvggt_split_batches_total 0.0" in text
+    from xstreamvggt_server.metrics import _CompiledStepPasses
+
+    assert tuple(step.pass_counts()) == _CompiledStepPasses.PATHS  # the torch-free metrics name the step's paths
     monkeypatch.setattr(step, "pass_counts", lambda: {"graph": 3, "compiled": 2, "eager": 1})
     step.split_batches = 2
     text = server.metrics.exposition().decode()
