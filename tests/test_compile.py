@@ -472,6 +472,34 @@ def test_a_step_that_rebinds_a_slot_tensor_fails_and_leaves_the_caches_untouched
         _assert_same(_state(c), want)
 
 
+def test_out_of_memory_on_the_slots_is_raised_as_itself_and_leaves_the_caches_untouched():
+    """A full device is not a broken slot path: the `OutOfMemoryError` reaches the caller as an eager step's
+    would (not as `GraphReplayError`, after which the model would drop its CUDA graphs for good), the
+    sessions' caches as they were, and the slots serve the next frame."""
+    from xstreamvggt.graph_slots import GraphReplayError, GraphSlots
+
+    cache = CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16, pool_size=4)
+    model, mine = _steady_caches(cache, 2)
+    before = [[x.clone() if isinstance(x, torch.Tensor) else x for x in _state(c)] for c in mine]
+    _, ref = _steady_caches(cache, 2)
+
+    def out_of_memory(images, caches, first_frame, **kwargs):
+        model.forward_frame(images, caches, first_frame, **kwargs)  # the slots hold part of the frame
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+
+    slots = GraphSlots()
+    frames = torch.rand(2, 3, H, W, generator=torch.Generator().manual_seed(1))
+    with pytest.raises(torch.OutOfMemoryError) as raised:
+        slots.run(out_of_memory, frames, mine, (False, False))
+    assert not isinstance(raised.value, GraphReplayError)
+    for c, want in zip(mine, before, strict=True):
+        _assert_same(_state(c), want)
+    # the next frame on the same slots equals an eager step of the same caches
+    got = slots.run(model.forward_frame, frames, mine, (False, False))
+    want = model.forward_frame(frames, ref, (False, False))
+    assert torch.equal(got.world_points, want.world_points) and torch.equal(got.pose_enc, want.pose_enc)
+
+
 @pytest.mark.slow  # one graph traced (the path without slots)
 def test_a_failing_cuda_graph_step_falls_back_without_touching_the_sessions(caplog):
     """When the step on the slots fails (say a CUDA-graph capture error on some GPU), the frame runs again

@@ -42,7 +42,7 @@ def _layers(cache: StreamCache) -> list[PolicyCache]:
 
 class GraphReplayError(RuntimeError):
     """The step failed on the slots (a compile or capture error): the sessions' caches are untouched, so
-    the caller may run the frame again without slots."""
+    the caller may run the frame again without slots. A `torch.OutOfMemoryError` is raised as itself."""
 
 
 class GraphSlots:
@@ -96,6 +96,11 @@ class GraphSlots:
             # the slots hold part of a frame, the caches nothing of it (the next batch copies its own in)
             for slot in slots:
                 _drop_frame_counts(slot.cache)
+            if isinstance(e, torch.OutOfMemoryError):
+                # the device was full, not the slot path broken: the caller fails this batch, as an eager
+                # step's OOM would, and the next one replays again (turning CUDA graphs off for good would
+                # slow every later batch, and a rerun without slots would meet the same full device)
+                raise
             raise GraphReplayError(f"{type(e).__name__}: {e}") from e
         for mine, theirs in pairs:
             torch._foreach_copy_(theirs, mine)
