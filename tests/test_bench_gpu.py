@@ -20,7 +20,9 @@ def _run(out: Path, *args: str) -> subprocess.CompletedProcess:
     # run.sh keeps compiled kernels in the checkout's build/ unless told otherwise: a test writes only in tmp
     env = {**os.environ, "PYTHON": sys.executable, "XSV_BENCH_RESULTS": str(out),
            "TORCHINDUCTOR_CACHE_DIR": str(out / "compile-cache")}
-    return subprocess.run(["bash", str(REPO / "bench/gpu/run.sh"), "--smoke", "--no-compile", *args], cwd=REPO,
+    # --device cpu: on a GPU host too, the asserts below are about the CPU path (no pools, no sync counts)
+    return subprocess.run(["bash", str(REPO / "bench/gpu/run.sh"), "--smoke", "--no-compile", "--device", "cpu", *args],
+                          cwd=REPO,
                           env=env, capture_output=True, text=True, timeout=600)
 
 
@@ -64,6 +66,80 @@ def test_gpu_benchmark_skips_rows_past_its_budget_and_rejects_bad_counts(tmp_pat
                            (["--sessions", "1,3"], "not one of --sessions, got 3")):  # --smoke's default, 3
         bad = _run(tmp_path, *flags)
         assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+
+@pytest.mark.slow  # starts the tiny model; a few seconds
+def test_the_watchdog_ends_a_run_that_would_overrun_and_leaves_its_page(tmp_path):
+    """The device tool kills a command at its limit without a trace, and a compile cannot be cut between
+    frames: the watchdog ends the run first, with the page written (how far it got) and a status of its own."""
+    r = _run(tmp_path, "--sessions", "1", "--grpc-sessions", "0", "--split-sessions", "0", "--hard-limit-s", "1")
+    assert r.returncode == 3, (r.returncode, r.stderr[-3000:])
+    assert "watchdog: 1 s limit reached" in r.stderr and "Traceback" not in r.stderr, r.stderr[-3000:]
+    text = (tmp_path / "gpu_smoke.md").read_text()
+    assert "Incomplete" in text and "Stopped by the watchdog 1 s after the start" in text, text
+    assert not list(tmp_path.glob("*.tmp"))  # written whole
+
+    bad = _run(tmp_path, "--hard-limit-s", "-1")
+    assert bad.returncode == 2 and "--hard-limit-s must be >= 0" in bad.stderr, bad.stderr
+
+
+@pytest.mark.slow  # one eager row of the tiny model; a few seconds
+def test_a_model_that_does_not_load_or_a_failed_prefill_is_on_the_page(tmp_path, monkeypatch):
+    """What fails before the rows is on the page, not only in the log: a model that does not load ends the
+    run (status 1), and a prefill that fails (here a bare `assert`, which has no message) leaves the rows to
+    start from new sessions."""
+    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
+    bench = importlib.import_module("bench_gpu")
+    monkeypatch.setattr(bench, "RESULTS", tmp_path)
+    flags = ["--smoke", "--device", "cpu", "--no-compile", "--sessions", "1", "--grpc-sessions", "0",
+             "--split-sessions", "0"]
+
+    def no_weights(self, device, dtype=None):
+        raise OSError("no such file: checkpoints.pth")
+
+    with monkeypatch.context() as m:
+        m.setattr(bench.ModelSource, "load", no_weights)
+        assert bench.main(flags) == 1
+    text = (tmp_path / "gpu_smoke.md").read_text()
+    assert "**The model did not load: OSError: no such file: checkpoints.pth**" in text and "no row yet" in text
+
+    def failing_prefill(model, plan):
+        raise AssertionError
+
+    monkeypatch.setattr(bench, "prefill", failing_prefill)
+    assert bench.main(flags) == 0
+    text = (tmp_path / "gpu_smoke.md").read_text()
+    assert "**The prefill failed (AssertionError): the in-process rows start from new sessions.**" in text
+    rows = _rows(text)
+    assert len(rows) == 1 and float(rows[0][3]) > 0, rows  # the row measured frames all the same
+    assert "frames from new sessions" in text
+
+
+def test_a_note_names_an_exception_without_a_message_and_inductors_cudagraph_skips(monkeypatch):
+    """A row's note must not fail on an exception with no message (a bare `assert` inside torch): that
+    would end the run. And a compile row says why inductor did not make a CUDA graph, which torch logs on a
+    log that does not print by default (2.8: perf hints; 2.13: cudagraphs)."""
+    import logging
+
+    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
+    bench = importlib.import_module("bench_gpu")
+    assert bench.first_line(AssertionError()) == "AssertionError"
+    assert bench.first_line(RuntimeError("first\nsecond")) == "RuntimeError: first"
+    assert bench.first_line(ValueError("x" * 300), 10) == "ValueError: " + "x" * 10
+    assert bench.joined("a", "", "b") == "a; b" and bench.joined("", "") == ""
+
+    from torch._inductor.cudagraph_utils import log_cudagraph_skip_and_bump_counter
+
+    skips = bench.CudagraphSkips().install()
+    try:
+        assert skips.note_since(0) == ""
+        log_cudagraph_skip_and_bump_counter("skipping cudagraphs due to mutated inputs (2 instances)")
+        assert skips.note_since(0) == ("inductor's CUDA-graph warnings (1): skipping cudagraphs due to mutated inputs "
+                                       "(2 instances)")
+        assert skips.note_since(1) == ""
+    finally:
+        for name in skips.LOGGERS:
+            logging.getLogger(name).removeHandler(skips)
 
 
 def test_host_syncs_are_counted_by_call_site_and_the_debug_mode_restored(monkeypatch):

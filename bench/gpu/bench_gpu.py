@@ -18,7 +18,8 @@ share of what is left when it starts, and its measured frames stop when that run
 `MIN_MEASURED` of them); a warm-up (a compile) is not cut by the share, only by the whole budget, since
 the compile is paid before anything can be measured. Rows after the budget are skipped; the table says
 which rows were cut or skipped. The results file is rewritten after every row, so a run that is killed
-keeps the rows it finished.
+keeps the rows it finished; and a watchdog (`--hard-limit-s`, default 560 s) ends the run before the device
+tool's limit would, even inside a compile, writing the page with the row it stopped.
 `--smoke` runs the same code on the tiny preset at a small size (CPU when there is no GPU) and
 writes bench/results/gpu_smoke.md and .png instead of bench/results/gpu.md and .png.
 """
@@ -26,17 +27,23 @@ writes bench/results/gpu_smoke.md and .png instead of bench/results/gpu.md and .
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import statistics
 import sys
 import threading
 import time
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+# the process's start (after torch's import), for the log's clock and the watchdog
+STARTED = time.perf_counter()
 BENCH = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(BENCH))
 from bench_step_ops import NO_KERNEL_OPS, is_kernel  # noqa: E402
@@ -62,6 +69,8 @@ from _report import RESULTS, mib, pyplot, table, write, write_figure  # noqa: E4
 
 # measured frames a row takes even past its share of the budget (p50/p99 of fewer say little)
 MIN_MEASURED = 4
+# exit status when the watchdog ends the run (`Watchdog`)
+WATCHDOG_EXIT = 3
 # CUDA runtime/driver calls that put work on the GPU from the host: what an eager step is bound by
 LAUNCH_CALLS = ("cudaLaunchKernel", "cuLaunchKernel", "cudaLaunchKernelExC", "cuLaunchKernelEx", "cudaGraphLaunch",
                 "cudaMemcpyAsync", "cudaMemsetAsync")
@@ -87,11 +96,14 @@ class Plan:
     # step is sealed before them, as a server's is after its warm-up, so the batch runs as warmed parts
     # (`CompiledStep._parts`); the eager row of that size beside it is the baseline
     split_sessions: int = 0
+    # seconds after the process started at which the watchdog ends the run (None: no watchdog). A compile
+    # cannot be cut between frames, and the device tool's own limit (590 s) kills without a trace
+    hard_limit_s: float | None = None
 
 
 FULL_PLAN = Plan("streamvggt-1b", "bfloat16", 392, 518, CacheConfig(policy="xstream", max_tokens=2048, kv_bits=4),
                  sessions=(1, 8, 32), grpc_sessions=8, frames=16, budget_s=450.0, out="gpu",
-                 split_sessions=5)
+                 split_sessions=5, hard_limit_s=560.0)
 SMOKE_PLAN = Plan("tiny", "bfloat16", 28, 42, CacheConfig(policy="xstream", max_tokens=16, kv_bits=4, group_size=16,
                                                           pool_size=4),
                   sessions=(1, 2), grpc_sessions=2, frames=2, budget_s=1500.0, out="gpu_smoke",
@@ -114,6 +126,102 @@ class Row:
     launches: int | None = None
     syncs: HostSyncs | None = None
     note: str = ""
+
+
+def log_line(message: str) -> None:
+    """One progress line on stderr, stamped with the seconds since the process started."""
+    print(f"[{time.perf_counter() - STARTED:6.1f}s] {message}", file=sys.stderr, flush=True)
+
+
+@dataclass
+class Progress:
+    """Where the run is (the row running and its stage), for the page the watchdog writes."""
+
+    row: tuple[str, str, int] | None = None  # (mode, path, sessions)
+    stage: str = "start-up"
+    row_started: float = 0.0
+
+    def begin(self, mode: str, path: str, n: int) -> None:
+        self.row, self.stage, self.row_started = (mode, path, n), "its start", time.perf_counter()
+
+    def at(self, stage: str) -> None:
+        self.stage = stage
+
+    def end(self) -> None:
+        self.row, self.stage = None, "the time between rows"
+
+
+PROGRESS = Progress()  # one run per process: the row functions say their stage, the watchdog reads it
+
+
+class Watchdog:
+    """Ends the run `limit_s` after the process started, before the device tool's limit kills it without a
+    trace (a compile cannot be cut between frames): calls `on_expire` (which writes the page, the running
+    row marked as stopped), prints where the compile time went, and exits with `WATCHDOG_EXIT`."""
+
+    def __init__(self, limit_s: float, on_expire) -> None:
+        self.limit_s = limit_s
+        self._on_expire = on_expire
+        self._timer = threading.Timer(max(0.0, limit_s - (time.perf_counter() - STARTED)), self._expire)
+        self._timer.daemon = True
+
+    def start(self) -> Watchdog:
+        self._timer.start()
+        return self
+
+    def cancel(self) -> None:
+        self._timer.cancel()
+
+    def _expire(self) -> None:
+        try:
+            log_line(f"watchdog: {self.limit_s:.0f} s limit reached during {PROGRESS.stage}; writing the page")
+            self._on_expire()
+            print(torch._dynamo.utils.compile_times(), file=sys.stderr)
+        except BaseException as e:  # the exit below must happen whatever the page does
+            print(f"bench/gpu: the watchdog's page failed: {first_line(e)}", file=sys.stderr)
+        finally:
+            sys.stderr.flush()
+            sys.stdout.flush()
+            os._exit(WATCHDOG_EXIT)
+
+
+class CudagraphSkips(logging.Handler):
+    """What inductor says when it does not wrap a graph in a CUDA graph ("skipping cudagraphs due to ...") or
+    cannot replay one fast, whether or not that log prints: torch 2.8 logs it as a perf hint, 2.13 on its
+    cudagraphs log. A compile row's note gives the first reason, which the frame counts alone would not show
+    (the slot path then runs plain kernels)."""
+
+    LOGGERS = ("torch._inductor.cudagraph_utils.__perf_hints", "torch._inductor.cudagraph_utils.__cudagraphs")
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.reasons: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        message = record.getMessage()
+        if "cudagraph" in message.lower():
+            self.reasons.append(message)
+
+    def install(self) -> CudagraphSkips:
+        for name in self.LOGGERS:
+            logging.getLogger(name).addHandler(self)
+        return self
+
+    def note_since(self, seen: int) -> str:
+        """The row note for the skips after the first `seen` ("" if none)."""
+        new = self.reasons[seen:]
+        return f"inductor's CUDA-graph warnings ({len(new)}): {new[0][:200]}" if new else ""
+
+
+def first_line(e: BaseException, limit: int = 160) -> str:
+    """`Type: first line of the message` (an exception may have no message: a bare `assert` in torch)."""
+    text = next(iter(str(e).splitlines()), "")
+    return f"{type(e).__name__}: {text[:limit]}" if text else type(e).__name__
+
+
+def joined(*parts: str) -> str:
+    """A row note from its parts, the empty ones left out."""
+    return "; ".join(p for p in parts if p)
 
 
 def sync(device: torch.device) -> None:
@@ -270,13 +378,18 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
         t0 = time.perf_counter()
         for i in range(warm):  # in compile mode this compiles the bucket
             if time.perf_counter() > end:
-                row.note = f"time budget spent in the warm-up (frame {i} of {warm})"
+                row.note = f"time budget spent in the warm-up (frame {i} of {warm}, {time.perf_counter() - t0:.0f} s)"
                 return row
+            PROGRESS.at(f"warm-up frame {i} of {warm}")
+            t_frame = time.perf_counter()
             step_sessions(model, sessions, list(frames[i]))
+            if mode == "compile":  # a compile shows in the log as it goes, not only at the row's end
+                log_line(f"{mode} {path} x{n}: warm-up frame {i} of {warm}: {time.perf_counter() - t_frame:.1f}s")
         sync(device)
         row.warmup_s = time.perf_counter() - t0
         # the workspace of one steady-state step: its peak above the weights, the sessions' caches and the
         # CUDA-graph slots (compile rows: the CUDA graphs' memory pool, which holds their activations, is in it)
+        PROGRESS.at("the workspace, launch and host-sync passes")
         reset_peak(device)
         step_sessions(model, sessions, list(frames[warm]))
         sync(device)
@@ -298,20 +411,20 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
         t_start = time.perf_counter()
         for i in range(warm, total):
             if i - warm >= MIN_MEASURED and time.perf_counter() > deadline:
-                row.note = "; ".join(filter(None, [row.note, f"row time limit: {i - warm} of {plan.frames} "
-                                                             "frames measured"]))
+                row.note = joined(row.note, f"row time limit: {i - warm} of {plan.frames} frames measured")
                 break
+            PROGRESS.at(f"measured frame {i - warm} of {plan.frames}")
             t0 = time.perf_counter()
             step_sessions(model, sessions, list(frames[i]))  # returns numpy results: synchronised
             row.latencies.append(time.perf_counter() - t0)
         row.frames_per_session = len(row.latencies)
         row.wall_s = time.perf_counter() - t_start
-        if graphed is not None and path == "in-process":
-            replayed = graph_frames(model, n, plan) - graphed
-            row.note = "; ".join(filter(None, [row.note, f"{replayed} of {row.frames_per_session} measured frames "
-                                                         "on the CUDA-graph slots"]))
+        now_graphed = graph_frames(model, n, plan)
+        if graphed is not None and now_graphed is not None and path == "in-process":
+            row.note = joined(row.note, f"{now_graphed - graphed} of {row.frames_per_session} measured frames on "
+                                        "the CUDA-graph slots")
         if path == "sealed":  # its batch size has no bucket of its own: how the sealed step ran it
-            row.note = "; ".join(filter(None, [row.note, passes_note(before, compiled_passes(model))]))
+            row.note = joined(row.note, passes_note(before, compiled_passes(model)))
         row.peak = peak(device)
         row.graph_pool = pool_held(device)
         if row.workspace is not None:
@@ -321,6 +434,22 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
         for s in sessions:
             s.close()
     return row
+
+
+@contextmanager
+def sealed(model) -> Iterator[None]:
+    """The model's compiled step sealed inside the block (`CompiledStep.seal`: nothing compiles, a batch it
+    did not warm runs as warmed parts or eagerly, as in a server after its warm-up), then as it was before.
+    Nothing for an eager model."""
+    step = compiled_step_of(model)
+    was_sealed = step is not None and step.sealed
+    if step is not None:
+        step.seal()
+    try:
+        yield
+    finally:
+        if step is not None:
+            step.sealed = was_sealed
 
 
 def compiled_passes(model) -> dict[str, int] | None:
@@ -357,7 +486,12 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
                        max_pending_frames=2, capacity_bytes=64 << 30, default_cache=plan.cache,
                        default_target_size=max(plan.height, plan.width), batching=True, max_batch_size=n,
                        compile=mode == "compile" and plan.preset == SMOKE_PLAN.preset, idle_timeout_s=120.0)
-    server = XsvServer(cfg, model=model).start()
+    PROGRESS.at("the server's start-up")
+    # its start-up streams a batch at the slot size to measure the workspace (on CUDA): with the step sealed
+    # that runs eagerly, instead of compiling a bucket no row measures, which no time limit could cut short
+    with sealed(model):
+        server = XsvServer(cfg, model=model)
+    server.start()
     rng = np.random.default_rng(0)
     clip = rng.integers(0, 256, (total, plan.height, plan.width, 3), dtype=np.uint8)
     row = Row(mode, "gRPC", n, frames_per_session=plan.frames)
@@ -388,8 +522,8 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
                     got.acquire()
                 yield pb.ClientMessage(close=pb.SessionClose())
 
-            try:
-                for msg in stub.Stream(requests()):
+            try:  # the stream's own deadline: a stalled server cannot hold the client past the row
+                for msg in stub.Stream(requests(), timeout=max(1.0, end - time.perf_counter()) + 60.0):
                     kind = msg.WhichOneof("kind")
                     if kind == "result":
                         lat.append(time.perf_counter() - sent[len(lat)])
@@ -398,7 +532,7 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
                         raise RuntimeError(f"server status {msg.status.code}: {msg.status.message}")
             except Exception as e:
                 with lock:
-                    errors.append(f"{type(e).__name__}: {str(e).splitlines()[0][:120]}")
+                    errors.append(first_line(e, 120))
                 got.release()
                 return
             with lock:
@@ -413,10 +547,12 @@ def run_grpc(model, plan: Plan, mode: str, n: int, weights: int, deadline: float
         before = compiled_passes(model)
         for t in threads:
             t.start()
+        PROGRESS.at(f"{n} gRPC clients streaming")
+        stop_at = max(time.perf_counter() + 1.0, end) + 60.0  # one deadline for all: joins do not add up
         for t in threads:
-            t.join(timeout=max(1.0, end - time.perf_counter()) + 60.0)
-        passes = "; ".join(filter(None, [f"{server.worker.frames / max(1, server.worker.batches):.2f} frames per pass",
-                                         passes_note(before, compiled_passes(model))]))
+            t.join(timeout=max(0.0, stop_at - time.perf_counter()))
+        passes = joined(f"{server.worker.frames / max(1, server.worker.batches):.2f} frames per pass",
+                        passes_note(before, compiled_passes(model)))
     finally:
         server.stop()
     row.note = passes  # the worker's batching (--max-batch-delay-ms at its default)
@@ -527,15 +663,15 @@ def software(device: torch.device) -> str:
     try:
         import xstreamvggt_server.main  # noqa: F401
     except Exception as e:
-        parts.append(f"the gRPC server does not import ({type(e).__name__}: {str(e).splitlines()[0][:120]}; "
-                     f"carry wheels: bench/gpu/wheels.sh)")
+        parts.append(f"the gRPC server does not import ({first_line(e, 120)}; carry wheels: bench/gpu/wheels.sh)")
     return ", ".join(parts)
 
 
 def report(plan: Plan, args: argparse.Namespace, device: torch.device, model, weights: int, rows: list[Row],
            planned: int, backend: str, modes: list[str], seed: tuple[bytes, int] | None, prefill_s: float,
-           elapsed_s: float, env: str) -> str:
-    """The results page: how the run was made, and the table of `rows` (of `planned`)."""
+           elapsed_s: float, env: str, remarks: list[str]) -> str:
+    """The results page: how the run was made, what went wrong outside the rows (`remarks`), and the table of
+    `rows` (of `planned`)."""
     header = ["mode", "path", "sessions", "frames/s per session", "frames/s aggregate", "p50 ms", "p99 ms",
               "peak MiB", "predicted MiB", "peak vs predicted", "workspace MiB", "CUDA-graph pool MiB",
               "launches per step", "host syncs per step", "warm-up s", "note"]
@@ -563,6 +699,7 @@ def report(plan: Plan, args: argparse.Namespace, device: torch.device, model, we
         warm_note = f"in process as over gRPC, {warmup_frames(model, plan, False)} frames from new sessions"
     title = "GPU benchmark" + (" (smoke run: tiny preset, NOT the GPU numbers)" if args.smoke else "")
     progress = "" if len(rows) == planned else f"\n**Incomplete: {len(rows)} of {planned} rows so far.**\n"
+    progress += "".join(f"\n**{r}**\n" for r in remarks)
     picture = ("" if pyplot() is None else
                f"\n![aggregate frames/s and peak vs predicted memory by sessions]({plan.out}.png)\n")
     machine_line = machine() if device.type != "cuda" else torch.cuda.get_device_name(device)
@@ -601,6 +738,20 @@ in between on first use, inside the measured frames. Only the smoke run goes thr
 {picture}"""
 
 
+def starting_page(args: argparse.Namespace, device: torch.device, env: str, remarks: list[str]) -> str:
+    """The page before the model exists: how far the run got (a run stopped or failed there says so)."""
+    title = "GPU benchmark" + (" (smoke run: tiny preset, NOT the GPU numbers)" if args.smoke else "")
+    machine_line = machine() if device.type != "cuda" else torch.cuda.get_device_name(device)
+    lines = "".join(f"\n**{r}**\n" for r in remarks)
+    return f"""# {title}
+
+**Incomplete: no row yet.**
+{lines}
+Machine: {machine_line}; device {device}; {env}.
+`bench/gpu/run.sh{' ' + ' '.join(sys.argv[1:]) if sys.argv[1:] else ''}`, {time.perf_counter() - STARTED:.0f} s.
+"""
+
+
 def _counts(text: str) -> tuple[int, ...]:
     try:
         counts = tuple(int(x) for x in text.split(",") if x.strip())
@@ -623,6 +774,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--split-sessions", type=int, default=None,
                    help="sessions of the sealed rows, a batch size --sessions does not warm (0: none; default 5, "
                         "--smoke: 3)")
+    p.add_argument("--hard-limit-s", type=float, default=None,
+                   help="end the run this many seconds after its start, writing the page first, even inside a "
+                        "compile (default 560, under the device tool's 590 s; --smoke: none; 0: none)")
     p.add_argument("--compile-mode", default=None,
                    help="torch.compile mode (default: reduce-overhead on CUDA, default on CPU)")
     p.add_argument("--backend", default=None,
@@ -642,45 +796,89 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--split-sessions must be >= 0 and not one of --sessions, got {plan.split_sessions}")
     if args.budget_s is not None and not args.budget_s > 0:
         p.error(f"--budget-s must be > 0, got {args.budget_s}")
+    if args.hard_limit_s is not None and args.hard_limit_s < 0:
+        p.error(f"--hard-limit-s must be >= 0 (0: no watchdog), got {args.hard_limit_s}")
     budget = args.budget_s if args.budget_s is not None else plan.budget_s
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           ("cpu" if args.device == "auto" else args.device))
     if device.type != "cuda" and not args.smoke:
         print("bench/gpu: no CUDA device; run with --smoke for the CPU check", file=sys.stderr)
         return 2
+    hard_limit = args.hard_limit_s if args.hard_limit_s is not None else plan.hard_limit_s
     env = software(device)
     print(f"bench/gpu: {env}", file=sys.stderr, flush=True)
     t_begin = time.perf_counter()
     end = t_begin + budget
-    model = ModelSource(random_preset=plan.preset).load(device, dtype=plan.dtype)
-    weights = sum(weight_bytes(model).values())
-    rows: list[Row] = []
-    t0 = time.perf_counter()
-    seed = prefill(model, plan) if plan.prefill else None
-    prefill_s = time.perf_counter() - t0
-    print(f"[{time.perf_counter() - t_begin:6.1f}s] prefill: {prefill_s:.1f}s", file=sys.stderr, flush=True)
+    out = RESULTS / f"{plan.out}.md"
     modes = ["eager"] if args.no_compile else ["eager", "compile"]
     backend = args.backend or ("eager" if args.smoke else "inductor")
     # the sealed rows before the gRPC ones, whose worker (the step not sealed there) may compile their size
     runs = [("in-process", n) for n in plan.sessions]
     runs += [("sealed", plan.split_sessions)] if plan.split_sessions else []
     runs += [("gRPC", plan.grpc_sessions)] if plan.grpc_sessions else []
-    out = RESULTS / f"{plan.out}.md"
     what = (f"{plan.preset}, {plan.dtype}, {plan.height}x{plan.width}, {plan.cache.policy} INT{plan.cache.kv_bits} "
             f"L_max {plan.cache.max_tokens}, "
             + (torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU (smoke: not the GPU numbers)"))
+    rows: list[Row] = []
+    model = None
+    weights, seed, prefill_s = 0, None, 0.0
+    remarks: list[str] = []
+    save_lock = threading.Lock()
 
-    def save() -> None:
-        done = len(rows) == len(runs) * len(modes)
-        write(out, report(plan, args, device, model, weights, rows, len(runs) * len(modes), backend, modes, seed,
-                          prefill_s, time.perf_counter() - t_begin, env), echo=done)
-        try:  # the table's picture, redrawn with it (a plot that fails must not cost the table)
-            drawn = plot(rows, out.with_suffix(".png"), what, targets=not args.smoke)
-        except Exception as e:
-            print(f"bench/gpu: the plot failed: {type(e).__name__}: {e}", file=sys.stderr)
-        else:
-            if done and drawn is not None:
-                print(f"bench/gpu: wrote {_shown(str(drawn))}", file=sys.stderr)
+    def save(shown: list[Row] | None = None) -> None:
+        """The page (and its picture) with `shown` rows (default: those done); before the model exists, a
+        page that says how far the run got."""
+        shown = rows if shown is None else shown
+        with save_lock:
+            if model is None:
+                write(out, starting_page(args, device, env, remarks or [f"The run is at {PROGRESS.stage}."]),
+                      echo=False)
+                return
+            done = len(shown) == len(runs) * len(modes)
+            write(out, report(plan, args, device, model, weights, shown, len(runs) * len(modes), backend, modes,
+                              seed, prefill_s, time.perf_counter() - t_begin, env, remarks), echo=done)
+            try:  # the table's picture, redrawn with it (a plot that fails must not cost the table)
+                drawn = plot(shown, out.with_suffix(".png"), what, targets=not args.smoke)
+            except Exception as e:
+                print(f"bench/gpu: the plot failed: {first_line(e)}", file=sys.stderr)
+            else:
+                if done and drawn is not None:
+                    print(f"bench/gpu: wrote {_shown(str(drawn))}", file=sys.stderr)
+
+    def stopped_by_watchdog() -> None:
+        remarks.append(f"Stopped by the watchdog {hard_limit:.0f} s after the start (`--hard-limit-s`), during "
+                       f"{PROGRESS.stage}: a compile cannot be cut between frames.")
+        shown = list(rows)
+        if PROGRESS.row is not None and model is not None:
+            mode, path, n = PROGRESS.row
+            shown.append(Row(mode, path, n, note=f"stopped by the watchdog "
+                                                 f"{time.perf_counter() - PROGRESS.row_started:.0f} s into the row, "
+                                                 f"in {PROGRESS.stage}"))
+        save(shown)
+
+    watchdog = Watchdog(hard_limit, stopped_by_watchdog).start() if hard_limit else None
+    PROGRESS.at("loading the model")
+    save()  # a page before anything can fail
+    try:
+        model = ModelSource(random_preset=plan.preset).load(device, dtype=plan.dtype)
+    except Exception as e:
+        remarks.append(f"The model did not load: {first_line(e)}")
+        save()
+        print(f"bench/gpu: the model did not load: {first_line(e)}", file=sys.stderr)
+        return 1
+    weights = sum(weight_bytes(model).values())
+    t0 = time.perf_counter()
+    if plan.prefill:
+        PROGRESS.at("the prefill")
+        try:
+            seed = prefill(model, plan)
+        except Exception as e:  # the rows can still run, from new sessions
+            remarks.append(f"The prefill failed ({first_line(e)}): the in-process rows start from new sessions.")
+            if device.type == "cuda":
+                torch.cuda.empty_cache()
+    prefill_s = time.perf_counter() - t0
+    log_line(f"prefill: {prefill_s:.1f}s")
+    skips = CudagraphSkips().install()
 
     for mode in modes:
         if mode == "compile":
@@ -698,34 +896,39 @@ def main(argv: list[str] | None = None) -> int:
             deadline = time.perf_counter() + left / rows_left
             t0 = time.perf_counter()
             lookups = CacheCounts.now()
+            skipped = len(skips.reasons)
+            compiled = compiled_step_of(model)
+            slots_error = None if compiled is None else compiled.slots_error
+            PROGRESS.begin(mode, path, n)
             try:
-                if path in ("in-process", "sealed"):
-                    step = compiled_step_of(model) if path == "sealed" else None
-                    was_sealed = step is not None and step.sealed
-                    if step is not None:
-                        step.seal()  # nothing compiles, as in a server after its warm-up
-                    try:
+                if path == "sealed":  # sealed for this row only: the gRPC row's new sessions compile their fill levels
+                    with sealed(model):
                         rows.append(run_in_process(model, plan, mode, n, weights, deadline, end, seed, path))
-                    finally:
-                        if step is not None:  # the gRPC row's new sessions compile their fill levels
-                            step.sealed = was_sealed
+                elif path == "in-process":
+                    rows.append(run_in_process(model, plan, mode, n, weights, deadline, end, seed, path))
                 else:
                     rows.append(run_grpc(model, plan, mode, n, weights, deadline, end))
             except torch.OutOfMemoryError:
                 torch.cuda.empty_cache()
                 rows.append(Row(mode, path, n, note="out of GPU memory"))
             except Exception as e:
-                rows.append(Row(mode, path, n, note=f"failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}"))
+                rows.append(Row(mode, path, n, note=f"failed: {first_line(e)}"))
+            PROGRESS.end()
             # inductor's FX graphs (its generated code: the part a cache saves). AOT autograd's own cache
             # bypasses the slot graphs of these rows (the smoke run on inductor: 0 lookups), so it says nothing
             cached = CacheCounts.now().since(lookups)
             graphs = cached.fx_graph_hits + cached.fx_graph_misses
-            if graphs:
-                loaded = f"compile cache: {cached.fx_graph_hits} of {graphs} inductor graphs loaded"
-                rows[-1].note = "; ".join(filter(None, [rows[-1].note, loaded]))
-            print(f"[{time.perf_counter() - t_begin:6.1f}s] {mode} {path} x{n}: {time.perf_counter() - t0:.1f}s",
-                  file=sys.stderr, flush=True)
+            loaded = f"compile cache: {cached.fx_graph_hits} of {graphs} inductor graphs loaded" if graphs else ""
+            # CUDA graphs that were not made (inductor's reason) or were turned off (the slots' error)
+            compiled = compiled_step_of(model)
+            turned_off = (compiled.slots_error if compiled is not None and compiled.slots_error != slots_error
+                          else None)
+            rows[-1].note = joined(rows[-1].note, loaded, skips.note_since(skipped),
+                                   f"CUDA graphs turned off: {turned_off[:200]}" if turned_off else "")
+            log_line(f"{mode} {path} x{n}: {time.perf_counter() - t0:.1f}s")
             save()
+    if watchdog is not None:
+        watchdog.cancel()
     return 0
 
 

@@ -8,7 +8,8 @@
 #
 #   bench/gpu/run.sh            # on a CUDA machine
 #   bench/gpu/run.sh --smoke    # tiny preset on CPU (or GPU): checks the script end to end, writes gpu_smoke.md
-#   extra flags: --budget-s S, --no-compile, --device cuda:N, --compile-mode default|reduce-overhead|max-autotune,
+#   extra flags: --budget-s S, --hard-limit-s S (the watchdog, 560; 0: none), --no-compile, --device cuda:N,
+#                --compile-mode default|reduce-overhead|max-autotune,
 #                --backend inductor|aot_eager|eager
 #
 # Python: $PYTHON, else this checkout's .venv, else python3. The checkout need not be installed: without an
