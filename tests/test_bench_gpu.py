@@ -7,6 +7,7 @@ import importlib
 import os
 import subprocess
 import sys
+import threading
 import warnings
 from pathlib import Path
 
@@ -107,12 +108,33 @@ def test_a_model_that_does_not_load_or_a_failed_prefill_is_on_the_page(tmp_path,
         raise AssertionError
 
     monkeypatch.setattr(bench, "prefill", failing_prefill)
+    threads: list[str] = []  # the thread of every step: the warm-up on the main one, as in the server
+    step_sessions = bench.step_sessions
+    monkeypatch.setattr(bench, "step_sessions",
+                        lambda *a, **k: (threads.append(threading.current_thread().name), step_sessions(*a, **k))[1])
     assert bench.main(flags) == 0
     text = (tmp_path / "gpu_smoke.md").read_text()
     assert "**The prefill failed (AssertionError): the in-process rows start from new sessions.**" in text
     rows = _rows(text)
     assert len(rows) == 1 and float(rows[0][3]) > 0, rows  # the row measured frames all the same
     assert "frames from new sessions" in text
+    # the measured frames on another thread, as the server's batching worker replays what its warm-up recorded
+    measured = bench.SMOKE_PLAN.frames
+    assert threads[-measured:] == ["bench-measure"] * measured and set(threads[:-measured]) == {"MainThread"}
+
+
+def test_on_another_thread_runs_there_and_raises_here(monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
+    bench = importlib.import_module("bench_gpu")
+    seen: list[int] = []
+    bench.on_another_thread(lambda: seen.append(threading.get_ident()))
+    assert seen and seen[0] != threading.get_ident()
+
+    def fails():
+        raise KeyError("on the worker")
+
+    with pytest.raises(KeyError, match="on the worker"):
+        bench.on_another_thread(fails)
 
 
 def test_a_note_names_an_exception_without_a_message_and_inductors_cudagraph_skips(monkeypatch):

@@ -408,15 +408,21 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
         reset_peak(device)
         graphed = graph_frames(model, n, plan)
         before = compiled_passes(model)
+
+        def measure() -> None:
+            for i in range(warm, total):
+                if i - warm >= MIN_MEASURED and time.perf_counter() > deadline:
+                    row.note = joined(row.note, f"row time limit: {i - warm} of {plan.frames} frames measured")
+                    break
+                PROGRESS.at(f"measured frame {i - warm} of {plan.frames}")
+                t0 = time.perf_counter()
+                step_sessions(model, sessions, list(frames[i]))  # returns numpy results: synchronised
+                row.latencies.append(time.perf_counter() - t0)
+
         t_start = time.perf_counter()
-        for i in range(warm, total):
-            if i - warm >= MIN_MEASURED and time.perf_counter() > deadline:
-                row.note = joined(row.note, f"row time limit: {i - warm} of {plan.frames} frames measured")
-                break
-            PROGRESS.at(f"measured frame {i - warm} of {plan.frames}")
-            t0 = time.perf_counter()
-            step_sessions(model, sessions, list(frames[i]))  # returns numpy results: synchronised
-            row.latencies.append(time.perf_counter() - t0)
+        # as in the server: the graphs recorded on the main thread (its warm-up), replayed on another (its
+        # batching worker), which cudagraph trees keep per-thread state for
+        on_another_thread(measure)
         row.frames_per_session = len(row.latencies)
         row.wall_s = time.perf_counter() - t_start
         now_graphed = graph_frames(model, n, plan)
@@ -434,6 +440,23 @@ def run_in_process(model, plan: Plan, mode: str, n: int, weights: int, deadline:
         for s in sessions:
             s.close()
     return row
+
+
+def on_another_thread(fn) -> None:
+    """`fn()` on a new thread, waited for; what it raises is raised here."""
+    raised: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            fn()
+        except BaseException as e:
+            raised.append(e)
+
+    worker = threading.Thread(target=run, name="bench-measure")
+    worker.start()
+    worker.join()
+    if raised:
+        raise raised[0]
 
 
 @contextmanager
@@ -714,7 +737,9 @@ Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)}
 {plan.cache.max_tokens}; {plan.frames} measured frames per session after the caches reach their steady state
 (at least {MIN_MEASURED} where a row runs out of its share of the time budget; lockstep: every session sends
 its next frame when its previous result is back). In process: one
-`step_sessions` call per frame for all sessions; gRPC: `XsvServer` on 127.0.0.1 with the batching worker.
+`step_sessions` call per frame for all sessions, the measured ones on a second thread (as the server's batching
+worker replays the CUDA graphs its warm-up recorded on the main thread); gRPC: `XsvServer` on 127.0.0.1 with the
+batching worker.
 Sealed: in process, {plan.split_sessions} sessions, a batch size the rows above do not compile; in compile mode the step
 is sealed first, as a server's is after its warm-up, so it runs the batch as the fewest warmed batches that add
 up to it (`CompiledStep._parts`; the note counts the passes), against the eager row of that size.
