@@ -42,8 +42,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-# the process's start (after torch's import), for the log's clock and the watchdog
-STARTED = time.perf_counter()
+
+def _started() -> float:
+    """The run's start on the perf_counter clock: run.sh's (`XSV_BENCH_STARTED`, epoch seconds, taken before
+    its checks and installs and torch's import), else now. The log's clock and the watchdog count from it."""
+    try:
+        before = time.time() - float(os.environ.get("XSV_BENCH_STARTED", ""))
+    except ValueError:
+        before = 0.0
+    return time.perf_counter() - min(max(before, 0.0), 3600.0)
+
+
+STARTED = _started()
 BENCH = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(BENCH))
 from bench_step_ops import NO_KERNEL_OPS, is_kernel  # noqa: E402

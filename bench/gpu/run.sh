@@ -17,6 +17,8 @@
 # Where the gRPC server does not import (an old protobuf or grpcio, no grpcio-health-checking), the wheels in
 # .whl/ (bench/gpu/wheels.sh, for a machine without a package index) are installed first, outside site-packages.
 set -euo pipefail
+# the run's start, before the checks and installs below: bench_gpu.py's watchdog and log clock count from it
+export XSV_BENCH_STARTED="${XSV_BENCH_STARTED:-$(date +%s.%N)}"
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../.." && pwd)"
 python="${PYTHON:-}"
