@@ -730,16 +730,10 @@ def report(plan: Plan, args: argparse.Namespace, device: torch.device, model, we
                      f"steady-state graph and recording its CUDA graph on the bucket's slots)")
     else:
         warm_note = f"in process as over gRPC, {warmup_frames(model, plan, False)} frames from new sessions"
-    title = "GPU benchmark" + (" (smoke run: tiny preset, NOT the GPU numbers)" if args.smoke else "")
-    progress = "" if len(rows) == planned else f"\n**Incomplete: {len(rows)} of {planned} rows so far.**\n"
-    progress += "".join(f"\n**{r}**\n" for r in remarks)
+    incomplete = None if len(rows) == planned else f"Incomplete: {len(rows)} of {planned} rows so far."
     picture = ("" if pyplot() is None else
                f"\n![aggregate frames/s and peak vs predicted memory by sessions]({plan.out}.png)\n")
-    machine_line = machine() if device.type != "cuda" else torch.cuda.get_device_name(device)
-    return f"""# {title}
-{progress}
-Machine: {machine_line}; device {device}; {env}.
-`bench/gpu/run.sh{' ' + ' '.join(sys.argv[1:]) if sys.argv[1:] else ''}`, {elapsed_s:.0f} s;
+    return f"""{page_top(args, device, env, incomplete, remarks, elapsed_s)};
 {compile_line}.
 
 Model `{plan.preset}` with random weights stored in {plan.dtype} ({mib(weights)} MiB of parameters), frames
@@ -773,18 +767,22 @@ in between on first use, inside the measured frames. Only the smoke run goes thr
 {picture}"""
 
 
+def page_top(args: argparse.Namespace, device: torch.device, env: str, incomplete: str | None, remarks: list[str],
+             elapsed_s: float) -> str:
+    """The page's first lines: its title, in bold how far the run got (`incomplete`, None when done) and what
+    went wrong outside the rows (`remarks`), the machine, and the command with its seconds so far."""
+    title = "GPU benchmark" + (" (smoke run: tiny preset, NOT the GPU numbers)" if args.smoke else "")
+    status = "".join(f"\n**{line}**\n" for line in [incomplete, *remarks] if line)
+    machine_line = machine() if device.type != "cuda" else torch.cuda.get_device_name(device)
+    return f"""# {title}
+{status}
+Machine: {machine_line}; device {device}; {env}.
+`bench/gpu/run.sh{' ' + ' '.join(sys.argv[1:]) if sys.argv[1:] else ''}`, {elapsed_s:.0f} s"""
+
+
 def starting_page(args: argparse.Namespace, device: torch.device, env: str, remarks: list[str]) -> str:
     """The page before the model exists: how far the run got (a run stopped or failed there says so)."""
-    title = "GPU benchmark" + (" (smoke run: tiny preset, NOT the GPU numbers)" if args.smoke else "")
-    machine_line = machine() if device.type != "cuda" else torch.cuda.get_device_name(device)
-    lines = "".join(f"\n**{r}**\n" for r in remarks)
-    return f"""# {title}
-
-**Incomplete: no row yet.**
-{lines}
-Machine: {machine_line}; device {device}; {env}.
-`bench/gpu/run.sh{' ' + ' '.join(sys.argv[1:]) if sys.argv[1:] else ''}`, {time.perf_counter() - STARTED:.0f} s.
-"""
+    return page_top(args, device, env, "Incomplete: no row yet.", remarks, time.perf_counter() - STARTED) + ".\n"
 
 
 def _counts(text: str) -> tuple[int, ...]:
