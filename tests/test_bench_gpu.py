@@ -23,8 +23,13 @@ def _run(out: Path, *args: str) -> subprocess.CompletedProcess:
            "TORCHINDUCTOR_CACHE_DIR": str(out / "compile-cache")}
     # --device cpu: on a GPU host too, the asserts below are about the CPU path (no pools, no sync counts)
     return subprocess.run(["bash", str(REPO / "bench/gpu/run.sh"), "--smoke", "--no-compile", "--device", "cpu", *args],
-                          cwd=REPO,
-                          env=env, capture_output=True, text=True, timeout=600)
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+
+
+def _bench(monkeypatch):
+    """bench/gpu/bench_gpu.py as a module (its directory on sys.path for the test)."""
+    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
+    return importlib.import_module("bench_gpu")
 
 
 def _rows(text: str) -> list[list[str]]:
@@ -89,8 +94,7 @@ def test_a_model_that_does_not_load_or_a_failed_prefill_is_on_the_page(tmp_path,
     """What fails before the rows is on the page, not only in the log: a model that does not load ends the
     run (status 1), and a prefill that fails (here a bare `assert`, which has no message) leaves the rows to
     start from new sessions."""
-    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
-    bench = importlib.import_module("bench_gpu")
+    bench = _bench(monkeypatch)
     monkeypatch.setattr(bench, "RESULTS", tmp_path)
     flags = ["--smoke", "--device", "cpu", "--no-compile", "--sessions", "1", "--grpc-sessions", "0",
              "--split-sessions", "0"]
@@ -124,8 +128,7 @@ def test_a_model_that_does_not_load_or_a_failed_prefill_is_on_the_page(tmp_path,
 
 
 def test_on_another_thread_runs_there_and_raises_here(monkeypatch):
-    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
-    bench = importlib.import_module("bench_gpu")
+    bench = _bench(monkeypatch)
     seen: list[int] = []
     bench.on_another_thread(lambda: seen.append(threading.get_ident()))
     assert seen and seen[0] != threading.get_ident()
@@ -143,8 +146,7 @@ def test_a_note_names_an_exception_without_a_message_and_inductors_cudagraph_ski
     log that does not print by default (2.8: perf hints; 2.13: cudagraphs)."""
     import logging
 
-    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
-    bench = importlib.import_module("bench_gpu")
+    bench = _bench(monkeypatch)
     assert bench.first_line(AssertionError()) == "AssertionError"
     assert bench.first_line(RuntimeError("first\nsecond")) == "RuntimeError: first"
     assert bench.first_line(ValueError("x" * 300), 10) == "ValueError: " + "x" * 10
@@ -168,8 +170,7 @@ def test_host_syncs_are_counted_by_call_site_and_the_debug_mode_restored(monkeyp
     """The GPU run's sync count, off CUDA: what `set_sync_debug_mode("warn")` would report (one warning per
     synchronising call, at the Python line that made it) is counted per line, other warnings pass on, and
     the mode goes back to "default" also when the step raises."""
-    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
-    bench = importlib.import_module("bench_gpu")
+    bench = _bench(monkeypatch)
     modes: list[str] = []
     monkeypatch.setattr(torch.cuda, "set_sync_debug_mode", modes.append)
     monkeypatch.setattr(bench, "sync", lambda device: None)
@@ -205,8 +206,7 @@ def test_peak_memory_counts_what_the_cuda_graph_pools_hold_beyond_the_allocator(
     """A CUDA-graph replay allocates nothing, so `max_memory_allocated` misses the activations the graphs keep
     in their pools: the peak adds the pools' bytes beyond their live tensors, and the row shows what they
     hold (off CUDA: not measured)."""
-    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
-    bench = importlib.import_module("bench_gpu")
+    bench = _bench(monkeypatch)
     from xstreamvggt.compile import GraphPoolBytes
 
     mib = 2**20
@@ -224,8 +224,7 @@ def test_peak_memory_counts_what_the_cuda_graph_pools_hold_beyond_the_allocator(
 def test_the_plot_draws_what_a_gpu_run_measures(tmp_path, monkeypatch):
     """The picture of a GPU run's rows, off the GPU (rows as a run makes them): throughput lines per mode, gRPC
     as points, the targets, and peak against predicted memory; a skipped row draws nothing."""
-    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
-    bench = importlib.import_module("bench_gpu")
+    bench = _bench(monkeypatch)
     import matplotlib.pyplot as plt
 
     figures = []
@@ -258,8 +257,7 @@ def test_the_plot_draws_what_a_gpu_run_measures(tmp_path, monkeypatch):
 def test_the_grpc_rows_note_says_how_the_compiled_step_ran_its_passes(monkeypatch):
     """A compile row over gRPC says how its passes ran (CUDA-graph replays, compiled kernels, eager) and how
     many batches the sealed step split, counted over the row alone; an eager row says nothing of it."""
-    monkeypatch.syspath_prepend(str(REPO / "bench" / "gpu"))
-    bench = importlib.import_module("bench_gpu")
+    bench = _bench(monkeypatch)
 
     assert bench.passes_note(None, None) == ""
     before = {"graph": 1, "compiled": 2, "eager": 0, "split": 0}
