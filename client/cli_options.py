@@ -17,7 +17,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 from xstreamvggt_client.cache_config import KV_BITS, POLICIES, CacheConfig
-from xstreamvggt_client.images import INPUT_MODES as RESIZE_MODES, PATCH_SIZE
+from xstreamvggt_client.images import INPUT_MODES as RESIZE_MODES, MAX_TARGET_SIZE, PATCH_SIZE, check_target
 
 __all__ = ["ADD", "CACHE_FLAGS", "KV_BITS", "POLICIES", "RESIZE_MODES", "SIZE_HELP", "ArgparseAdder", "CLIError",
            "HelpFormatter", "add_cache_options", "add_resize_options", "add_size_option", "bearer_token",
@@ -116,7 +116,8 @@ CACHE_FLAGS = {"policy": "--cache", "max_tokens": "--cache-tokens", "pool_size":
 
 # ---------------------------------------------------------------- model input size
 
-SIZE_HELP = f"model input width in crop mode, long side in pad mode; pixels, a multiple of {PATCH_SIZE}"
+SIZE_HELP = (f"model input width in crop mode, long side in pad mode; pixels, a multiple of {PATCH_SIZE} "
+             f"up to {MAX_TARGET_SIZE}")
 
 
 def add_size_option(group, default: int | None = 518, add: ArgparseAdder = ADD, help: str = SIZE_HELP) -> None:
@@ -137,11 +138,12 @@ def add_resize_options(group, default_size: int | None = 518, allow_none: bool =
 
 
 def size_from_args(args: argparse.Namespace, flag: str = "--size") -> int:
-    """--size, checked: a positive multiple of the patch size."""
-    size = args.size
-    if size < PATCH_SIZE or size % PATCH_SIZE:
-        raise CLIError(f"{flag} must be a positive multiple of {PATCH_SIZE}, got {size}")
-    return size
+    """--size, checked: a positive multiple of the patch size, at most `images.MAX_TARGET_SIZE`."""
+    try:
+        check_target(args.size, name=flag)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    return args.size
 
 
 def bearer_token(token: str | None, token_file: str | None, file_flag: str) -> str | None:

@@ -128,10 +128,22 @@ class ResizeGeometry:
                             offset_x=0.5 * (sx - 1.0) + left, offset_y=0.5 * (sy - 1.0) + top)
 
 
-def check_target(target: int, patch_size: int = PATCH_SIZE) -> None:
-    """ValueError unless ``target`` is a positive multiple of the patch size."""
-    if target < patch_size or target % patch_size:
-        raise ValueError(f"target size must be a positive multiple of {patch_size}, got {target}")
+def max_target_size(img_size: int = 518) -> int:
+    """The largest model-input side (pixels) a model trained at ``img_size`` takes: twice it. A frame's
+    tokens, and its activation memory, grow with the square of the side."""
+    return 2 * img_size
+
+
+# For the official model (`ModelConfig().img_size` 518): what clients check before they send.
+MAX_TARGET_SIZE: int = max_target_size()
+
+
+def check_target(target: int, patch_size: int = PATCH_SIZE, max_target: int = MAX_TARGET_SIZE,
+                 name: str = "target size") -> None:
+    """ValueError unless ``target`` (pixels) is a positive multiple of the patch size, at most ``max_target``;
+    the message calls it ``name`` (e.g. the flag that set it)."""
+    if target < patch_size or target % patch_size or target > max_target:
+        raise ValueError(f"{name} must be a positive multiple of {patch_size} up to {max_target}, got {target}")
 
 
 def resize_geometry(height: int, width: int, mode: str, target: int = 518,

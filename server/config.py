@@ -11,7 +11,7 @@ from pathlib import Path
 
 from xstreamvggt.cache.config import CacheConfig
 from xstreamvggt.compile_cache import check_cache_dir
-from xstreamvggt.images import PATCH_SIZE
+from xstreamvggt.images import check_target
 from xstreamvggt.weights import ModelSource  # ServerConfig.model (importable from here, as before)
 
 MiB = 1 << 20
@@ -25,6 +25,15 @@ UNARY_THREADS = 8
 MAX_BATCH_DELAY_MS = 1000.0
 
 DTYPES = {"float32": 4, "float16": 2, "bfloat16": 2}  # compute dtype -> bytes per element
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+# Settings whose flag is not `--` + the name with dashes (and `_s`, seconds, dropped)
+_FLAGS = {"default_target_size": "--size"}
+
+
+def flag_of(name: str) -> str:
+    """The `serve` flag that sets the ServerConfig field `name`, for messages (e.g. idle_timeout_s ->
+    --idle-timeout)."""
+    return _FLAGS.get(name) or "--" + name.removesuffix("_s").replace("_", "-")
 
 
 @dataclass(frozen=True)
@@ -140,21 +149,22 @@ class ServerConfig:
                     "max_frame_pixels", "max_cache_tokens", "max_full_frames", "default_target_size")
         for name in positive:
             if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+                raise ValueError(f"{flag_of(name)} must be >= 1, got {getattr(self, name)}")
         non_negative = ("target_fps", "idle_timeout_s", "drain_grace_s", "admission_timeout_s",
                         "retry_after_s", "memory_reserve_bytes", "admission_queue_size", "calibrate_frames",
                         "open_timeout_s", "max_unopened_streams", "decode_threads", "resume_window_s",
-                        "resume_replay_frames")
+                        "resume_replay_frames", "torch_threads")
         for name in non_negative:
             if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise ValueError(f"{flag_of(name)} must be >= 0, got {getattr(self, name)}")
+        if self.log_level.upper() not in LOG_LEVELS:
+            raise ValueError(f"--log-level must be one of {', '.join(LOG_LEVELS)}, got {self.log_level!r}")
         if not 0 <= self.max_batch_delay_ms <= MAX_BATCH_DELAY_MS:
             raise ValueError(f"--max-batch-delay-ms must be in [0, {MAX_BATCH_DELAY_MS:g}], "
                              f"got {self.max_batch_delay_ms}")
         if self.capacity_bytes is not None and self.capacity_bytes < 1:
             raise ValueError(f"--capacity-bytes must be >= 1, got {self.capacity_bytes}")
-        if self.default_target_size % PATCH_SIZE:
-            raise ValueError(f"--size must be a multiple of {PATCH_SIZE}, got {self.default_target_size}")
+        check_target(self.default_target_size, name="--size")  # and against the model's img_size at start
         if self.compile and self.compile_cache_dir is not None:  # unused without --compile (images set it)
             try:
                 check_cache_dir(self.compile_cache_dir)

@@ -38,7 +38,14 @@ from .metrics import GRPC_CONCURRENCY, Metrics, start_metrics_http
 from .reflection import enable_reflection
 from .service import ReconstructionService
 from .sessions import SessionRegistry
-from .sizing import BatchWorkspace, Sizer, estimate_batch_workspace, graph_slot_bytes, slot_size
+from .sizing import (
+    BatchWorkspace,
+    Sizer,
+    check_default_session,
+    estimate_batch_workspace,
+    graph_slot_bytes,
+    slot_size,
+)
 from .worker import BatchingWorker
 
 log = logging.getLogger("xstreamvggt.server")
@@ -130,6 +137,20 @@ def measure_batch_workspace(model, cfg: ServerConfig, device) -> BatchWorkspace:
                           slot_bytes=-(-peak // n), batch_size=n, measured=True)
 
 
+def bind(server: grpc.Server, address: str, flag: str, creds: grpc.ServerCredentials | None = None) -> int:
+    """Bind `server` to `address` ("host:port"; TLS with `creds`) and return the port bound; OSError naming
+    `flag` where it cannot (the port is taken, or the host is no address of this machine). grpcio returns 0
+    for that in some releases and raises RuntimeError in others."""
+    try:
+        port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
+    except RuntimeError:
+        port = 0
+    if port == 0:
+        raise OSError(f"{flag}: cannot bind {address} (the port is in use, or the host is not an address of "
+                      f"this machine)")
+    return port
+
+
 def is_loopback(host: str) -> bool:
     """True for a loopback listen address (127.0.0.0/8, ::1, localhost)."""
     if host.strip("[]").lower() == "localhost":
@@ -194,6 +215,7 @@ class XsvServer:
 
         self.device = resolve_device(cfg.device) if model is None else next(model.parameters()).device
         self.model = model if model is not None else load_model_from(cfg, self.device)
+        check_default_session(self.model.cfg, cfg)
         # Device memory: weights + one batch workspace (placed once) + the sessions' ledger.
         self.weights_bytes = weights_bytes(self.model)
         self.workspace = measure_batch_workspace(self.model, cfg, self.device)
@@ -386,16 +408,20 @@ class XsvServer:
                 [(cfg.tls.key.read_bytes(), cfg.tls.cert.read_bytes())],
                 root_certificates=cfg.tls.client_ca.read_bytes() if cfg.tls.client_ca else None,
                 require_client_auth=cfg.tls.client_ca is not None)
-            self.port = server.add_secure_port(address, creds)
+            self.port = bind(server, address, "--port", creds)
         else:
-            self.port = server.add_insecure_port(address)
-        if self.port == 0:
-            raise OSError(f"cannot bind {address}")
+            self.port = bind(server, address, "--port")
         if cfg.health_port is not None:
             self.health_server, self.health_port = self._start_health_server()
         if cfg.metrics_port is not None:
-            self._metrics_http, self.metrics_port = start_metrics_http(self.metrics, cfg.metrics_host,
-                                                                       cfg.metrics_port)
+            try:
+                self._metrics_http, self.metrics_port = start_metrics_http(self.metrics, cfg.metrics_host,
+                                                                           cfg.metrics_port)
+            except OSError as e:
+                if self.health_server is not None:  # started above: it would answer for a server that is not
+                    self.health_server.stop(0)
+                raise OSError(f"--metrics-port: cannot bind {cfg.metrics_host}:{cfg.metrics_port} "
+                              f"({e.strerror or e})") from None
         self.worker.start()
         self._reaper.start()
         server.start()
@@ -428,9 +454,7 @@ class XsvServer:
                              options=[("grpc.so_reuseport", 0)])
         health_pb2_grpc.add_HealthServicer_to_server(CheckOnlyHealth(self.health), server)
         address = f"{cfg.host}:{cfg.health_port}"
-        port = server.add_insecure_port(address)
-        if port == 0:
-            raise OSError(f"cannot bind the health port {address}")
+        port = bind(server, address, "--health-port")
         server.start()
         return server, port
 

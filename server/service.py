@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import grpc
 
-from xstreamvggt import __version__, wire
+from xstreamvggt import __version__, images, wire
 from xstreamvggt.v1 import reconstruction_pb2 as pb, reconstruction_pb2_grpc as pb_grpc
 
 from . import codec, resume
@@ -142,9 +142,10 @@ def parse_open(req: pb.SessionOpen, cfg: ServerConfig, patch_size: int, img_size
     mode = wire.RESIZE_MODES.name(req.resize_mode, default=cfg.default_resize_mode)
     target = req.target_size or cfg.default_target_size
     if mode != "none":
-        if target % patch_size or target > 2 * img_size:
-            raise InvalidRequest(f"target_size must be a multiple of {patch_size} up to {2 * img_size}, "
-                                 f"got {target}")
+        try:
+            images.check_target(target, patch_size, images.max_target_size(img_size), name="target_size")
+        except ValueError as e:
+            raise InvalidRequest(str(e)) from None
     elif w % patch_size or h % patch_size:
         raise InvalidRequest(f"resize mode NONE needs frames whose sides are multiples of {patch_size}, "
                              f"got {w}x{h}")

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 from xstreamvggt.cache.config import CacheConfig
 from xstreamvggt.config import ModelConfig
+from xstreamvggt.images import check_target, max_target_size
 
 from .config import ServerConfig
 
@@ -179,6 +180,17 @@ def session_reservation(model_cfg: ModelConfig, cache_cfg: CacheConfig, input_hw
     return Reservation(cache_bytes=int(budget.total_bytes), buffer_bytes=buffers, excess_workspace_bytes=excess,
                        tokens_per_frame=tpf, input_hw=(h, w),
                        cache_parts={k: int(v) for k, v in budget.parts.items()})
+
+
+def check_default_session(model_cfg: ModelConfig, cfg: ServerConfig) -> None:
+    """ValueError naming the flags where the default session (--size, and --cache with its settings) does not
+    fit the model: a server that started would refuse every client that takes the defaults."""
+    check_target(cfg.default_target_size, model_cfg.patch_size, max_target_size(model_cfg.img_size), name="--size")
+    try:
+        session_reservation(model_cfg, cfg.default_cache, slot_size(cfg), cfg.dtype_bytes, cfg.max_full_frames)
+    except ValueError as e:
+        raise ValueError(f"the default cache (--cache, --cache-tokens, --kv-bits, --group-size) does not fit "
+                         f"this model: {e}") from None
 
 
 def graph_slot_bytes(model_cfg: ModelConfig, cfg: ServerConfig) -> int:

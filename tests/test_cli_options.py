@@ -198,7 +198,8 @@ def _bad_value_cases(tmp_path):
     (["--cache-tokens", "0"], "--cache-tokens: max_tokens must be >= 1, got 0"),
     (["--group-size", "1", "--kv-bits", "4"], "--group-size: group_size must be >= 2 for 4-bit storage"),
     (["--pool-size", "0"], "--pool-size: pool_size must be >= 1, got 0"),
-    (["--size", "100"], "--size must be a positive multiple of 14, got 100"),
+    (["--size", "100"], "--size must be a positive multiple of 14 up to 1036, got 100"),
+    (["--size", "100002"], "--size must be a positive multiple of 14 up to 1036, got 100002"),
 ])
 def test_a_bad_value_is_one_clear_line_in_every_command(flags, message, tmp_path, capsys):
     for name, argv in _bad_value_cases(tmp_path).items():

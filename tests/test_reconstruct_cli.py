@@ -142,7 +142,7 @@ def test_bad_model_and_option_choices(tmp_path, tiny_dir, tiny_model_args, capsy
         ([inp, "--checkpoint", str(tmp_path / "nope.pth"), "--out", out], "checkpoint not found"),
         ([inp, "--random-model", "tiny", "--kv-bits", "3", "--out", out], "kv_bits"),
         ([inp, "--random-model", "tiny", "--out", str(tmp_path / "no" / "o.npz")], "output folder does not exist"),
-        ([inp, "--random-model", "tiny", "--size", "100", "--out", out], "--size must be a positive multiple of 14"),
+        ([inp, "--random-model", "tiny", "--size", "100", "--out", out], "--size must be a positive multiple of 14 up to 1036"),
         ([inp, "--random-model", "nope", "--out", out], "unknown model preset"),
         ([inp, "--random-model", "tiny", "--device", "cuda:x", "--out", out], "--device"),
     ]

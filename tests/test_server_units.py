@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import io
 import math
+import re
 import shutil
+import socket
 import subprocess
 import threading
 import time
@@ -207,6 +209,31 @@ def test_none_mode_is_the_library_conversion():
 
 
 # ---------------------------------------------------------------- sizing
+def test_the_default_session_and_target_size_are_checked_against_the_model():
+    import dataclasses
+
+    from xstreamvggt.cache.config import CacheConfig
+    from xstreamvggt.config import ModelConfig
+    from xstreamvggt_server.config import ServerConfig
+    from xstreamvggt_server.service import InvalidRequest, parse_open
+    from xstreamvggt_server.sizing import check_default_session
+
+    tiny = ModelConfig.preset("tiny")
+    small = dataclasses.replace(tiny, img_size=224)  # sides up to 448
+    cfg = ServerConfig(default_target_size=518)
+    check_default_session(tiny, cfg)
+    with pytest.raises(ValueError, match="--size must be a positive multiple of 14 up to 448, got 518"):
+        check_default_session(small, cfg)
+    with pytest.raises(ValueError, match="the default cache .* does not fit this model: head_dim"):
+        check_default_session(tiny, cfg.with_(default_cache=CacheConfig(policy="xstream", kv_bits=4, group_size=6)))
+    check_default_session(small, cfg.with_(default_target_size=448))
+    # a client's own target_size, by the same rule and the server's model
+    req = pb.SessionOpen(frame_width=640, frame_height=480, target_size=462)
+    assert parse_open(req, cfg, tiny.patch_size, tiny.img_size).target_size == 462
+    with pytest.raises(InvalidRequest, match="target_size must be a positive multiple of 14 up to 448, got 462"):
+        parse_open(req, cfg, small.patch_size, small.img_size)
+
+
 def test_reservation_grows_with_resolution_and_budget():
     from xstreamvggt.cache.budget import cache_budget
     from xstreamvggt.cache.config import CacheConfig
@@ -337,9 +364,15 @@ def test_cli_flags_and_env(monkeypatch, tiny_dir):
     for bad, match in [([], "no model"), ([*model, "--kv-bits", "3"], "kv_bits"),
                        ([*model, "--tls-cert", "x.pem"], "together"),
                        (["--random-model", "tiny", "--checkpoint", "x"], "exactly one of"),
-                       ([*model, "--size", "500"], "multiple of 14")]:
-        with pytest.raises(CLIError, match=match):
+                       ([*model, "--size", "500"], "multiple of 14"),
+                       ([*model, "--size", "1400"], "--size must be a positive multiple of 14 up to 1036, got 1400"),
+                       ([*model, "--idle-timeout", "-1"], "--idle-timeout must be >= 0, got -1"),
+                       ([*model, "--drain-grace", "-2"], "--drain-grace must be >= 0"),
+                       ([*model, "--torch-threads", "-1"], "--torch-threads must be >= 0"),
+                       ([*model, "--log-level", "LOUD"], "--log-level must be one of DEBUG, INFO")]:
+        with pytest.raises(CLIError, match=re.escape(match)):
             _parse(bad)
+    assert _parse([*model, "--log-level", "debug", "--size", "1036"]).default_target_size == 1036
     monkeypatch.setenv("XSV_PORT", "many")
     with pytest.raises(CLIError, match="XSV_PORT"):
         _parse(model)
@@ -356,13 +389,33 @@ def test_serve_command_reports_bad_setup_in_one_line(tmp_path, tiny_dir):
         (["--model-config", str(tiny_dir / "config.json"), "--weights", str(bad)], "safetensors"),
         (["--random-model", "tiny", "--device", "cuda:99", "--dtype", "bfloat16"], "CUDA"),
         (["--random-model", "nope"], "preset"),
+        # the default session must fit the model, or every client that takes the defaults would be refused
+        (["--random-model", "tiny", "--group-size", "7"], "the default cache (--cache, --cache-tokens, --kv-bits, "
+                                                         "--group-size) does not fit this model: head_dim"),
     ]
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    taken = str(busy.getsockname()[1])
+    cases += [(["--random-model", "tiny", "--host", "127.0.0.1", "--port", taken], f"--port: cannot bind 127.0.0.1:{taken}"),
+              (["--random-model", "tiny", "--health-port", taken], "--health-port: cannot bind"),
+              (["--random-model", "tiny", "--metrics-host", "127.0.0.1", "--metrics-port", taken],
+               f"--metrics-port: cannot bind 127.0.0.1:{taken}")]
     for args, text in cases:
-        out = subprocess.run([sys.executable, "-m", "xstreamvggt", "serve", "--port", "0", "--metrics-port", "off",
-                              *args], capture_output=True, text=True, timeout=120)
+        defaults = ["--port", "0"] * ("--port" not in args) + ["--metrics-port", "off"] * ("--metrics-port" not in args)
+        out = subprocess.run([sys.executable, "-m", "xstreamvggt", "serve", *defaults, *args],
+                             capture_output=True, text=True, timeout=120)
         assert out.returncode == 2, out.stderr
         assert text in out.stderr and "Traceback" not in out.stderr, out.stderr
-        assert out.stderr.strip().count("\n") == 0, out.stderr
+        ours = [line for line in out.stderr.splitlines() if line and not _is_json_log_or_grpc_core(line)]
+        assert len(ours) == 1, out.stderr
+    busy.close()
+
+
+def _is_json_log_or_grpc_core(line: str) -> bool:
+    """A line the server logs (JSON events, e.g. the random model's warning) or gRPC's C core prints (its own
+    failed bind), beside the one error line `serve` writes."""
+    return line.startswith("{") or bool(re.match(r"[EWI]\d{4} ", line))
 
 
 # ---------------------------------------------------------------- worker (fake model)
