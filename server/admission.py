@@ -176,8 +176,8 @@ class AdmissionController:
             msg = (f"not enough device memory: the session needs {nbytes} bytes, "
                    f"{max(0, self.ledger.free)} of {self.ledger.capacity} are free")
         elif reason == CLIENT_QUOTA:
-            msg = (f"this client already holds {self.max_per_client} sessions, its quota "
-                   f"(--max-sessions-per-client); end one first")
+            held = f"{self.max_per_client} session" + "s" * (self.max_per_client != 1)
+            msg = f"this client already holds {held}, its quota (--max-sessions-per-client); end one first"
         elif reason == SESSIONS:
             msg = f"session limit reached: {self.active} of {self.max_sessions} sessions active (--max-sessions)"
         else:

@@ -336,6 +336,8 @@ class XsvServer:
                 use_compile_cache(self.cfg.compile_cache_dir)
             except ValueError as e:  # one the start-up check could not see: the flag named, as there
                 raise ValueError(f"--compile-cache-dir: {e}") from None
+        # the warm-up is long and otherwise silent (minutes for the 1B model on a GPU, more on a CPU)
+        event("compile_warmup_started", batch_sizes=list(self.cfg.warm_batch_sizes), frame_hw=list(self._default_hw()))
         event("compile_warmup", **warm_up_server(self.model, self.cfg.default_cache, self._default_hw(),
                                                  self.cfg.warm_batch_sizes,
                                                  max_slot_bytes=self.graph_slot_bytes or None))

@@ -118,7 +118,8 @@ def parse_open(req: pb.SessionOpen, cfg: ServerConfig, patch_size: int, img_size
         if not cfg.allow_full_policy:
             raise InvalidRequest("the full (unbounded) cache policy is disabled on this server")
         if not c.max_frames:
-            raise InvalidRequest("the full cache policy is unbounded: set cache.max_frames to size it")
+            raise InvalidRequest("the full cache policy is unbounded: set cache.max_frames to size it "
+                                 "(xstreamvggt stream: --cache-frames N)")
         if c.max_frames > cfg.max_full_frames:
             raise InvalidRequest(f"cache.max_frames {c.max_frames} exceeds the server's limit "
                                  f"{cfg.max_full_frames} for the full policy")

@@ -193,7 +193,7 @@ def test_client_quota_per_identity():
     with pytest.raises(Refused) as e:
         adm.admit("a3", 1, identity="alice")
     assert e.value.reason == "client_quota" and e.value.retry_after_s == 2.0
-    assert "--max-sessions-per-client" in e.value.message
+    assert "--max-sessions-per-client" in e.value.message and "already holds 2 sessions" in e.value.message
     adm.admit("b1", 1, identity="bob")  # another client is not affected
     assert adm.sessions_of("alice") == 2 and adm.sessions_of("bob") == 1
     adm.release("a1")
@@ -209,6 +209,8 @@ def test_waiting_client_over_quota_is_admitted_when_its_own_session_ends():
 
     adm = AdmissionController(Ledger(10**6), max_sessions=10, queue_size=4, max_per_client=1)
     adm.admit("a1", 1, identity="alice")
+    with pytest.raises(Refused, match="already holds 1 session, its quota"):
+        adm.admit("a2", 1, identity="alice")
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("w", adm.admit("a2", 1, wait=True, timeout_s=10,
                                                                        identity="alice")))

@@ -241,6 +241,30 @@ def test_old_names_and_bad_choices_are_refused(old, capsys):
     assert "error: " in capsys.readouterr().err.strip().splitlines()[-1]
 
 
+@pytest.mark.parametrize("argv,message", [
+    (["serve", "--cache-policy", "full"], "--cache-policy was renamed --cache"),
+    (["serve", "--port", "0", "--max-tokens=9"], "--max-tokens was renamed --cache-tokens"),
+    (["reconstruct", "x", "--out", "o", "--random-tiny"], "--random-tiny was renamed --random-model tiny"),
+    (["eval", "efficiency", "--out", "o", "--image-size", "56"], "--image-size was renamed --size"),
+])
+def test_an_old_flag_name_is_refused_naming_the_new_one(argv, message, capsys):
+    assert main(argv) == 2
+    assert capsys.readouterr().err == f"xstreamvggt {argv[0]}: error: {message}\n"
+
+
+def test_an_old_serve_variable_is_refused_naming_the_new_one(monkeypatch, capsys):
+    monkeypatch.setenv("XSV_CACHE_POLICY", "sliding")
+    assert main(["serve", "--random-model", "tiny"]) == 2
+    assert "XSV_CACHE_POLICY was renamed XSV_CACHE (as --cache-policy was renamed --cache)" in capsys.readouterr().err
+
+
+def test_serve_help_shows_each_default_once(capsys):
+    with pytest.raises(SystemExit):
+        main(["serve", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: ())" not in text and "(default: 1 and --max-batch-size)" in text
+
+
 @pytest.mark.parametrize("command", [[], ["reconstruct"], ["serve"], ["stream"], ["bench-client"], ["eval"],
                                      ["eval", "depth"], ["eval", "efficiency"], ["budget"]])
 def test_help_works(command, capsys):

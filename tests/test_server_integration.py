@@ -234,7 +234,8 @@ BAD_INPUTS = {
                             "policy"),
     "unknown output enum": ([open_msg(outputs=[77])], grpc.StatusCode.INVALID_ARGUMENT, "output"),
     "full without max_frames": ([open_msg(cache=pb.CacheSettings(policy=pb.CACHE_POLICY_FULL))],
-                                grpc.StatusCode.INVALID_ARGUMENT, "max_frames"),
+                                grpc.StatusCode.INVALID_ARGUMENT, "set cache.max_frames to size it "
+                                                                  "(xstreamvggt stream: --cache-frames N)"),
     "message above size limit": ([open_msg(), _frame(0, raw=pb.RawImage(data=b"\0" * (2 << 20), width=98,
                                                                           height=70))],
                                  grpc.StatusCode.RESOURCE_EXHAUSTED, ""),

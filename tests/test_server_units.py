@@ -614,8 +614,11 @@ def test_serve_compile_flag_reaches_the_config_and_warm_up_logs_its_buckets(tiny
     server = XsvServer(cfg, model=ModelSource(random_preset="tiny").load("cpu"))
     server.warm_up_compiled()
     assert seen == [(1, 42, 56), (4, 42, 56)]
-    assert events and events[0][0] == "compile_warmup" and events[0][1]["mode"] == "default"
-    assert [b["batch_size"] for b in events[0][1]["buckets"]] == [] and events[0][1]["seconds"] >= 0
+    # an event before the long, silent compile, and one after it
+    assert [name for name, _ in events] == ["compile_warmup_started", "compile_warmup"]
+    assert events[0][1] == {"batch_sizes": [1, 4], "frame_hw": [42, 56]}
+    assert events[1][1]["mode"] == "default"
+    assert [b["batch_size"] for b in events[1][1]["buckets"]] == [] and events[1][1]["seconds"] >= 0
     from xstreamvggt.compile import compiled_step_of
 
     step = compiled_step_of(server.model)

@@ -10,7 +10,7 @@ import argparse
 import os
 import re
 
-from xstreamvggt.cli import CLIError
+from xstreamvggt.cli import RENAMED_FLAGS, CLIError
 from xstreamvggt.cli.options import (
     ArgparseAdder,
     HelpFormatter,
@@ -89,7 +89,7 @@ class _Adder(ArgparseAdder):
                 default = type(os.environ[env])
             except (argparse.ArgumentTypeError, ValueError) as e:
                 self.env_errors.append(f"{env}: {e}")
-        shown = "" if default is None else f" (default: {default})"
+        shown = "" if default is None or default == () else f" (default: {default})"
         group.add_argument(flag, type=type, default=default, help=f"{help}{shown} [env {env}]", **kw)
 
     def switch(self, group, flag: str, *, default: bool | None, help: str) -> None:
@@ -145,7 +145,8 @@ def register(subparsers) -> None:
                help="torch.compile the streaming step (CUDA graphs on CUDA), warmed up at start (logged)")
     add(g, "--compile-batch-sizes", type=_batch_sizes, default=(),
         help="with --compile: the batch sizes compiled at start, e.g. 1,4,8 (default: 1 and --max-batch-size); "
-             "batches of other sizes run eagerly, since a compile would stall live frames")
+             "a batch of another size runs as the fewest compiled ones that add up to it (nothing compiles "
+             "inside live frames: a compile would stall them)")
     add(g, "--compile-cache-dir",
         help="with --compile: keep torch.compile's artifacts (generated kernels, traced graphs, Triton binaries) "
              "in this directory, so that a restarted server's warm-up loads them instead of compiling again "
@@ -205,6 +206,9 @@ def config_from_args(args):
 
     if args._env_errors:
         raise CLIError("bad environment variable: " + "; ".join(args._env_errors))
+    for old, new in RENAMED_FLAGS["serve"].items():
+        if env_name(old) in os.environ:
+            raise CLIError(f"{env_name(old)} was renamed {env_name(new)} (as {old} was renamed {new})")
     token = bearer_token(args.auth_token, args.auth_token_file, "--auth-token-file")
     if bool(args.tls_cert) != bool(args.tls_key):
         raise CLIError("--tls-cert and --tls-key go together")
