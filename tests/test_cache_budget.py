@@ -172,6 +172,7 @@ def test_cli_model_config_file(tiny_dir, capsys):
     (["--cache-tokens", "0"], "max_tokens"),
     (["--model-config", "/"], "cannot read model config"),  # a folder
     (["--height", "0"], "positive multiple of the patch size"),
+    (["--group-size", "7"], "--group-size: group_size 7 does not fit the model's head_dim 64: it must divide it"),
 ])
 def test_cli_errors_are_one_line(extra, msg, capsys):
     assert main(["budget", *extra]) == 2

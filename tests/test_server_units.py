@@ -224,7 +224,7 @@ def test_the_default_session_and_target_size_are_checked_against_the_model():
     check_default_session(tiny, cfg)
     with pytest.raises(ValueError, match="--size must be a positive multiple of 14 up to 448, got 518"):
         check_default_session(small, cfg)
-    with pytest.raises(ValueError, match="the default cache .* does not fit this model: head_dim"):
+    with pytest.raises(ValueError, match="the default cache .* does not fit this model: group_size 6 does not fit"):
         check_default_session(tiny, cfg.with_(default_cache=CacheConfig(policy="xstream", kv_bits=4, group_size=6)))
     check_default_session(small, cfg.with_(default_target_size=448))
     # a client's own target_size, by the same rule and the server's model
@@ -391,7 +391,7 @@ def test_serve_command_reports_bad_setup_in_one_line(tmp_path, tiny_dir):
         (["--random-model", "nope"], "preset"),
         # the default session must fit the model, or every client that takes the defaults would be refused
         (["--random-model", "tiny", "--group-size", "7"], "the default cache (--cache, --cache-tokens, --kv-bits, "
-                                                         "--group-size) does not fit this model: head_dim"),
+                                                         "--group-size) does not fit this model: group_size 7"),
     ]
     busy = socket.socket()
     busy.bind(("127.0.0.1", 0))

@@ -40,7 +40,8 @@ def value_group(head_dim: int, group_size: int) -> int:
     """Channels per value group: G, or the whole head when the head is narrower."""
     g = min(group_size, head_dim)
     if head_dim % g:
-        raise ValueError(f"head_dim {head_dim} is not a multiple of the value group size {g}")
+        raise ValueError(f"group_size {group_size} does not fit the model's head_dim {head_dim}: it must divide it "
+                         f"or be at least it (e.g. {head_dim})")
     return g
 
 

@@ -98,7 +98,9 @@ def run(args: argparse.Namespace) -> int:
         tpf = model_cfg.tokens_per_frame(args.height, args.width)
         b = cache_budget(model_cfg, cache_cfg, tpf, dtype_bytes=args.dtype_bytes, max_frames=args.max_frames)
     except ValueError as e:
-        raise CLIError(f"{e} (--max-frames)" if "max_frames" in str(e) else str(e)) from None
+        flag = next((f for key, f in (("max_frames", "--max-frames"), ("group_size", "--group-size")) if key in str(e)),
+                    None)
+        raise CLIError(f"{flag}: {e}" if flag else str(e)) from None
 
     fit = _fit(args, model_cfg, cache_cfg) if args.capacity is not None else {}
     if args.json:
