@@ -13,10 +13,12 @@ import gc
 import ipaddress
 import logging
 import math
+import os
 import signal
 import threading
 import time
 from concurrent import futures
+from pathlib import Path
 from typing import Any
 
 import grpc
@@ -92,6 +94,21 @@ def measure_capacity(cfg: ServerConfig, device, weights: int, workspace: int) ->
         measured = max(0, free + int(torch.cuda.memory_allocated(device)) - cfg.memory_reserve_bytes)
         return min(measured, cfg.capacity_bytes) if cfg.capacity_bytes else measured
     return cfg.capacity_bytes or weights + workspace + CPU_DEFAULT_SESSION_BYTES
+
+
+def host_memory_bytes() -> int | None:
+    """This machine's memory as this process may use it, bytes: the physical memory, or a container's cgroup
+    limit where that is lower (None where neither can be read)."""
+    sizes = []
+    try:
+        sizes.append(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):  # not a POSIX system
+        pass
+    try:
+        sizes.append(int(Path("/sys/fs/cgroup/memory.max").read_text().strip()))
+    except (OSError, ValueError):  # no cgroup v2, or "max" (no limit)
+        pass
+    return min(sizes) if sizes else None
 
 
 def measure_batch_workspace(model, cfg: ServerConfig, device) -> BatchWorkspace:
@@ -445,6 +462,7 @@ class XsvServer:
               batching=cfg.batching, default_budget_bytes=default_budget,
               default_sessions_fit=self.admission.sessions_fit(default_budget) if default_budget else None)
         self._warn_if_exposed()
+        self._warn_if_host_memory_short()
         return self
 
     def _start_health_server(self) -> tuple[grpc.Server, int]:
@@ -472,6 +490,20 @@ class XsvServer:
                   warning=f"serving on {cfg.host}, beyond loopback, with no TLS and no bearer token: anyone who "
                           f"reaches this port can open sessions. Set --tls-cert/--tls-key and/or --auth-token[-file], "
                           f"or --host 127.0.0.1 behind a proxy that authenticates")
+
+    def _warn_if_host_memory_short(self) -> None:
+        """One warning where the plan's host part (all of it on a CPU device; the decode pool with CUDA) exceeds
+        the machine's memory (`host_memory_bytes`): admission then no longer keeps the process within it."""
+        host = host_memory_bytes()
+        planned = self.device_bytes if self.device.type != "cuda" else self.decode_pool.reservation.total_bytes
+        if host is None or planned <= host:
+            return
+        what = "the weights, batch workspace, decode pool and sessions" if self.device.type != "cuda" else \
+            "the decode pool"
+        event("host_memory_short", level=logging.WARNING, planned_bytes=planned, host_bytes=host,
+              warning=f"{what} may take {planned} bytes of host memory, more than the {host} this machine has: "
+                      f"lower --capacity-bytes, or --max-frame-pixels / --decode-threads, or the host may run out "
+                      f"of memory under load")
 
     def _default_budget(self) -> int | None:
         """The reservation of a default session at the slot size (None if it cannot be sized)."""

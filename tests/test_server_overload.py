@@ -162,6 +162,47 @@ def test_exposed_listen_warns_once(caplog):
     assert not is_loopback("0.0.0.0") and not is_loopback("10.1.2.3") and not is_loopback("example.org")
 
 
+def test_a_plan_beyond_the_host_memory_warns_once(caplog, monkeypatch):
+    """--max-frame-pixels 10^12 planned a 48 TB decode pool on a 23 GB host without a word."""
+    import logging
+    from types import SimpleNamespace
+
+    import torch
+
+    from xstreamvggt_server import main
+
+    def warnings(device: str, device_bytes: int, decode_bytes: int, host: int | None) -> list[dict]:
+        monkeypatch.setattr(main, "host_memory_bytes", lambda: host)
+        caplog.clear()
+        server = SimpleNamespace(device=torch.device(device), device_bytes=device_bytes,
+                                 decode_pool=SimpleNamespace(reservation=SimpleNamespace(total_bytes=decode_bytes)))
+        with caplog.at_level(logging.WARNING, logger="xstreamvggt.server"):
+            main.XsvServer._warn_if_host_memory_short(server)
+        return [r.fields for r in caplog.records if getattr(r, "fields", {}).get("event") == "host_memory_short"]
+
+    short = warnings("cpu", 48 << 40, 40 << 40, host=23 << 30)
+    assert len(short) == 1 and short[0]["planned_bytes"] == 48 << 40 and short[0]["host_bytes"] == 23 << 30
+    assert "--max-frame-pixels" in short[0]["warning"]
+    assert warnings("cpu", 20 << 30, 1 << 30, host=23 << 30) == []
+    assert warnings("cpu", 48 << 40, 1 << 30, host=None) == []  # unknown: no claim
+    # with CUDA only the decode pool is in host memory
+    assert warnings("cuda", 80 << 30, 1 << 30, host=23 << 30) == []
+    assert len(warnings("cuda", 80 << 30, 30 << 30, host=23 << 30)) == 1
+
+
+def test_host_memory_is_the_smaller_of_the_machine_and_its_cgroup(monkeypatch, tmp_path):
+    from xstreamvggt_server import main
+
+    assert main.host_memory_bytes() > 0  # this machine's
+    limit = tmp_path / "memory.max"
+    real_path = main.Path
+    monkeypatch.setattr(main, "Path", lambda p: limit if p == "/sys/fs/cgroup/memory.max" else real_path(p))
+    limit.write_text("max\n")  # no limit: the physical memory
+    physical = main.host_memory_bytes()
+    limit.write_text(f"{1 << 30}\n")
+    assert main.host_memory_bytes() == min(physical, 1 << 30) == 1 << 30
+
+
 def test_unauthenticated_streams_take_no_slot(model):
     with running_server(model, auth_token="s3cret", grpc_threads=10) as srv:  # 2 stream slots
         stub, channel = stub_for(srv)
