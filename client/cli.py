@@ -22,8 +22,11 @@ from xstreamvggt_client.cli_options import (
     bearer_token,
     cache_config_from_args,
     cache_settings_from_args,
+    output_file,
+    output_folder,
     run_command,
     size_from_args,
+    write_output_text,
 )
 from xstreamvggt_client.images import PATCH_SIZE
 
@@ -63,8 +66,10 @@ def add_session_args(p: argparse.ArgumentParser) -> None:
     those of every subcommand, see options.py)."""
     c = p.add_argument_group("session")
     add_cache_options(c, None)  # flags not given: the server's defaults
-    c.add_argument("--cache-frames", type=int, default=0,
-                   help="frames the session will send (needed by --cache full; default: the source's count)")
+    c.add_argument("--cache-frames", type=int, default=None, metavar="N",
+                   help="most frames the session will send: the server refuses frames beyond it, and it sizes a "
+                        "full cache's reservation (default: the source's frame count, when known, for --cache full "
+                        "or a server whose default is full; 0 = no limit, which a full cache refuses)")
     c.add_argument("--precision", choices=("float16", "float32"), default="float32", help="output array precision")
     add_resize_options(c, default_size=None, allow_none=True, default_resize=None,
                        resize_help="how frames become model input: crop, pad or none (default: the server's "
@@ -82,7 +87,8 @@ def add_stream_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("stream", help="stream a camera/video/folder to a server and write 3D outputs",
                               description=STREAM_DOC, formatter_class=HelpFormatter)
     p.add_argument("source", metavar="SOURCE", help="image folder, video file, webcam index, or .npz")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder (created; an earlier run's outputs in it are replaced, other files kept)")
     add_connection_args(p)
     s = p.add_argument_group("source")
     s.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
@@ -146,14 +152,21 @@ def session_config(args: argparse.Namespace, source_kind: str, frame_count: int 
     if resize is None:
         fits = frame_size is not None and frame_size[0] % PATCH_SIZE == 0 and frame_size[1] % PATCH_SIZE == 0
         resize = "none" if source_kind == "npz" and fits else None  # None: the server's --resize
-    max_frames = args.cache_frames or (frame_count or 0)
-    if args.admission_timeout < 0:
+    if args.cache_frames is not None and args.cache_frames < 0:
+        raise CLIError(f"--cache-frames must be >= 0 (0 = no limit), got {args.cache_frames}")
+    # Not given: the source's count for --cache full; with no --cache, `runner.with_frame_count` adds it
+    # once GetServerInfo says the server's default is full (nothing is sent that nothing needs).
+    max_frames = args.cache_frames if args.cache_frames is not None else \
+        (frame_count or 0) if args.cache == "full" else 0
+    if not args.admission_timeout >= 0:
         raise CLIError(f"--admission-timeout must be >= 0 seconds, got {args.admission_timeout:g}")
     if args.cache == "full" and not max_frames:
+        if args.cache_frames == 0:
+            raise CLIError("--cache full needs a frame count, and --cache-frames 0 means no limit")
         raise CLIError("--cache full needs the number of frames: pass --cache-frames or --max-frames")
     return SessionConfig(
         frame_size=frame_size,
-        cache=CacheRequest(**cache, max_frames=max_frames if args.cache == "full" or args.cache_frames else 0),
+        cache=CacheRequest(**cache, max_frames=max_frames),
         precision=args.precision,
         resize=resize,
         target_size=size,
@@ -168,7 +181,7 @@ def run_stream(args: argparse.Namespace) -> int:
     """`stream`: open the source, stream it, write the outputs; one line on stderr."""
     from xstreamvggt_client import XStreamError
     from xstreamvggt_client.export import ExportOptions
-    from xstreamvggt_client.runner import PROGRESS_EVERY_S, StreamJob, run_stream as run_job
+    from xstreamvggt_client.runner import PROGRESS_EVERY_S, StreamJob, partial_outputs, run_stream as run_job
     from xstreamvggt_client.sources import SourceError, open_source
 
     out = Path(args.out)
@@ -176,8 +189,12 @@ def run_stream(args: argparse.Namespace) -> int:
         raise CLIError(f"--out {out} exists and is not a folder")
     if args.rosbag and Path(args.rosbag).exists():
         raise CLIError(f"--rosbag {args.rosbag} exists; rosbag2 writes a new folder")
-    if args.fps is not None and args.fps <= 0:
+    if args.max_frames is not None and args.max_frames < 1:
+        raise CLIError(f"--max-frames must be >= 1, got {args.max_frames}")
+    if args.fps is not None and not args.fps > 0:
         raise CLIError("--fps must be > 0")
+    if args.progress_every is not None and not args.progress_every > 0:
+        raise CLIError(f"--progress-every must be > 0 seconds, got {args.progress_every:g}")
     if args.foxglove is not None:
         from xstreamvggt_client.sinks.foxglove_sink import parse_address
 
@@ -185,8 +202,10 @@ def run_stream(args: argparse.Namespace) -> int:
             parse_address(args.foxglove)
         except ValueError as e:
             raise CLIError(str(e)) from None
-    if args.voxel_size is not None and args.voxel_size < 0:
+    if args.voxel_size is not None and not args.voxel_size >= 0:
         raise CLIError("--voxel-size must be >= 0")
+    if not args.conf_threshold >= 0:  # NaN too; 0 and 1 both keep every point
+        raise CLIError(f"--conf-threshold must be >= 0 (confidences are >= 1), got {args.conf_threshold:g}")
     if not 0 <= args.conf_percentile < 100:
         raise CLIError("--conf-percentile must be in [0, 100)")
     try:
@@ -195,6 +214,7 @@ def run_stream(args: argparse.Namespace) -> int:
     except SourceError as e:
         raise CLIError(str(e)) from None
     config = session_config(args, source.kind, source.num_frames, frame_size)
+    output_folder(out, "--out")  # before connecting: a run must not end in an unwritable folder
     client = make_client(args)
     job = StreamJob(
         source=source,
@@ -205,6 +225,7 @@ def run_stream(args: argparse.Namespace) -> int:
         fps=args.fps,
         rerun=args.rerun,
         rosbag=Path(args.rosbag) if args.rosbag else None,
+        size_full_cache=args.cache_frames is None,  # --cache-frames 0: no limit, even for a full default
         progress=not args.no_progress and sys.stderr.isatty(),
         progress_lines=None if args.no_progress else (args.progress_every or PROGRESS_EVERY_S),
         timeout=args.timeout,
@@ -213,11 +234,16 @@ def run_stream(args: argparse.Namespace) -> int:
     )
     try:
         summary = run_job(job)
-    except (XStreamError, SourceError) as e:  # run_stream wrote what arrived before the failure (if anything)
-        partial = f" (partial outputs in {out})" if (out / "summary.json").is_file() else ""
+    except (XStreamError, SourceError) as e:
+        # run_stream wrote what arrived before the failure, if anything did (the folder may hold an older run's)
+        partial = f" (partial outputs in {out})" if partial_outputs(e) is not None else ""
         raise CLIError(f"{e}{partial}") from None
     except (RuntimeError, ValueError) as e:
         raise CLIError(str(e)) from None
+    except BrokenPipeError:  # a closed stdout/stderr: run_command's to handle
+        raise
+    except OSError as e:  # writing an output (a full disk, a folder removed under the run)
+        raise CLIError(f"cannot write {e.filename or out}: {e.strerror or e}") from None
     finally:
         client.close()
     lat = summary["latency_ms"]
@@ -239,7 +265,7 @@ def add_bench_parser(subparsers: argparse._SubParsersAction, name: str = "bench"
     g.add_argument("--fps", type=float, default=None, help="target FPS per session (default: as fast as possible)")
     g.add_argument("--frame-size", default="210x280", metavar="HxW", help="synthetic frame size")
     g.add_argument("--source", default=None, help="use frames from this folder/.npz/video instead of synthetic ones")
-    g.add_argument("--stagger", type=float, default=0.0, help="seconds between session starts")
+    g.add_argument("--stagger", type=float, default=0.0, metavar="S", help="seconds between session starts")
     g.add_argument("--strict", action="store_true", help="also fail if the server dropped any frame")
     g.add_argument("--json", metavar="FILE", help="write the full report as JSON")
     add_session_args(p)
@@ -259,33 +285,50 @@ def _bench_frames(args: argparse.Namespace) -> tuple[list, str]:
         if len(frames) < args.frames:
             raise CLIError(f"{args.source} has {len(frames)} frames, fewer than --frames {args.frames}")
         return frames, src.kind
-    try:
-        h, w = (int(v) for v in args.frame_size.lower().split("x"))
-    except ValueError:
-        raise CLIError(f"--frame-size must look like 210x280, got {args.frame_size!r}") from None
-    if h < 1 or w < 1:
-        raise CLIError("--frame-size must be positive")
+    h, w = frame_size_from_arg(args.frame_size)
     return synthetic_frames(args.frames, h, w), "synthetic"
+
+
+def frame_size_from_arg(value: str, flag: str = "--frame-size") -> tuple[int, int]:
+    """(H, W) from "HxW", both sides positive; CLIError naming `flag` otherwise."""
+    try:
+        h, w = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise CLIError(f"{flag} must look like 392x518 (HxW), got {value!r}") from None
+    if h < 1 or w < 1:
+        raise CLIError(f"{flag} needs positive sides, got {value!r}")
+    return h, w
 
 
 def run_bench(args: argparse.Namespace) -> int:
     """`bench`: N sessions x M frames; prints the table; 1 unless every frame came back once, in order."""
     import asyncio
 
-    from xstreamvggt_client import RetryPolicy
+    from xstreamvggt_client import RetryPolicy, XStreamError
     from xstreamvggt_client.aio_client import AsyncXStreamClient
     from xstreamvggt_client.bench import format_report, run_bench_async
+    from xstreamvggt_client.runner import with_frame_count
 
     if args.sessions < 1 or args.frames < 1:
         raise CLIError("--sessions and --frames must be >= 1")
-    if args.fps is not None and args.fps <= 0:
+    if args.fps is not None and not args.fps > 0:
         raise CLIError("--fps must be > 0")
+    if not args.stagger >= 0:
+        raise CLIError(f"--stagger must be >= 0 seconds, got {args.stagger:g}")
+    if args.json:
+        output_file(args.json, "--json")  # before the load test, not after it
     frames, kind = _bench_frames(args)
     size = tuple(frames[0].shape[:2])
     config = session_config(args, kind, args.frames, size)
     sync = make_client(args)  # validates the connection flags the same way as `stream`
     settings = sync.settings
-    sync.close()
+    try:
+        if args.cache_frames is None:  # a server whose default cache is full needs the count
+            config = with_frame_count(sync, config, args.frames)
+    except XStreamError as e:
+        raise CLIError(str(e)) from None
+    finally:
+        sync.close()
 
     async def main() -> dict:
         client = AsyncXStreamClient(
@@ -302,7 +345,7 @@ def run_bench(args: argparse.Namespace) -> int:
     report["server"] = args.server
     print(format_report(report))
     if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+        write_output_text(args.json, json.dumps(report, indent=2) + "\n", "--json")
     if not report["all_frames_once_in_order"]:
         print(f"{args.command}: some frames did not come back exactly once and in order", file=sys.stderr)
         return 1
@@ -326,11 +369,7 @@ def run_info(args: argparse.Namespace) -> int:
 
     config = None
     if args.frame_size:
-        try:
-            h, w = (int(v) for v in args.frame_size.lower().split("x"))
-        except ValueError:
-            raise CLIError(f"--frame-size must look like 392x518, got {args.frame_size!r}") from None
-        config = SessionConfig(frame_size=(h, w))
+        config = SessionConfig(frame_size=frame_size_from_arg(args.frame_size))
     client = make_client(args)
     try:
         info = client.server_info(config, timeout=args.timeout or 10.0)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -21,7 +22,8 @@ from xstreamvggt_client.images import INPUT_MODES as RESIZE_MODES, MAX_TARGET_SI
 
 __all__ = ["ADD", "CACHE_FLAGS", "KV_BITS", "POLICIES", "RESIZE_MODES", "SIZE_HELP", "ArgparseAdder", "CLIError",
            "HelpFormatter", "add_cache_options", "add_resize_options", "add_size_option", "bearer_token",
-           "cache_config_from_args", "cache_settings_from_args", "default_kv_bits", "run_command", "size_from_args"]
+           "cache_config_from_args", "cache_settings_from_args", "default_kv_bits", "output_file", "output_folder",
+           "run_command", "size_from_args", "write_output_text"]
 
 
 class CLIError(Exception):
@@ -155,6 +157,57 @@ def bearer_token(token: str | None, token_file: str | None, file_flag: str) -> s
         return Path(token_file).read_text().strip()
     except OSError as e:
         raise CLIError(f"cannot read {file_flag}: {e}") from None
+
+
+# ---------------------------------------------------------------- output paths
+
+def _reason(e: OSError) -> str:
+    return e.strerror or str(e)  # strerror: the reason without the path, which the message names already
+
+
+def output_folder(path: str | Path, flag: str) -> Path:
+    """Create the folder `path` (and its parents) and check that a file can be written in it, so a
+    long run does not fail at its end; CLIError naming `flag` otherwise."""
+    folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise CLIError(f"{flag} {folder} exists and is not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CLIError(f"{flag} {folder}: cannot create the folder: {_reason(e)}") from None
+    try:
+        with tempfile.TemporaryFile(dir=folder):  # a read-only file system or no permission shows here
+            pass
+    except OSError as e:
+        raise CLIError(f"{flag} {folder}: cannot write in the folder: {_reason(e)}") from None
+    return folder
+
+
+def output_file(path: str | Path, flag: str) -> Path:
+    """Check that the file `path` can be written (its folder exists and takes it), before the work
+    that produces it; CLIError naming `flag` otherwise. An existing file is left as it is."""
+    file = Path(path)
+    if file.is_dir():
+        raise CLIError(f"{flag} {file} is a folder")
+    if not file.parent.is_dir():
+        raise CLIError(f"{flag} {file}: no such folder {file.parent}")
+    existed = file.exists()
+    try:
+        with open(file, "ab"):  # append: probes the permission without truncating what is there
+            pass
+    except OSError as e:
+        raise CLIError(f"{flag} {file}: cannot write there: {_reason(e)}") from None
+    if not existed:
+        file.unlink(missing_ok=True)
+    return file
+
+
+def write_output_text(path: str | Path, text: str, flag: str) -> None:
+    """Write `text` to `path`; CLIError naming `flag` when that fails (a full disk, a removed folder)."""
+    try:
+        Path(path).write_text(text)
+    except OSError as e:
+        raise CLIError(f"{flag} {path}: cannot write: {_reason(e)}") from None
 
 
 def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str) -> int:

@@ -6,10 +6,13 @@
     DIR/depth_vis/<name>.png   the same depth colour-mapped (8-bit RGB, one range for the sequence)
     DIR/trajectory.txt         TUM trajectory (camera-to-world), one line per frame
     DIR/colmap/                cameras.txt, images.txt, points3D.txt (+ images/ of the model input)
+
+`remove_previous_outputs` clears an earlier run's files of these names (and nothing else) first.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from dataclasses import dataclass
@@ -44,6 +47,56 @@ class ExportOptions:
     voxel_size: float | None = None
     points_from: str = "pointmap"
     colmap_images: bool = True
+
+
+# What a run writes into its output folder (`write_outputs` and `runner.run_stream`), and all that
+# `remove_previous_outputs` may delete: files by name, and in the per-frame folders the files of the
+# kinds written there (their names are the frames', unknown beforehand). preview.png is the
+# picture `preview` and `make demo` draw of the folder: it shows the run it was made from.
+OUTPUT_FILES = ("results.npz", "results.npz.partial", "scene.ply", "scene.glb", "trajectory.txt", "summary.json",
+                "recording.rrd", "foxglove.mcap", "preview.png",
+                "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt")
+FRAME_FOLDERS = {"depth": (".png", ".npy"), "depth_vis": (".png",), "colmap/images": (".png",)}
+
+
+def holds_previous_run(out_dir: str | Path) -> bool:
+    """Whether `out_dir` holds an earlier run's outputs: its summary.json is one `runner.run_stream` wrote.
+    Anything else (a data set's folder with a depth/ of its own, say) is never cleared."""
+    try:
+        summary = json.loads((Path(out_dir) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(summary, dict) and {"session_id", "outputs", "frames_sent"} <= summary.keys()
+
+
+def remove_previous_outputs(out_dir: str | Path, keep: set[Path] | frozenset[Path] = frozenset()) -> list[Path]:
+    """Delete what an earlier run left in `out_dir` under the names a run writes (`OUTPUT_FILES`,
+    `FRAME_FOLDERS`), except the paths in `keep`; only where the folder holds an earlier run
+    (`holds_previous_run`). A folder goes only once empty, and every other file stays (symbolic links
+    to folders are not followed). Returns the paths removed."""
+    out = Path(out_dir)
+    if not holds_previous_run(out):
+        return []
+    kept = {k.resolve() for k in keep}
+    removed: list[Path] = []
+    for name in OUTPUT_FILES:
+        path = out / name
+        if (path.is_file() or path.is_symlink()) and path.resolve() not in kept:
+            path.unlink()
+            removed.append(path)
+    for name, suffixes in sorted(FRAME_FOLDERS.items(), key=lambda kv: -kv[0].count("/")):  # inner first
+        folder = out / name
+        if folder.is_symlink() or not folder.is_dir():
+            continue
+        for path in folder.iterdir():
+            if path.suffix.lower() in suffixes and (path.is_file() or path.is_symlink()):
+                path.unlink()
+                removed.append(path)
+    for name in ("colmap/images", "colmap", "depth", "depth_vis"):
+        folder = out / name
+        if folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
+            folder.rmdir()
+    return removed
 
 
 def safe_names(names: list[str]) -> list[str]:

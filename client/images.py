@@ -355,8 +355,12 @@ def open_image(path: Path) -> ImageFile:
             im.load()
             rotated = im.getexif().get(_EXIF_ORIENTATION, 1) != 1
             return ImageFile(ImageOps.exif_transpose(im), data, im.format, rotated)
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
-        raise ImageReadError(f"cannot read image {path}: {e}") from None
+    except UnidentifiedImageError:  # its message names the BytesIO, not the file
+        raise ImageReadError(f"cannot read image {path}: not an image format Pillow knows, or a damaged file") \
+            from None
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)  # strerror: without the path again
+        raise ImageReadError(f"cannot read image {path}: {reason}") from None
 
 
 def read_image_file(path: Path) -> np.ndarray:

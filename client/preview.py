@@ -5,12 +5,15 @@ the accumulated point cloud with the camera path.
 needs only numpy and Pillow (what `make demo` uses): input | depth_vis | the cloud splatted from
 behind and above the first camera.
 
-    python -m xstreamvggt_client.preview OUT_DIR --out preview.png [--frame 0] [--max-points 40000] [--plain]
+    python -m xstreamvggt_client.preview OUT_DIR [--out PNG] [--frame 0] [--max-points 40000] [--plain]
+
+writes OUT_DIR/preview.png unless --out names another file.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -145,19 +148,56 @@ def compose_preview(out_dir: str | Path, png: str | Path, frame: int = 0, max_po
     return png
 
 
+PROG = "python -m xstreamvggt_client.preview"
+NEEDED = ("results.npz", "scene.ply")  # what both pictures read
+
+
+def _check(args: argparse.Namespace) -> Path:
+    """The PNG to write, after checking the folder, the flags and (without --plain) matplotlib."""
+    from xstreamvggt_client.cli_options import CLIError, output_file
+    from xstreamvggt_client.extras import install_hint
+
+    folder = Path(args.out_dir)
+    if not folder.is_dir():
+        raise CLIError(f"{folder}: no such folder (pass a `xstreamvggt stream --out` folder)")
+    missing = [n for n in NEEDED if not (folder / n).is_file()]
+    if missing:
+        raise CLIError(f"{folder} is not a `xstreamvggt stream --out` folder with points: no {', '.join(missing)}")
+    if args.max_points < 1:
+        raise CLIError(f"--max-points must be >= 1, got {args.max_points}")
+    if not args.plain:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise CLIError(f"the labelled figure needs matplotlib: {install_hint('plot')} "
+                           "(or pass --plain: numpy and Pillow only)") from None
+    return output_file(folder / "preview.png" if args.out is None else Path(args.out), "--out")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("out_dir", help="a `xstreamvggt stream --out` folder")
-    p.add_argument("--out", default="preview.png", help="PNG to write")
+    """The command line: one line naming the PNG written, or an error line and exit status 2."""
+    from xstreamvggt_client.cli_options import CLIError
+
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("out_dir", metavar="DIR", help="a `xstreamvggt stream --out` folder")
+    p.add_argument("--out", default=None, metavar="PNG", help="PNG to write (default: DIR/preview.png)")
     p.add_argument("--frame", type=int, default=0, help="frame shown in the image and depth panels")
     p.add_argument("--max-points", type=int, default=40000, help="points drawn (random subset)")
     p.add_argument("--title", default=None, help="figure title")
     p.add_argument("--plain", action="store_true", help="numpy + Pillow only: three panels, no matplotlib")
     args = p.parse_args(argv)
-    if args.plain:
-        print(compose_preview(args.out_dir, args.out, args.frame, args.max_points))
-    else:
-        print(render_preview(args.out_dir, args.out, args.frame, args.max_points, args.title))
+    try:
+        png = _check(args)
+        if args.plain:
+            print(compose_preview(args.out_dir, png, args.frame, args.max_points))
+        else:
+            print(render_preview(args.out_dir, png, args.frame, args.max_points, args.title))
+    except CLIError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except (OSError, ValueError, KeyError) as e:  # a damaged results.npz / scene.ply
+        print(f"{PROG}: error: cannot read {args.out_dir}: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -18,14 +18,20 @@ from typing import Any
 import numpy as np
 
 from xstreamvggt_client.errors import ServerUnavailable, XStreamError
-from xstreamvggt_client.export import ExportOptions, auto_voxel_size, frame_points, write_outputs
+from xstreamvggt_client.export import (
+    ExportOptions,
+    auto_voxel_size,
+    frame_points,
+    remove_previous_outputs,
+    write_outputs,
+)
 from xstreamvggt_client.images import to_model_input
 from xstreamvggt_client.recording import Recording
 from xstreamvggt_client.retry import RetryPolicy
 from xstreamvggt_client.sinks.pointcloud import confidence_mask, select_points, to_uint8_rgb, voxel_downsample
 from xstreamvggt_client.sources import Source, SourceError, SourceFrame, paced
-from xstreamvggt_client.v1.wire import RESIZE_MODES
-from xstreamvggt_client.wire import SessionConfig
+from xstreamvggt_client.v1.wire import POLICIES, RESIZE_MODES
+from xstreamvggt_client.wire import CacheRequest, SessionConfig
 
 
 def latency_summary(latencies_s) -> dict:
@@ -48,23 +54,50 @@ DEFAULT_TARGET_SIZE = 518  # only for servers that do not report their --size (o
 PROGRESS_EVERY_S = 10.0  # progress lines when stderr is not a terminal (logs, CI)
 
 
-def with_server_defaults(client: Any, cfg: SessionConfig, timeout_s: float = 10.0) -> SessionConfig:
-    """`cfg` with an unset resize mode and target size filled in from the server's GetServerInfo
-    (its --resize and --size), so that the colours computed here match the server's model input."""
-    if cfg.resize and cfg.target_size:
-        return cfg
+def server_limits(client: Any, timeout_s: float = 10.0) -> Any:
+    """The server's `GetServerInfo` limits, retrying UNAVAILABLE like the client's session opens."""
     policy = getattr(client, "retry", None) or RetryPolicy(max_attempts=1)
     for attempt in range(policy.max_attempts):  # a restarting server: the same patience as the open
         try:
-            limits = client.server_info(timeout=timeout_s).limits
-            break
+            return client.server_info(timeout=timeout_s).limits
         except ServerUnavailable:
             if attempt + 1 >= policy.max_attempts or not policy.retry_unavailable:
                 raise
             time.sleep(policy.delay(attempt, None))
+    raise AssertionError("unreachable: the last attempt raises")
+
+
+def _needs_frame_count(cfg: SessionConfig, frame_count: int | None) -> bool:
+    return bool(frame_count) and cfg.cache.policy is None and not cfg.cache.max_frames
+
+
+def _with_count(cfg: SessionConfig, limits: Any, frame_count: int | None) -> SessionConfig:
+    if _needs_frame_count(cfg, frame_count) and POLICIES.name(limits.default_cache.policy, default="") == "full":
+        return replace(cfg, cache=replace(cfg.cache, max_frames=int(frame_count or 0)))
+    return cfg
+
+
+def with_frame_count(client: Any, cfg: SessionConfig, frame_count: int | None,
+                     timeout_s: float = 10.0) -> SessionConfig:
+    """`cfg` with max_frames = `frame_count` when it leaves the policy and the count to a server whose
+    default policy is `full`: such a server refuses a session it cannot size, and a bounded default
+    needs no count (the client sends nothing it was not given). Asks GetServerInfo only then."""
+    if not _needs_frame_count(cfg, frame_count):
+        return cfg
+    return _with_count(cfg, server_limits(client, timeout_s), frame_count)
+
+
+def with_server_defaults(client: Any, cfg: SessionConfig, timeout_s: float = 10.0,
+                         frame_count: int | None = None) -> SessionConfig:
+    """`cfg` with an unset resize mode and target size filled in from the server's GetServerInfo
+    (its --resize and --size), so that the colours computed here match the server's model input;
+    with `frame_count`, also `with_frame_count`'s max_frames (one GetServerInfo for both)."""
+    if cfg.resize and cfg.target_size and not _needs_frame_count(cfg, frame_count):
+        return cfg
+    limits = server_limits(client, timeout_s)
     resize = cfg.resize or RESIZE_MODES.name(limits.default_resize_mode, default="crop")
     target = cfg.target_size or int(limits.default_target_size) or DEFAULT_TARGET_SIZE
-    return replace(cfg, resize=resize, target_size=target)
+    return replace(_with_count(cfg, limits, frame_count), resize=resize, target_size=target)
 
 
 class ProgressLines:
@@ -91,17 +124,20 @@ class ProgressLines:
         print(f"{self.label}: {self.frames}{of} frames, {fps} FPS, latency {1000 * latency_s:.0f} ms, "
               f"cache {cache_bytes / 2**20:.2f} MiB", file=self.file, flush=True)
 
-    def close(self) -> None:
+    def close(self, failed: bool = False) -> None:
+        """The last line: `done`, or `stopped` when the run broke off (`failed`)."""
         of = f"/{self.total}" if self.total else ""
         elapsed = time.monotonic() - self.t0
-        print(f"{self.label}: done, {self.frames}{of} frames in {elapsed:.1f} s", file=self.file, flush=True)
+        how = "stopped after" if failed else "done,"
+        print(f"{self.label}: {how} {self.frames}{of} frames in {elapsed:.1f} s", file=self.file, flush=True)
 
 
 @dataclass
 class StreamJob:
     """Everything a run needs. `rerun`: None, "spawn", an .rrd path or a viewer URL; `rosbag`: a bag folder;
     `foxglove`: HOST:PORT of a live Foxglove server (also recorded to out_dir/foxglove.mcap).
-    `progress`: a tqdm bar (for terminals); `progress_lines`: a line every that many seconds (for logs)."""
+    `progress`: a tqdm bar (for terminals); `progress_lines`: a line every that many seconds (for logs).
+    `size_full_cache`: see `with_frame_count` (off: the config's max_frames, 0 included, is final)."""
 
     source: Source
     client: Any  # XStreamClient
@@ -116,6 +152,7 @@ class StreamJob:
     timeout: float | None = None
     server: str = ""
     foxglove: str | None = None
+    size_full_cache: bool = True  # send the source's frame count where the server's default cache is `full`
 
 
 class _LiveSinks:
@@ -175,28 +212,49 @@ class _LiveSinks:
                 robotics.log_frame(self.unix_time(result.timestamp), result.extrinsic, result.intrinsic, depth, pts,
                                    cols, image=rgb, depth_valid=valid)
 
+    def paths(self) -> set[Path]:
+        """The files these sinks write (a Rerun recording, the Foxglove MCAP)."""
+        found = (self.rr.saved_to if self.rr is not None else None,
+                 self.fox.mcap_path if self.fox is not None else None)
+        return {p for p in found if p is not None}
+
     def close(self) -> None:
         for sink in (self.rr, self.bag, self.fox):
             if sink is not None:
                 sink.close()
 
 
+def partial_outputs(error: BaseException) -> Path | None:
+    """The folder where `run_stream` wrote the outputs of the results that arrived before `error`
+    ended its run; None when it wrote none (whatever the folder holds is then an older run's)."""
+    return getattr(error, "partial_outputs", None)
+
+
 def run_stream(job: StreamJob) -> dict:
-    """Stream `job.source` through the server and write every output; return the summary (also in summary.json)."""
+    """Stream `job.source` through the server and write every output; return the summary (also in summary.json).
+
+    If the run breaks off (the session fails, the source cannot read a frame, Ctrl-C), the results
+    that arrived are still written (`summary.json` gets `error`) and the error is raised again;
+    `partial_outputs(error)` then names the folder. A source that fails mid-way ends the session
+    normally first, so the frames it already sent are answered and written too."""
     source, cfg = job.source, job.config
     first = source.peek()
     if cfg.frame_size is None:
         cfg = replace(cfg, frame_size=first.size)
-    cfg = with_server_defaults(job.client, cfg)
+    cfg = with_server_defaults(job.client, cfg, frame_count=source.num_frames if job.size_full_cache else None)
     resize, target = cfg.resize or "crop", cfg.target_size
     job.out_dir.mkdir(parents=True, exist_ok=True)
 
     pending: dict[int, tuple[np.ndarray, str]] = {}
+    source_error: list[SourceError] = []
 
     def frames():
-        for seq, frame in enumerate(paced(source, job.fps)):
-            pending[seq] = (model_input_image(frame, resize, target), frame.name)
-            yield frame
+        try:
+            for seq, frame in enumerate(paced(source, job.fps)):
+                pending[seq] = (model_input_image(frame, resize, target), frame.name)
+                yield frame
+        except SourceError as e:  # stop sending: the session closes and the server answers what it has
+            source_error.append(e)
 
     recording = Recording()
     sinks = _LiveSinks(job)
@@ -232,10 +290,12 @@ def run_stream(job: StreamJob) -> dict:
     except (XStreamError, SourceError, KeyboardInterrupt) as e:
         interrupted = e
     finally:
+        if source_error and interrupted is None:
+            interrupted = source_error[0]
         if bar is not None:
             bar.close()
         if lines is not None:
-            lines.close()
+            lines.close(failed=interrupted is not None or sys.exc_info()[0] is not None)
         sinks.close()
         source.close()
     wall = time.monotonic() - t0
@@ -244,6 +304,7 @@ def run_stream(job: StreamJob) -> dict:
         raise interrupted or ValueError("the server returned no results")
 
     arrays = recording.arrays()
+    remove_previous_outputs(job.out_dir, keep=sinks.paths())  # a shorter run must not leave a longer one's frames
     written = write_outputs(job.out_dir, arrays, recording.names, job.export)
     if sinks.rr is not None and sinks.rr.saved_to is not None:
         written["rerun"] = str(sinks.rr.saved_to)
@@ -256,8 +317,18 @@ def run_stream(job: StreamJob) -> dict:
         summary["error"] = str(interrupted) or type(interrupted).__name__
     (job.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if interrupted is not None:
+        interrupted.partial_outputs = job.out_dir  # type: ignore[attr-defined]  # see partial_outputs()
         raise interrupted  # after writing the partial outputs: the caller still fails
     return summary
+
+
+def cache_summary(granted: CacheRequest | None, requested: CacheRequest) -> dict:
+    """The cache settings in effect, as the server's SessionAccepted reports them (defaults filled
+    in); servers that do not report them: what was asked for, with None for the server's defaults."""
+    c = granted or requested
+    return {"policy": c.policy or "server default", "max_tokens": c.max_tokens, "kv_bits": c.kv_bits,
+            "pool_size": c.pool_size, "group_size": c.group_size, "quantize_camera": c.quantize_camera,
+            "max_frames": c.max_frames or None, "reported_by": "server" if granted is not None else "client"}
 
 
 def build_summary(job, session, recording, arrays, wall, written, cfg) -> dict:
@@ -276,8 +347,7 @@ def build_summary(job, session, recording, arrays, wall, written, cfg) -> dict:
         "input_size": list(info.input_size),
         "frame_size": list(cfg.frame_size),
         "precision": info.precision,
-        "cache": {"policy": cfg.cache.policy or "server default", "max_tokens": cfg.cache.max_tokens or None,
-                  "kv_bits": cfg.cache.kv_bits or None, "max_frames": cfg.cache.max_frames or None},
+        "cache": cache_summary(info.cache, cfg.cache),
         "target_fps": job.fps,
         "wall_seconds": round(wall, 3),
         "fps": round(len(recording) / span, 3) if span > 0 else None,

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from xstreamvggt_client.extras import install_hint
 from xstreamvggt_client.images import (
     IMAGE_SUFFIXES,
     VIDEO_SUFFIXES,
@@ -175,9 +176,12 @@ class FolderSource(Source):
         for i, path in enumerate(self.files):
             try:
                 file = open_image(path)
+            except ImageReadError as e:  # its message names the file
+                raise SourceError(str(e)) from None
+            try:
                 pixels = rgb_array(file.image)
-            except (ImageReadError, ValueError) as e:
-                raise SourceError(f"{path}: cannot read image: {e}") from None
+            except ValueError as e:
+                raise SourceError(f"cannot read image {path}: {e}") from None
             # JPEG/PNG go over the wire as they are when the server's decoding of the bytes gives these
             # pixels (it reads them with the same rgb_array); an EXIF-rotated photo is sent as pixels.
             encoded = file.data if file.format in ("JPEG", "PNG") and not file.rotated else None
@@ -249,8 +253,7 @@ class VideoSource(Source):
             import imageio.v2 as iio
         except ImportError:
             raise SourceError(
-                "reading videos needs OpenCV or imageio: pip install 'xstreamvggt-client[video]' "
-                "(or opencv-python-headless)"
+                f"reading videos needs imageio or OpenCV: {install_hint('video')} (or {install_hint('opencv')})"
             ) from None
         try:
             reader: Any = iio.get_reader(str(self.path))  # imageio types its Reader as not iterable
@@ -283,7 +286,7 @@ class VideoSource(Source):
 
 
 class WebcamSource(Source):
-    """A camera by OpenCV index (needs opencv-python); timestamps are capture times."""
+    """A camera by OpenCV index (needs OpenCV, extra `opencv`); timestamps are capture times."""
 
     kind = "webcam"
     live = True
@@ -292,7 +295,7 @@ class WebcamSource(Source):
         super().__init__(max_frames)
         cv2 = _cv2()
         if cv2 is None:
-            raise SourceError("a webcam source needs OpenCV: pip install opencv-python")
+            raise SourceError(f"a webcam source needs OpenCV: {install_hint('opencv')}")
         self.index = index
         self.cap = cv2.VideoCapture(index)
         if not self.cap.isOpened():
@@ -326,7 +329,7 @@ class WebcamSource(Source):
 def open_source(spec: str, *, fps: float | None = None, max_frames: int | None = None) -> Source:
     """A source from a CLI argument: a folder, a video file, an .npz, or a webcam index ("0")."""
     if max_frames is not None and max_frames < 1:
-        raise SourceError(f"max frames must be >= 1, got {max_frames}")
+        raise SourceError(f"max_frames must be >= 1, got {max_frames}")
     if spec.isdigit() and not Path(spec).exists():
         return WebcamSource(int(spec), max_frames=max_frames)
     path = Path(spec)

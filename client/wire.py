@@ -18,6 +18,7 @@ from xstreamvggt_client.v1.wire import (
     DROP_REASONS,
     END_REASONS,
     OUTPUTS,
+    POLICIES,
     PRECISIONS,
     RESIZE_MODES,
     CacheRequest,
@@ -84,11 +85,20 @@ class SessionInfo:
     idle_timeout_s: float
     admission_wait_s: float
     precision: str
+    cache: CacheRequest | None = None  # the settings in effect, defaults filled in (None: the server did not say)
     proto: Any = field(repr=False, default=None)
 
     @classmethod
     def from_proto(cls, m: pb.SessionAccepted) -> SessionInfo:
         prec = PRECISIONS.label(m.precision) if m.precision else "float32"
+        cache = None
+        # servers report the CacheSettings in effect with every field set; a policy newer than these
+        # stubs is left unreported rather than failing the session
+        if m.HasField("cache") and m.cache.policy and POLICIES.known(m.cache.policy):
+            c = m.cache
+            cache = CacheRequest(policy=POLICIES.name(c.policy), max_tokens=c.max_tokens, pool_size=c.pool_size,
+                                 kv_bits=c.kv_bits, group_size=c.group_size, quantize_camera=c.quantize_camera,
+                                 max_frames=c.max_frames)
         return cls(
             session_id=m.session_id,
             granted_budget_bytes=int(m.granted_budget_bytes),
@@ -100,6 +110,7 @@ class SessionInfo:
             idle_timeout_s=m.idle_timeout_ms / 1000.0,
             admission_wait_s=m.admission_wait_ms / 1000.0,
             precision=prec,
+            cache=cache,
             proto=m,
         )
 

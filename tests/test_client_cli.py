@@ -26,6 +26,25 @@ from conftest import EXAMPLE_BUILDING, TINY
         (["bench-client", "--server", "127.0.0.1:1", "--timeout", "0"], "--timeout must be > 0"),
         (["bench-client", "--frame-size", "big", "--server", "127.0.0.1:1"], "--frame-size"),
         (["bench-client", "--sessions", "0", "--server", "127.0.0.1:1"], "--sessions"),
+        # unwritable output paths: refused before connecting (the server address leads nowhere)
+        (["stream", str(EXAMPLE_BUILDING), "--out", "/proc/nope", "--server", "127.0.0.1:1", "--retries", "1"],
+         "--out /proc/nope: cannot create the folder"),
+        (["stream", str(EXAMPLE_BUILDING), "--out", "/dev/null/x", "--server", "127.0.0.1:1", "--retries", "1"],
+         "--out /dev/null/x: cannot create the folder: Not a directory"),
+        (["bench-client", "--server", "127.0.0.1:1", "--retries", "1", "--json", "/nonexistent/x.json"],
+         "--json /nonexistent/x.json: no such folder"),
+        (["bench-client", "--server", "127.0.0.1:1", "--retries", "1", "--json", "/"], "--json / is a folder"),
+        # nonsense values name their flag
+        (["stream", str(EXAMPLE_BUILDING), "--out", "{out}", "--progress-every", "0"], "--progress-every must be > 0"),
+        (["stream", str(EXAMPLE_BUILDING), "--out", "{out}", "--progress-every", "-1"], "--progress-every must be > 0"),
+        (["stream", str(EXAMPLE_BUILDING), "--out", "{out}", "--conf-threshold", "-1"], "--conf-threshold must be >= 0"),
+        (["stream", str(EXAMPLE_BUILDING), "--out", "{out}", "--conf-threshold", "nan"], "--conf-threshold must be >= 0"),
+        (["stream", str(EXAMPLE_BUILDING), "--out", "{out}", "--cache-frames", "-1"], "--cache-frames must be >= 0"),
+        (["stream", str(EXAMPLE_BUILDING), "--out", "{out}", "--max-frames", "0"], "--max-frames must be >= 1"),
+        (["stream", str(EXAMPLE_BUILDING), "--out", "{out}", "--cache", "full", "--cache-frames", "0"],
+         "--cache-frames 0 means no limit"),
+        (["bench-client", "--server", "127.0.0.1:1", "--stagger", "-1"], "--stagger must be >= 0"),
+        (["bench-client", "--server", "127.0.0.1:1", "--frame-size", "0x5"], "--frame-size needs positive sides"),
     ],
 )
 def test_bad_arguments_give_one_line(args, message, tmp_path, capsys):
@@ -51,3 +70,56 @@ def test_existing_rosbag_folder_is_refused(tmp_path, capsys):
     (tmp_path / "bag").mkdir()
     assert cli(["stream", str(TINY / "inputs.npz"), "--out", str(tmp_path / "o"), "--rosbag", str(tmp_path / "bag")]) == 2
     assert "exists" in capsys.readouterr().err
+
+
+def test_info_refuses_a_frame_size_without_positive_sides(capsys):
+    from xstreamvggt_client.cli import main as client_cli
+
+    assert client_cli(["info", "--server", "127.0.0.1:1", "--frame-size", "0x5"]) == 2
+    err = capsys.readouterr().err
+    assert "--frame-size needs positive sides" in err and len(err.strip().splitlines()) == 1
+
+
+def test_out_is_checked_before_anything_is_written_or_sent(tmp_path, capsys):
+    """A read-only --out fails at once with one line naming it (not after streaming every frame)."""
+    import os
+
+    if os.geteuid() == 0:
+        pytest.skip("root writes into read-only folders")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        assert cli(["stream", str(EXAMPLE_BUILDING), "--out", str(locked), "--server", "127.0.0.1:1"]) == 2
+    finally:
+        locked.chmod(0o700)
+    assert "--out" in capsys.readouterr().err
+
+
+def test_cache_frames_defaults_to_the_source_count_where_a_full_cache_needs_it():
+    """--cache full takes the source's count; with no --cache the runner adds it only for a server whose
+    default is full (GetServerInfo); --cache-frames is sent as given, 0 = no limit."""
+    from types import SimpleNamespace
+
+    from xstreamvggt_client.cli import build_parser, session_config
+    from xstreamvggt_client.runner import with_frame_count, with_server_defaults
+    from xstreamvggt_client.v1 import reconstruction_pb2 as pb
+
+    def config(*flags: str, count: int | None = 9):
+        args = build_parser().parse_args(["stream", "src", "--out", "o", *flags])
+        return session_config(args, "folder", count, (70, 98))
+
+    assert config("--cache", "full").cache.max_frames == 9 and config().cache.max_frames == 0
+    assert config("--cache-frames", "4").cache.max_frames == 4 and config("--cache-frames", "0").cache.max_frames == 0
+
+    def server(policy):
+        limits = pb.Limits(default_cache=pb.CacheSettings(policy=policy), default_target_size=70)
+        return SimpleNamespace(server_info=lambda timeout: pb.ServerInfo(limits=limits))
+
+    full, bounded = server(pb.CACHE_POLICY_FULL), server(pb.CACHE_POLICY_XSTREAM)
+    assert with_frame_count(full, config(), 9).cache.max_frames == 9
+    assert with_server_defaults(full, config(), frame_count=9).cache.max_frames == 9
+    assert with_frame_count(bounded, config(), 9).cache.max_frames == 0  # nothing sent that nothing needs
+    assert with_frame_count(full, config("--cache", "sliding"), 9).cache.max_frames == 0
+    assert with_frame_count(full, config(), None).cache.max_frames == 0  # a video: unknown
+    assert with_frame_count(None, config("--cache-frames", "4"), 9).cache.max_frames == 4  # no GetServerInfo

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from xstreamvggt_client.extras import install_hint
 from xstreamvggt_client.sinks.pointcloud import PointSet, voxel_downsample
 from xstreamvggt_client.sinks.robotics import (
     CAMERA_FRAME,
@@ -64,7 +65,7 @@ class FoxgloveSink:
             import foxglove
             from foxglove import channels
         except ImportError as e:
-            raise RuntimeError("--foxglove needs the Foxglove SDK: pip install 'xstreamvggt-client[foxglove]'") from e
+            raise RuntimeError(f"--foxglove needs the Foxglove SDK: {install_hint('foxglove')}") from e
         if address is None and mcap_path is None:
             raise ValueError("FoxgloveSink needs an address or an MCAP path")
         self._fg = foxglove

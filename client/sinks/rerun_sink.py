@@ -1,4 +1,4 @@
-"""Live 3D view / recording with Rerun (optional extra `rerun`: `pip install 'xstreamvggt-client[rerun]'`).
+"""Live 3D view / recording with Rerun (optional extra `rerun`, see `xstreamvggt_client.extras.install_hint`).
 
 Entity layout (timeline `frame` = frame index, `capture_time` = the frame's timestamp):
   world                      first camera's frame, OpenCV axes (RDF: x right, y down, z forward)
@@ -17,6 +17,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
+from xstreamvggt_client.extras import install_hint
 from xstreamvggt_client.sinks.camera import camera_to_world
 
 DEFAULT_VIEWER_PORT = 9876  # the port a spawned Rerun viewer listens on
@@ -55,7 +56,7 @@ class RerunSink:
         try:
             import rerun as rr
         except ImportError as e:
-            raise RuntimeError("--rerun needs the rerun SDK: pip install 'xstreamvggt-client[rerun]'") from e
+            raise RuntimeError(f"--rerun needs the rerun SDK: {install_hint('rerun')}") from e
         self._rr = rr
         self.rec = rr.RecordingStream(application_id)
         self.saved_to: Path | None = None

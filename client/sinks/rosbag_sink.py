@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from xstreamvggt_client.extras import install_hint
 from xstreamvggt_client.sinks.robotics import (
     CAMERA_FRAME,
     TOPIC_CAMERA_INFO,
@@ -40,7 +41,7 @@ class RosbagSink:
             from rosbags.rosbag2 import StoragePlugin, Writer
             from rosbags.typesys import Stores, get_typestore
         except ImportError as e:
-            raise RuntimeError("--rosbag needs the rosbags package: pip install 'xstreamvggt-client[ros]'") from e
+            raise RuntimeError(f"--rosbag needs the rosbags package: {install_hint('ros')}") from e
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f"{self.path} exists: rosbag2 writes a new directory")
