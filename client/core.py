@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import OrderedDict
@@ -42,6 +43,8 @@ from xstreamvggt_client.wire import (
     frame_message,
     frame_size_of,
 )
+
+log = logging.getLogger("xstreamvggt_client")
 
 
 class ClientBase:
@@ -163,10 +166,15 @@ class SessionCore:
         return code in RESUMABLE
 
     def _reconnect_delay(self, error: grpc.RpcError | None, attempt: int) -> float | None:
-        """Seconds before reconnect `attempt` (0-based), None to give up (policy or deadline)."""
+        """Seconds before reconnect `attempt` (0-based), None to give up (policy or deadline). Each wait
+        is a warning on the `xstreamvggt_client` logger: without it a reconnecting session is silent."""
         delay = resume_delay(error, self.resume_policy, attempt)
         if delay is None or (self._deadline is not None and time.monotonic() + delay > self._deadline):
             return None
+        why = f"{error.code().name}: {error.details()}" if isinstance(error, grpc.Call) else "the stream broke"
+        log.warning("session %s: %s; reconnecting in %.1f s (attempt %d of %d)",
+                    self.info.session_id if self.info else "?", why, delay, attempt + 1,
+                    self.resume_policy.max_attempts)
         return delay
 
     def _wait_for_window(self, finished) -> None:

@@ -56,18 +56,25 @@ def assert_bit_identical(got, ref) -> None:
 
 
 @pytest.mark.parametrize("cut_after", [(3,), (2, 9, 14)])
-def test_sync_sdk_resumes_after_cuts_bit_identically(server, uninterrupted, cut_after):
+def test_sync_sdk_resumes_after_cuts_bit_identically(server, uninterrupted, cut_after, caplog):
+    import logging
+
     proxy = TcpProxy(server.port)
     try:
         sessions: list = []
         results = []
-        with XStreamClient(proxy.target, resume=FAST) as client:
+        with caplog.at_level(logging.WARNING, logger="xstreamvggt_client"), \
+                XStreamClient(proxy.target, resume=FAST) as client:
             for r in client.stream(frames(), config(), session_out=sessions):
                 results.append(r)
                 if len(results) in cut_after:
                     proxy.cut()
         s = sessions[0]
         assert s.stats.reconnects >= len(cut_after)  # every cut was resumed, none started over
+        # each wait before a reconnect is a warning naming the session (a reconnecting session is not silent)
+        waits = [r.getMessage() for r in caplog.records if "reconnecting in" in r.getMessage()]
+        assert len(waits) >= len(cut_after), waits
+        assert all(w.startswith(f"session {s.info.session_id}: ") and "(attempt 1 of" in waits[0] for w in waits)
         assert proxy.accepted >= 1 + len(cut_after)
         assert [r.frame_index for r in results] == list(range(N))
         assert [r.sequence_number for r in results] == list(range(N))
