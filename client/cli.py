@@ -185,8 +185,6 @@ def run_stream(args: argparse.Namespace) -> int:
     from xstreamvggt_client.sources import SourceError, open_source
 
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CLIError(f"--out {out} exists and is not a folder")
     if args.rosbag and Path(args.rosbag).exists():
         raise CLIError(f"--rosbag {args.rosbag} exists; rosbag2 writes a new folder")
     if args.max_frames is not None and args.max_frames < 1:

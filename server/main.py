@@ -353,9 +353,10 @@ class XsvServer:
                 use_compile_cache(self.cfg.compile_cache_dir)
             except ValueError as e:  # one the start-up check could not see: the flag named, as there
                 raise ValueError(f"--compile-cache-dir: {e}") from None
+        hw = self._default_hw()
         # the warm-up is long and otherwise silent (minutes for the 1B model on a GPU, more on a CPU)
-        event("compile_warmup_started", batch_sizes=list(self.cfg.warm_batch_sizes), frame_hw=list(self._default_hw()))
-        event("compile_warmup", **warm_up_server(self.model, self.cfg.default_cache, self._default_hw(),
+        event("compile_warmup_started", batch_sizes=list(self.cfg.warm_batch_sizes), frame_hw=list(hw))
+        event("compile_warmup", **warm_up_server(self.model, self.cfg.default_cache, hw,
                                                  self.cfg.warm_batch_sizes,
                                                  max_slot_bytes=self.graph_slot_bytes or None))
 
@@ -460,7 +461,7 @@ class XsvServer:
               session_limit=self.admission.session_limit, measured_fps=round(self.measured_fps, 2),
               tls=bool(cfg.tls), mtls=bool(cfg.tls and cfg.tls.client_ca), auth=bool(cfg.auth_token),
               batching=cfg.batching, default_budget_bytes=default_budget,
-              default_sessions_fit=self.admission.sessions_fit(default_budget) if default_budget else None)
+              default_sessions_fit=self.admission.sessions_fit(default_budget))
         self._warn_if_exposed()
         self._warn_if_host_memory_short()
         return self
@@ -495,23 +496,19 @@ class XsvServer:
         """One warning where the plan's host part (all of it on a CPU device; the decode pool with CUDA) exceeds
         the machine's memory (`host_memory_bytes`): admission then no longer keeps the process within it."""
         host = host_memory_bytes()
-        planned = self.device_bytes if self.device.type != "cuda" else self.decode_pool.reservation.total_bytes
+        on_host = self.device.type != "cuda"
+        planned = self.device_bytes if on_host else self.decode_pool.reservation.total_bytes
         if host is None or planned <= host:
             return
-        what = "the weights, batch workspace, decode pool and sessions" if self.device.type != "cuda" else \
-            "the decode pool"
+        what = "the weights, batch workspace, decode pool and sessions" if on_host else "the decode pool"
         event("host_memory_short", level=logging.WARNING, planned_bytes=planned, host_bytes=host,
               warning=f"{what} may take {planned} bytes of host memory, more than the {host} this machine has: "
                       f"lower --capacity-bytes, or --max-frame-pixels / --decode-threads, or the host may run out "
                       f"of memory under load")
 
-    def _default_budget(self) -> int | None:
-        """The reservation of a default session at the slot size (None if it cannot be sized)."""
-        try:
-            return self.sizer.reservation(self.cfg.default_cache, slot_size(self.cfg),
-                                          self.cfg.max_full_frames).total_bytes
-        except ValueError:
-            return None
+    def _default_budget(self) -> int:
+        """The reservation of a default session at the slot size (`check_default_session` made sure it sizes)."""
+        return self.sizer.reservation(self.cfg.default_cache, slot_size(self.cfg), self.cfg.max_full_frames).total_bytes
 
     def _reap(self) -> None:
         period = min(1.0, max(0.05, self.cfg.idle_timeout_s / 4)) if self.cfg.idle_timeout_s else 1.0

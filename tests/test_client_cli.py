@@ -27,6 +27,8 @@ from conftest import EXAMPLE_BUILDING, TINY
         (["bench-client", "--frame-size", "big", "--server", "127.0.0.1:1"], "--frame-size"),
         (["bench-client", "--sessions", "0", "--server", "127.0.0.1:1"], "--sessions"),
         # unwritable output paths: refused before connecting (the server address leads nowhere)
+        (["stream", str(EXAMPLE_BUILDING), "--out", __file__, "--server", "127.0.0.1:1", "--retries", "1"],
+         f"--out {__file__} exists and is not a folder"),
         (["stream", str(EXAMPLE_BUILDING), "--out", "/proc/nope", "--server", "127.0.0.1:1", "--retries", "1"],
          "--out /proc/nope: cannot create the folder"),
         (["stream", str(EXAMPLE_BUILDING), "--out", "/dev/null/x", "--server", "127.0.0.1:1", "--retries", "1"],
