@@ -181,6 +181,62 @@ def test_offline_hub_download_gives_one_clear_message(tmp_path):
     assert "--checkpoint" in msg and str(tmp_path / "hf") in msg
 
 
+_NO_DNS = ("import socket\n"
+           "def _no_dns(*a, **k):\n    raise socket.gaierror(-2, 'Name or service not known')\n"
+           "socket.getaddrinfo = _no_dns\n")
+
+
+@pytest.mark.slow
+def test_unresolvable_hub_uses_the_cache_without_retries(tmp_path):
+    """Offline (the hub's host name does not resolve), a cached checkpoint loads and a missing one fails
+    with our message, both at once: none of huggingface_hub's ~25 s of retries first."""
+    snapshot = tmp_path / "hf" / "hub" / "models--lch01--StreamVGGT" / "snapshots" / "0123abc"
+    snapshot.mkdir(parents=True)
+    (snapshot / "checkpoints.pth").write_bytes(b"cached")
+    (tmp_path / "hf" / "hub" / "models--lch01--StreamVGGT" / "refs").mkdir()
+    (tmp_path / "hf" / "hub" / "models--lch01--StreamVGGT" / "refs" / "main").write_text("0123abc")
+    env = {k: v for k, v in os.environ.items() if k.lower() not in ("https_proxy", "http_proxy", "all_proxy")}
+    env.update(HF_HOME=str(tmp_path / "hf"))
+    env.pop("HF_HUB_OFFLINE", None)
+    code = _NO_DNS + ("from xstreamvggt.weights import resolve_checkpoint\n"
+                      "print(resolve_checkpoint('lch01/StreamVGGT'))\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == str(snapshot / "checkpoints.pth")
+    assert "Retrying" not in out.stderr and "thrown while requesting" not in out.stderr, out.stderr
+
+    env.update(HF_HOME=str(tmp_path / "empty"))  # not cached: our one message, at once
+    code = _NO_DNS + ("from xstreamvggt.weights import resolve_checkpoint, WeightsError\n"
+                      "try:\n    resolve_checkpoint('lch01/StreamVGGT')\n"
+                      "except WeightsError as e:\n    print('ERR', e)\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("ERR cannot download checkpoints.pth") and out.stdout.count("\n") == 1, out.stdout
+    assert "Retrying" not in out.stderr and "thrown while requesting" not in out.stderr, out.stderr
+
+
+def test_hub_resolves_is_false_only_without_a_name_and_without_a_proxy(monkeypatch):
+    import socket
+
+    from xstreamvggt.weights import hub_resolves
+
+    for v in ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY", "all_proxy"):
+        monkeypatch.delenv(v, raising=False)
+    asked = []
+
+    def no_dns(host, *args, **kwargs):
+        asked.append(host)
+        raise socket.gaierror(-2, "Name or service not known")
+
+    monkeypatch.setattr(socket, "getaddrinfo", no_dns)
+    assert not hub_resolves("https://huggingface.co") and asked == ["huggingface.co"]
+    monkeypatch.setenv("HTTPS_PROXY", "http://proxy.internal:3128")  # the proxy resolves it, not this host
+    assert hub_resolves("https://huggingface.co") and asked == ["huggingface.co"]
+    monkeypatch.delenv("HTTPS_PROXY")
+    monkeypatch.setattr(socket, "getaddrinfo", lambda *a, **k: [(socket.AF_INET, socket.SOCK_STREAM, 6, "", ("10.0.0.1", 443))])
+    assert hub_resolves("https://hf-mirror.internal")
+
+
 def test_params_on_meta_keeps_buffers_real_for_assign_loading():
     """How load_model avoids a second 5 GB copy: parameters on meta, buffers (ImageNet mean/std) real."""
     model = build_model(ModelConfig.preset("streamvggt-1b"), meta="params")

@@ -12,10 +12,12 @@ import logging
 import os
 import pickle
 import re
+import socket
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlparse
 
 import torch
 from torch import Tensor
@@ -114,8 +116,14 @@ def download_from_hub(spec: str) -> Path:
     )
 
     url = f"https://huggingface.co/{repo_id}/resolve/main/{filename}"
+    # Without a route to the hub, huggingface_hub retries for about 25 s before it falls back to its cache
+    # (or fails): a host name that does not resolve skips straight to the cache, or to our message.
+    local_only = not hub_resolves(hf_constants.ENDPOINT)
+    if local_only:
+        log.info("%s does not resolve: looking for %s in the local Hugging Face cache only",
+                 urlparse(hf_constants.ENDPOINT).hostname, filename)
     try:
-        return Path(hf_hub_download(repo_id=repo_id, filename=filename))
+        return Path(hf_hub_download(repo_id=repo_id, filename=filename, local_files_only=local_only))
     except (RepositoryNotFoundError, EntryNotFoundError) as e:
         if isinstance(e, LocalEntryNotFoundError):
             raise _offline_error(repo_id, filename, url, hf_constants.HF_HUB_CACHE) from None
@@ -124,6 +132,23 @@ def download_from_hub(spec: str) -> Path:
         if isinstance(e, HfHubHTTPError) and getattr(getattr(e, "response", None), "status_code", None) in (401, 403):
             raise WeightsError(f"access to {repo_id} denied; log in with `hf auth login` ({e})") from None
         raise _offline_error(repo_id, filename, url, hf_constants.HF_HUB_CACHE) from None
+
+
+_PROXY_VARIABLES = ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY", "all_proxy")
+
+
+def hub_resolves(endpoint: str) -> bool:
+    """Whether the hub endpoint's host name resolves here (True behind a proxy: the proxy resolves it)."""
+    if any(os.environ.get(v) for v in _PROXY_VARIABLES):
+        return True
+    host = urlparse(endpoint).hostname
+    if not host:
+        return True  # not ours to judge: huggingface_hub reports a bad endpoint itself
+    try:
+        socket.getaddrinfo(host, 443, type=socket.SOCK_STREAM)
+    except OSError:
+        return False
+    return True
 
 
 def _offline_error(repo_id: str, filename: str, url: str, cache_dir: str) -> WeightsError:
