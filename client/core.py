@@ -289,6 +289,9 @@ class SessionCore:
         if code == grpc.StatusCode.OK:
             return None
         if code == grpc.StatusCode.UNAVAILABLE and self.end is not None and self.end.reason == "drain":
+            if self.end.resumable and self.resumable:  # saved, but the reconnects found no replica to take it
+                return SessionDrained(f"server drained: {self.end.message}; no server resumed it within "
+                                      f"{self.resume_policy.max_attempts} reconnect attempts", code)
             return SessionDrained(f"server drained: {self.end.message}", code)
         if self.end is not None and self.end.reason == "idle_timeout":  # the server's, not our deadline
             return SessionEnded(f"{code.name if code else 'ERROR'} (streaming): the server ended the idle "

@@ -390,7 +390,8 @@ class ServerSession:
                 except Exception:  # a store that fails must not keep the session from ending
                     log.exception("saving session %s to the snapshot store failed", self.id)
             self._end_locked(pb.END_REASON_DRAIN, grpc.StatusCode.UNAVAILABLE,
-                             "the server is shutting down; the session was saved: resume it with its token"
+                             "the server is shutting down; the session was saved to the snapshot store: a reconnect "
+                             "with its resume token to any replica sharing the store continues it"
                              if saved else "the server is shutting down; reconnect to continue", resumable=saved)
 
     # ---- worker side ----

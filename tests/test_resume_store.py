@@ -69,6 +69,36 @@ def test_drained_session_resumes_on_another_replica_bit_identically(model, tmp_p
             proxy.close()
 
 
+def test_saved_drain_that_no_replica_takes_says_the_reconnects_ran_out(model, tmp_path):
+    """A drained session saved to the store, with no replica left to resume it: the SDK's SessionDrained
+    says its reconnects ran out (not only the server's "reconnect with its resume token", already tried)."""
+    from xstreamvggt_client import SessionDrained
+
+    store = f"file://{tmp_path / 'store'}"
+    policy = ResumePolicy(max_attempts=2, backoff=RetryPolicy(initial_backoff_s=0.05, max_backoff_s=0.1))
+    with running_server(model, resume_window_s=30.0, snapshot_store=store) as a:
+        proxy = TcpProxy(a.port)
+        drainer = None
+        try:
+            results = []
+            with XStreamClient(proxy.target, resume=policy) as client:
+                with pytest.raises(SessionDrained) as info:
+                    for r in client.stream(frames(), config()):
+                        results.append(r)
+                        if len(results) == 3:
+                            drainer = threading.Thread(target=a.drain, args=(10.0,))
+                            drainer.start()
+                            drainer.join(15)  # gone: every reconnect is refused at the proxy's far side
+            msg = str(info.value)
+            assert "saved to the snapshot store" in msg and "no server resumed it within 2 reconnect attempts" in msg
+            assert [r.sequence_number for r in results] == list(range(len(results))) and len(results) >= 3
+            assert list((tmp_path / "store").glob("*.xsvsession"))  # still there for a replica to take
+        finally:
+            if drainer is not None:
+                drainer.join(15)
+            proxy.close()
+
+
 def test_file_store_entries_expire_and_are_taken_once(tmp_path):
     import time
 
