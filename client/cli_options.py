@@ -150,13 +150,17 @@ def size_from_args(args: argparse.Namespace, flag: str = "--size") -> int:
 
 def bearer_token(token: str | None, token_file: str | None, file_flag: str) -> str | None:
     """The bearer token given inline or read from `token_file` (which wins); CLIError naming
-    `file_flag` when the file cannot be read."""
+    `file_flag` when the file cannot be read or holds no token (an empty file must not mean "no auth":
+    a Secret mounted before it was filled looks like that)."""
     if not token_file:
         return token
     try:
-        return Path(token_file).read_text().strip()
-    except OSError as e:
+        text = Path(token_file).read_text().strip()
+    except (OSError, UnicodeDecodeError) as e:
         raise CLIError(f"cannot read {file_flag}: {e}") from None
+    if not text:
+        raise CLIError(f"{file_flag} {token_file} is empty: it must hold the bearer token")
+    return text
 
 
 # ---------------------------------------------------------------- output paths

@@ -6,6 +6,7 @@ variables; the rest of the server reads only this object.
 
 from __future__ import annotations
 
+import ssl
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -46,9 +47,27 @@ class TLSConfig:
     client_ca: Path | None = None
 
     def validate(self) -> None:
-        for p in (self.cert, self.key, self.client_ca):
+        """ValueError naming the flag of a missing or unreadable file, a certificate or key that is not
+        PEM, or a key that does not belong to the certificate (grpcio would only fail to bind the port)."""
+        for flag, p in (("--tls-cert", self.cert), ("--tls-key", self.key), ("--tls-client-ca", self.client_ca)):
             if p is not None and not Path(p).is_file():
-                raise ValueError(f"TLS file not found: {p}")
+                raise ValueError(f"{flag}: TLS file not found: {p}")
+        ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        try:
+            ctx.load_cert_chain(self.cert, self.key)
+        except (ssl.SSLError, OSError) as e:
+            raise ValueError(f"--tls-cert {self.cert} / --tls-key {self.key}: not a PEM certificate and the "
+                             f"private key that belongs to it ({_ssl_reason(e)})") from None
+        if self.client_ca is not None:
+            try:
+                ctx.load_verify_locations(cafile=str(self.client_ca))
+            except (ssl.SSLError, OSError) as e:
+                raise ValueError(f"--tls-client-ca {self.client_ca}: not a PEM CA bundle ({_ssl_reason(e)})") from None
+
+
+def _ssl_reason(e: OSError) -> str:
+    """OpenSSL's short reason (e.g. KEY_VALUES_MISMATCH), or the OS error's."""
+    return getattr(e, "reason", None) or e.strerror or str(e)
 
 
 @dataclass(frozen=True)

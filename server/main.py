@@ -9,12 +9,14 @@
 
 from __future__ import annotations
 
+import errno
 import gc
 import ipaddress
 import logging
 import math
 import os
 import signal
+import socket
 import threading
 import time
 from concurrent import futures
@@ -440,8 +442,10 @@ class XsvServer:
             except OSError as e:
                 if self.health_server is not None:  # started above: it would answer for a server that is not
                     self.health_server.stop(0)
-                raise OSError(f"--metrics-port: cannot bind {cfg.metrics_host}:{cfg.metrics_port} "
-                              f"({e.strerror or e})") from None
+                # the host is not this machine's (or no address at all), else the port is taken
+                bad_host = isinstance(e, socket.gaierror) or e.errno == errno.EADDRNOTAVAIL
+                raise OSError(f"{'--metrics-host' if bad_host else '--metrics-port'}: cannot bind "
+                              f"{cfg.metrics_host}:{cfg.metrics_port} ({e.strerror or e})") from None
         self.worker.start()
         self._reaper.start()
         server.start()
@@ -540,8 +544,8 @@ class XsvServer:
             from grpc import StatusCode
 
             s.end(pb.END_REASON_DRAIN, StatusCode.UNAVAILABLE, "drain grace period expired")
+        event("drain_end", sessions_forced=len(left))  # before stop's "server_stop": the drain ends first
         self.stop(max(0.5, deadline - time.monotonic()))
-        event("drain_end", sessions_forced=len(left))
         self._finished.set()
 
     def stop(self, grace_s: float = 0.5) -> None:

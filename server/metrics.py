@@ -156,6 +156,12 @@ class Metrics:
         self.snapshot_latency = Histogram(
             p + "snapshot_seconds", "Time to snapshot one session and write it to the store.",
             buckets=LATENCY_BUCKETS, registry=r)
+        self.snapshot_store_errors = Counter(
+            p + "snapshot_store_errors", "Snapshot-store operations that failed (the store unreachable), by "
+            "operation: save (a drain could not save a session) or restore (a resume could not look one up).",
+            ["operation"], registry=r)
+        for operation in ("save", "restore"):
+            self.snapshot_store_errors.labels(operation=operation)
         self._compiled_passes = _CompiledStepPasses()
         r.register(self._compiled_passes)
         r.register(_DeprecatedGaugeAliases({"xstreamvggt_cache_bytes_reserved": self.cache_reserved_bytes,

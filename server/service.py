@@ -208,6 +208,11 @@ def accepted_message(service: ReconstructionService, session: ServerSession, wai
         frames_processed=session.counters.processed))
 
 
+def _short_error(error: Exception) -> str:
+    """One line for a log field or a status message: the exception's type and message."""
+    return f"{type(error).__name__}: {error}".splitlines()[0][:300]
+
+
 def refused_resume(code: grpc.StatusCode, message: str, retry_after_s: float | None = None) -> OpenFailed:
     return OpenFailed(rich_status(code, message, retry_after_s))
 
@@ -233,6 +238,13 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         from .store import open_store
 
         self.store = open_store(cfg.snapshot_store) if cfg.snapshot_store else None
+        if self.store is not None:
+            try:
+                self.store.ping()
+            except Exception as e:  # serve on: the store is needed only by drains and by resumes from it
+                event("snapshot_store_unreachable", level=logging.WARNING, store=self.store.url.split("://")[0],
+                      error=_short_error(e), effect="drains cannot save sessions and saved sessions cannot be "
+                      "restored until it answers; the server serves meanwhile")
         self._unopened = 0  # streams waiting for their SessionOpen (each holds a handler thread)
         self._unopened_lock = threading.Lock()
         self.model_info = pb.ModelInfo(
@@ -382,7 +394,13 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                 self.metrics.session_resumes.labels(outcome="busy").inc()
                 raise refused_resume(grpc.StatusCode.UNAVAILABLE, "the server is draining; resume elsewhere",
                                      self.cfg.retry_after_s)
-            saved = self.store.take(resume.token_hash(req.resume_token))
+            try:
+                saved = self.store.take(resume.token_hash(req.resume_token))
+            except Exception as e:  # Redis down: the client retries (UNAVAILABLE) while its session stays saved
+                self._store_error("restore", None, e)
+                raise refused_resume(grpc.StatusCode.UNAVAILABLE, "the snapshot store is unreachable, so the "
+                                     f"saved session cannot be looked up ({_short_error(e)}); retry",
+                                     self.cfg.retry_after_s) from None
             if saved is not None:
                 return self._resume_saved(req, resume.SavedSession.decode(saved), context)
         if session is None or session.resume is None:
@@ -440,12 +458,23 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             session.id, session.open_request, session.counters.received, session.counters.processed,
             session.counters.dropped, session.last_sequence, session.last_result, ticket.identity, ticket.window_s,
             session.stream.snapshot()).encode()
-        store.put(ticket.token_hash, record, ticket.window_s)
+        try:
+            store.put(ticket.token_hash, record, ticket.window_s)
+        except Exception as e:  # the session then ends as an unsaved drain ("reconnect to continue")
+            self._store_error("save", session.id, e)
+            return False
         self.metrics.snapshot_bytes.inc(len(record))
         self.metrics.snapshot_latency.observe(time.monotonic() - t0)
         event("session_saved", session_id=session.id, bytes=len(record), store=store.url.split("://")[0],
               seconds=round(time.monotonic() - t0, 3))
         return True
+
+    def _store_error(self, operation: str, session_id: str | None, error: Exception) -> None:
+        """Count and log one failed save or restore (operators alert on the counter)."""
+        assert self.store is not None
+        self.metrics.snapshot_store_errors.labels(operation=operation).inc()
+        event("snapshot_store_error", level=logging.ERROR, operation=operation, session_id=session_id,
+              store=self.store.url.split("://")[0], error=_short_error(error))
 
     def _resume_saved(self, req: pb.SessionOpen, saved: resume.SavedSession,
                       context: grpc.ServicerContext) -> OpenedSession:

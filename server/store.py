@@ -21,8 +21,16 @@ from urllib.parse import unquote, urlparse
 _EXPIRY = struct.Struct("<d")  # file store: unix time the entry expires, then the data
 
 
+# Seconds a Redis connect or command may take: a drain saves its sessions one after the other within its grace
+# period, and a resume waits for its lookup.
+REDIS_TIMEOUT_S = 5.0
+
+
 class SnapshotStore(Protocol):
     url: str
+
+    def ping(self) -> None:
+        """Raise if the store cannot be reached now (the server starts anyway, and says so)."""
 
     def put(self, key: str, data: bytes, ttl_s: float) -> None:
         """Store `data` under `key` for `ttl_s` seconds (replacing any earlier value)."""
@@ -36,7 +44,14 @@ class FileStore:
 
     def __init__(self, directory: Path, url: str) -> None:
         self.dir, self.url = directory, url
-        self.dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ValueError(f"--snapshot-store {url}: cannot create the folder {directory}: "
+                             f"{e.strerror or e}") from None
+
+    def ping(self) -> None:
+        """Nothing to reach: the folder exists (made at start)."""
 
     def _path(self, key: str) -> Path:
         if not key.isalnum():
@@ -65,11 +80,16 @@ class FileStore:
 
 
 class RedisStore:
+    """Redis, through a client that connects on its first command and reconnects after a failure: a
+    Redis down at start or in between costs the saves and restores tried meanwhile, not the server."""
+
     def __init__(self, url: str) -> None:
         import redis  # optional dependency (the `redis` extra)
 
         self.url = url
-        self._r = redis.Redis.from_url(url)
+        self._r = redis.Redis.from_url(url, socket_connect_timeout=REDIS_TIMEOUT_S, socket_timeout=REDIS_TIMEOUT_S)
+
+    def ping(self) -> None:
         self._r.ping()
 
     def put(self, key: str, data: bytes, ttl_s: float) -> None:
@@ -81,7 +101,8 @@ class RedisStore:
 
 
 def open_store(url: str) -> SnapshotStore:
-    """The store for `url` (file:///dir or redis://...); ValueError naming what is wrong."""
+    """The store for `url` (file:///dir or redis://...); ValueError naming what is wrong with the URL (a
+    Redis that does not answer is not: `ping` says that, and the server starts without it)."""
     parsed = urlparse(url)
     if parsed.scheme == "file":
         if parsed.netloc not in ("", "localhost"):
@@ -92,6 +113,6 @@ def open_store(url: str) -> SnapshotStore:
             return RedisStore(url)
         except ImportError:
             raise ValueError("--snapshot-store redis://... needs the `redis` package (pip install redis)") from None
-        except Exception as e:  # connection refused, bad URL
-            raise ValueError(f"--snapshot-store {url}: cannot reach Redis: {e}") from None
+        except ValueError as e:  # a URL redis cannot parse
+            raise ValueError(f"--snapshot-store {url}: {e}") from None
     raise ValueError(f"--snapshot-store must be file:///dir or redis://host:port/db, got {url!r}")

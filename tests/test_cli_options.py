@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -258,6 +259,32 @@ def test_an_old_serve_variable_is_refused_naming_the_new_one(monkeypatch, capsys
     assert "XSV_CACHE_POLICY was renamed XSV_CACHE (as --cache-policy was renamed --cache)" in capsys.readouterr().err
 
 
+def test_a_misspelt_serve_variable_is_named_and_others_tools_variables_are_not(monkeypatch):
+    """XSV_MAX_SESION=3 in a manifest was ignored without a word; the client's and the benchmarks' XSV_*
+    names are not serve's, and are left alone."""
+    from xstreamvggt.cli import build_parser
+    from xstreamvggt.cli.serve import misspelt_env_names
+
+    args = build_parser().parse_args(["serve", "--random-model", "tiny"])
+    environ = {"XSV_MAX_SESION": "3", "XSV_METRICS_PROT": "9101", "XSV_TOKEN": "t", "XSV_SERVER": "h:1",
+               "XSV_BENCH_RESULTS": "/tmp", "XSV_MAX_SESSIONS": "4", "XSV_CACHE_POLICY": "full", "PATH": "/bin"}
+    assert misspelt_env_names(args._env_names, environ) == {"XSV_MAX_SESION": "XSV_MAX_SESSIONS",
+                                                            "XSV_METRICS_PROT": "XSV_METRICS_PORT"}
+    assert {"XSV_MAX_SESSIONS", "XSV_PORT", "XSV_ALLOW_FULL", "XSV_AUTH_TOKEN_FILE"} <= args._env_names
+
+
+def test_a_misspelt_serve_variable_is_a_warning_event_at_start(monkeypatch, capsys):
+    import xstreamvggt_server.main
+
+    monkeypatch.setenv("XSV_MAX_SESION", "3")
+    monkeypatch.setattr(xstreamvggt_server.main, "serve", lambda cfg: 0)  # the config and the warnings only
+    assert main(["serve", "--random-model", "tiny", "--port", "0", "--metrics-port", "off"]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().err.splitlines() if line.startswith("{")]
+    unknown = [e for e in lines if e.get("event") == "environment_variable_unknown"]
+    assert len(unknown) == 1 and unknown[0]["variable"] == "XSV_MAX_SESION"
+    assert unknown[0]["did_you_mean"] == "XSV_MAX_SESSIONS" and unknown[0]["level"] == "warning"
+
+
 def test_serve_help_shows_each_default_once(capsys):
     with pytest.raises(SystemExit):
         main(["serve", "--help"])
@@ -312,3 +339,41 @@ def test_unreadable_token_file_is_one_line_naming_the_flag(argv, flag, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"cannot read {flag}" in err[0]
+
+
+@pytest.mark.parametrize("contents", ["", "\n  \n"])
+@pytest.mark.parametrize("command, flag", [(["serve", "--random-model", "tiny"], "--auth-token-file"),
+                                           (["stream", str(TINY / "inputs.npz"), "--out", "/tmp/xsv-unused"],
+                                            "--token-file")])
+def test_empty_token_file_is_refused_not_taken_as_no_auth(command, flag, contents, tmp_path, capsys):
+    from xstreamvggt.cli import main
+
+    token = tmp_path / "token"
+    token.write_text(contents)
+    assert main([*command, flag, str(token)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{flag} {token} is empty" in err[0], err
+
+
+def test_bad_tls_files_are_named_before_the_port_is_bound(tmp_path, capsys):
+    """A key that is not the certificate's, a file that is not PEM, a CA bundle without a certificate: one
+    line naming the flags (grpcio's own failure only says the port cannot be bound)."""
+    from xstreamvggt.cli import main
+
+    from conftest import make_test_certificates
+
+    certs = make_test_certificates(tmp_path)
+    junk = tmp_path / "junk.pem"
+    junk.write_text("not PEM\n")
+    base = ["serve", "--random-model", "tiny", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0"]
+    cases = [
+        (["--tls-cert", certs / "server.pem", "--tls-key", certs / "client.key"], "KEY_VALUES_MISMATCH"),
+        (["--tls-cert", certs / "server.pem", "--tls-key", certs / "server.pem"], "--tls-key"),
+        (["--tls-cert", junk, "--tls-key", certs / "server.key"], "--tls-cert"),
+        (["--tls-cert", certs / "server.pem", "--tls-key", certs / "server.key", "--tls-client-ca", junk],
+         "--tls-client-ca"),
+    ]
+    for flags, named in cases:
+        assert main([*base, *map(str, flags)]) == 2, flags
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and named in err[0] and "cannot bind" not in err[0], err

@@ -159,8 +159,56 @@ def test_redis_store_entries_expire_and_are_taken_once(redis_url):
     st.put("old", b"x", ttl_s=0.05)
     time.sleep(0.2)
     assert st.take("old") is None
-    with pytest.raises(ValueError, match="cannot reach Redis"):
-        open_store("redis://127.0.0.1:1/0")
+    down = open_store("redis://127.0.0.1:1/0")  # a URL that parses: the server starts, and says Redis is down
+    with pytest.raises(Exception, match="(?i)connect"):
+        down.ping()
+    with pytest.raises(ValueError, match="snapshot-store"):
+        open_store("redis://127.0.0.1:notaport/0")
+
+
+def test_a_redis_that_does_not_answer_costs_resume_not_the_server(model, caplog):
+    """Redis down when the server starts and when it drains: the server starts (one warning), serves, a resume
+    that must look in the store gets UNAVAILABLE (retry) and a drain ends its session unsaved; each failure is
+    an event and a count of xstreamvggt_snapshot_store_errors_total (alerts.yml alerts on it)."""
+    import logging
+
+    import grpc
+
+    from xstreamvggt.v1 import reconstruction_pb2 as pb
+
+    from server_helpers import Requests, collect, open_msg, pixels_frame, stub_for
+
+    pytest.importorskip("redis")
+    with caplog.at_level(logging.INFO, logger="xstreamvggt.server"):
+        with running_server(model, resume_window_s=30.0, snapshot_store="redis://127.0.0.1:1/0") as srv:
+            stub, channel = stub_for(srv)
+            try:
+                with pytest.raises(grpc.RpcError) as refused:
+                    next(stub.Stream(iter([pb.ClientMessage(open=pb.SessionOpen(resume_token="0" * 48))])))
+                assert refused.value.code() == grpc.StatusCode.UNAVAILABLE
+                assert "snapshot store is unreachable" in refused.value.details()
+                assert srv.metrics.snapshot_store_errors.labels(operation="restore")._value.get() == 1
+
+                req = Requests()
+                call = stub.Stream(req)
+                req.put(open_msg(max_frames=6, resumable=True))
+                assert next(call).WhichOneof("kind") == "accepted"
+                req.put(pixels_frame(tiny_frames()[0], 0))
+                assert next(call).WhichOneof("kind") == "result"
+                srv.drain(10.0)
+                msgs, code = collect(call)
+                end = [m.status for m in msgs if m.WhichOneof("kind") == "status"]
+                assert code == grpc.StatusCode.UNAVAILABLE and end and not end[-1].resumable
+                assert "reconnect to continue" in end[-1].message
+                assert srv.metrics.snapshot_store_errors.labels(operation="save")._value.get() == 1
+            finally:
+                channel.close()
+    events = [r.fields for r in caplog.records if getattr(r, "fields", {}).get("event")]
+    names = [e["event"] for e in events]
+    assert names.count("snapshot_store_unreachable") == 1
+    errors = [e for e in events if e["event"] == "snapshot_store_error"]
+    assert [e["operation"] for e in errors] == ["restore", "save"] and all(e["store"] == "redis" for e in errors)
+    assert names.index("drain_end") < names.index("server_stop")  # the drain ends, then the server stops
 
 
 def test_drained_session_resumes_through_redis(model, redis_url):

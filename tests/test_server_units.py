@@ -400,7 +400,9 @@ def test_serve_command_reports_bad_setup_in_one_line(tmp_path, tiny_dir):
     cases += [(["--random-model", "tiny", "--host", "127.0.0.1", "--port", taken], f"--port: cannot bind 127.0.0.1:{taken}"),
               (["--random-model", "tiny", "--health-port", taken], "--health-port: cannot bind"),
               (["--random-model", "tiny", "--metrics-host", "127.0.0.1", "--metrics-port", taken],
-               f"--metrics-port: cannot bind 127.0.0.1:{taken}")]
+               f"--metrics-port: cannot bind 127.0.0.1:{taken}"),
+              (["--random-model", "tiny", "--metrics-host", "999.1.1.1", "--metrics-port", "0"],
+               "--metrics-host: cannot bind 999.1.1.1:0")]
     for args, text in cases:
         defaults = ["--port", "0"] * ("--port" not in args) + ["--metrics-port", "off"] * ("--metrics-port" not in args)
         out = subprocess.run([sys.executable, "-m", "xstreamvggt", "serve", *defaults, *args],

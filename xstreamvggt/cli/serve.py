@@ -7,8 +7,11 @@ underscores, e.g. `--metrics-port` <- `XSV_METRICS_PORT`); a flag on the command
 from __future__ import annotations
 
 import argparse
+import difflib
+import logging
 import os
 import re
+from collections.abc import Mapping
 
 from xstreamvggt.cli import RENAMED_FLAGS, CLIError
 from xstreamvggt.cli.options import (
@@ -81,19 +84,25 @@ class _Adder(ArgparseAdder):
     def __init__(self, parser: argparse.ArgumentParser) -> None:
         self.parser = parser
         self.env_errors: list[str] = []
+        self.env_names: set[str] = set()  # every XSV_* variable serve reads
 
     def __call__(self, group, flag: str, *, type=str, default=None, help: str = "", **kw) -> None:
         env = env_name(flag)
+        self.env_names.add(env)
         if env in os.environ:
             try:
                 default = type(os.environ[env])
-            except (argparse.ArgumentTypeError, ValueError) as e:
+            except argparse.ArgumentTypeError as e:
                 self.env_errors.append(f"{env}: {e}")
+            except ValueError as e:  # int() / float(): say what was expected, not Python's wording
+                kind = {int: "an integer", float: "a number"}.get(type)
+                self.env_errors.append(f"{env}={os.environ[env]!r}: not {kind}" if kind else f"{env}: {e}")
         shown = "" if default is None or default == () else f" (default: {default})"
         group.add_argument(flag, type=type, default=default, help=f"{help}{shown} [env {env}]", **kw)
 
     def switch(self, group, flag: str, *, default: bool | None, help: str) -> None:
         env = env_name(flag)
+        self.env_names.add(env)
         if env in os.environ:
             try:
                 default = _bool(os.environ[env])
@@ -195,7 +204,7 @@ def register(subparsers) -> None:
         help="torch intra-op threads (0 = on a CPU all cores but one, leaving one to gRPC and decoding; "
              "else torch's default)")
     add(g, "--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
-    p.set_defaults(func=run, _env_errors=add.env_errors)
+    p.set_defaults(func=run, _env_errors=add.env_errors, _env_names=frozenset(add.env_names))
 
 
 def config_from_args(args):
@@ -248,9 +257,29 @@ def config_from_args(args):
         raise CLIError(str(e)) from None
 
 
+def misspelt_env_names(known: frozenset[str], environ: Mapping[str, str] = os.environ) -> dict[str, str]:
+    """XSV_* variables serve does not read that look like one it does (a typo in a manifest would otherwise
+    be ignored without a word): {set name: the known name it resembles}. Other tools' XSV_* names (the
+    client's XSV_TOKEN, the benchmarks') resemble none closely, so they are left alone."""
+    renamed = {env_name(old) for old in RENAMED_FLAGS["serve"]}
+    found = {}
+    for name in environ:
+        if name.startswith("XSV_") and name not in known and name not in renamed:
+            close = difflib.get_close_matches(name, known, n=1, cutoff=0.85)
+            if close:
+                found[name] = close[0]
+    return found
+
+
 def run(args) -> int:
     cfg = config_from_args(args)
+    from xstreamvggt_server.logs import event, setup_logging
     from xstreamvggt_server.main import serve
+
+    setup_logging(cfg.log_level)
+    for name, known in misspelt_env_names(args._env_names).items():
+        event("environment_variable_unknown", level=logging.WARNING, variable=name, did_you_mean=known,
+              warning=f"{name} is not a serve setting, and is ignored: did you mean {known}?")
 
     try:
         return serve(cfg)
