@@ -119,7 +119,58 @@ def test_grafana_is_provisioned_with_datasource_and_dashboard(compose):
     dash_dir = provider["options"]["path"]
     assert mounts[dash_dir] == (DEPLOY / "grafana" / "dashboards").resolve()
     dashboard = json.loads((mounts[dash_dir] / "xstreamvggt.json").read_text())
+    # every panel queries the dashboard's datasource variable (tests/test_deploy_observability.py),
+    # which lists datasources of the provisioned one's type and starts on the default: this one
+    (variable,) = [v for v in dashboard["templating"]["list"] if v["type"] == "datasource"]
+    assert variable["query"] == ds["type"] and ds["isDefault"] is True, (variable, ds)
     uids = {t["datasource"]["uid"] for p in dashboard["panels"] for t in p.get("targets", [])}
-    assert uids == {ds["uid"]}, "every panel queries the provisioned datasource"
+    assert uids == {"${" + variable["name"] + "}"}, uids
     home = grafana["environment"]["GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH"]
     assert home == f"{dash_dir}/xstreamvggt.json"
+
+
+def _bind_mounts(service: dict) -> list[tuple[str, str]]:
+    """(host path, container path) of a service's bind mounts (not named volumes)."""
+    out = []
+    for v in service.get("volumes", []):
+        source, target = v.split(":")[:2]
+        if source.startswith((".", "/", "~")):
+            out.append((source, target))
+    return out
+
+
+def test_every_bind_mounted_host_folder_is_in_the_repository(compose):
+    """A missing host path is created by the Docker daemon, owned by root (unreadable for uid
+    10001 with a restrictive umask, and not where docs/deploy.md says to put checkpoints)."""
+    mounts = [(name, src, dst) for name, svc in compose["services"].items() for src, dst in _bind_mounts(svc)]
+    assert ("server", "./models", "/models") in mounts, mounts  # XSV_MODELS_DIR unset
+    for name, src, dst in mounts:
+        assert (COMPOSE.parent / src).resolve().exists(), f"{name}: {src} (mounted at {dst}) is not in the repository"
+
+
+def test_the_models_folder_keeps_checkpoints_out_of_git():
+    models = COMPOSE.parent / "models"
+    assert (models / "README.md").is_file() and "XSV_CHECKPOINT=/models/" in (models / "README.md").read_text()
+    git = shutil.which("git")
+    if git is None or not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+
+    def ignored(name: str) -> bool:
+        proc = subprocess.run([git, "check-ignore", "-q", str(models / name)], cwd=REPO, timeout=30)
+        assert proc.returncode in (0, 1), proc
+        return proc.returncode == 0
+
+    assert ignored("checkpoints.pth") and ignored("model.safetensors")
+    assert not ignored("README.md") and not ignored(".gitignore")
+
+
+def test_server_runs_bfloat16(compose):
+    """The GPU sizing in docs/deploy.md (484 default sessions on 80 GB) assumes bfloat16."""
+    import argparse
+
+    from xstreamvggt.cli import serve
+
+    parser = argparse.ArgumentParser()
+    serve.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["serve", *compose["services"]["server"]["command"]])
+    assert _flag(compose["services"]["server"]["command"], "--dtype") == "bfloat16" and args.dtype == "bfloat16"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import signal
@@ -175,6 +176,50 @@ def test_prestop_terminates_the_server_and_waits_for_it():
     assert child.returncode == 0, "the server's SIGTERM handler ran and it exited on its own"
 
 
+def test_prestop_says_so_when_the_server_outlives_its_timeout():
+    """A server still running after --timeout is not drained: one line, exit 1 (the kubelet
+    records a failed hook), not a silent success."""
+    child = subprocess.Popen([sys.executable, "-c",
+                              "import signal,time\n"
+                              "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+                              "print('up', flush=True)\n"
+                              "time.sleep(60)\n"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "up"
+        proc = subprocess.run([sys.executable, str(PRESTOP), "--pid", str(child.pid), "--delay", "0",
+                               "--timeout", "1"], capture_output=True, text=True, timeout=30)
+        assert proc.returncode == 1, proc
+        assert proc.stderr == f"prestop: process {child.pid} is still running 1 s after SIGTERM; not drained\n"
+        assert child.poll() is None, "it ignored SIGTERM and still runs"
+    finally:
+        child.kill()
+        child.wait(10)
+
+
+def _serve_args(argv: list[str]):
+    """`argv` as `xstreamvggt serve` parses it (its own parser: every flag must exist)."""
+    import argparse
+
+    from xstreamvggt.cli import serve
+
+    parser = argparse.ArgumentParser()
+    serve.register(parser.add_subparsers(dest="command"))
+    return parser.parse_args(["serve", *argv])
+
+
+def test_image_serves_in_bfloat16_by_default(monkeypatch):
+    """The sizing (docs/deploy.md: 484 default sessions on an 80 GB GPU; 270 in float32) assumes
+    bfloat16: the image's default arguments ask for it, and `serve` parses them."""
+    import json
+
+    for name in [k for k in os.environ if k.startswith("XSV_")]:
+        monkeypatch.delenv(name)
+    (cmd,) = [a for i, a in _instructions() if i == "CMD"]
+    args = _serve_args(json.loads(cmd))
+    assert args.dtype == "bfloat16" and args.checkpoint == "lch01/StreamVGGT", args
+    assert _serve_args(["--checkpoint", "x"]).dtype == "float32", "without it the server would run float32"
+
+
 def _copied_into_build_stage() -> list[str]:
     """Sources the build stage COPYs (the first FROM up to the second)."""
     out, stage = [], 0
@@ -219,6 +264,8 @@ def test_build_stage_makes_a_wheel_with_every_package(tmp_path):
     for top, name in import_names.items():
         for init in (REPO / top).rglob("__init__.py"):
             rel = init.relative_to(REPO / top).as_posix()
+            if rel.startswith("build/"):  # setuptools' copy from a local `pip install ./client`, not a package
+                continue
             if f"{name}/{rel}" not in names:
                 missing.append(f"{name}/{rel}")
     assert not missing, f"packages missing from the image's wheel (pyproject packages list?): {missing}"
@@ -294,7 +341,6 @@ def test_container_contract_env_ports_and_probe(tmp_path):
     """The image's entrypoint as the container runs it, on loopback: `xstreamvggt serve` takes its
     address and ports from the image's XSV_* variables, and the HEALTHCHECK's probe, given no
     address, finds the probe-only health port through XSV_HEALTH_PORT; after SIGTERM the probe fails."""
-    import os
     import urllib.request
 
     from xstreamvggt_server.launcher import ServerProcess, free_port

@@ -188,3 +188,16 @@ def test_weights_come_from_a_volume(res):
     vols = {v["name"]: v for v in spec["volumes"]}
     hf = vols[mounts["/var/cache/huggingface"]]
     assert hf["persistentVolumeClaim"]["claimName"] == res["PersistentVolumeClaim"]["metadata"]["name"]
+
+
+def test_pods_serve_bfloat16(res):
+    """The GPU sizing in docs/deploy.md (484 default sessions on 80 GB; 270 in float32) assumes
+    bfloat16; `xstreamvggt serve` parses the container's args."""
+    import argparse
+
+    from xstreamvggt.cli import serve
+
+    parser = argparse.ArgumentParser()
+    serve.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["serve", *_container(res)["args"]])
+    assert _arg(_container(res)["args"], "--dtype") == "bfloat16" and args.dtype == "bfloat16"

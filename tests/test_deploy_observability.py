@@ -137,7 +137,7 @@ def test_dashboard_shows_what_operators_need():
         "xstreamvggt_sessions_active", "xstreamvggt_sessions_capacity", "xstreamvggt_cache_reserved_bytes",
         "xstreamvggt_capacity_bytes", "xstreamvggt_device_memory_allocated_bytes",
         "xstreamvggt_frames_processed_total", "xstreamvggt_end_to_end_latency_seconds_bucket",
-        "xstreamvggt_batch_size_bucket", "xstreamvggt_admission_rejections_total",
+        "xstreamvggt_batch_size_sum", "xstreamvggt_batch_size_count", "xstreamvggt_admission_rejections_total",
         "xstreamvggt_frames_dropped_total",
     }
     assert need <= everything, need - everything
@@ -149,6 +149,66 @@ def test_dashboard_shows_what_operators_need():
     dash = json.loads(DASHBOARD.read_text())
     ids = [p["id"] for p in dash["panels"]]
     assert len(ids) == len(set(ids)), "panel ids are unique"
+
+
+def test_every_query_uses_the_datasource_variable():
+    """A standard datasource variable (type prometheus) that every panel, every query and the
+    Replica variable use: the dashboard works with whatever uid the operator's Prometheus has."""
+    dash = json.loads(DASHBOARD.read_text())
+    variables = {v["name"]: v for v in dash["templating"]["list"]}
+    (ds_var,) = [v for v in variables.values() if v["type"] == "datasource"]
+    assert ds_var["query"] == "prometheus" and not ds_var.get("includeAll"), ds_var
+    uid = "${" + ds_var["name"] + "}"
+    used = [("variable " + v["name"], v["datasource"]) for v in variables.values() if v["type"] == "query"]
+    for p in dash["panels"]:
+        if p["type"] != "row":
+            used.append((p["title"], p["datasource"]))
+        used += [(f"{p['title']} {t['refId']}", t["datasource"]) for t in p.get("targets", [])]
+    assert len(used) > len(dash["panels"])
+    wrong = [(where, ds) for where, ds in used if ds != {"type": "prometheus", "uid": uid}]
+    assert not wrong, wrong
+    assert "xsv-prometheus" not in DASHBOARD.read_text(), "no datasource uid pinned anywhere"
+
+
+def test_process_panels_show_only_server_processes():
+    """process_* series come from every target (Prometheus scrapes itself too): the Process panels
+    keep those of targets that export the server's own series."""
+    dash = json.loads(DASHBOARD.read_text())
+    exprs = [(p["title"], t["expr"]) for p in dash["panels"] for t in p.get("targets", []) if "process_" in t["expr"]]
+    assert {title for title, _ in exprs} == {"Process CPU", "Process memory (resident)"}, exprs
+    for title, expr in exprs:
+        assert re.search(r"\band on \(job, instance\) xstreamvggt_[a-z_]+$", expr), f"{title}: {expr}"
+
+
+def test_batch_size_is_not_an_interpolated_quantile():
+    """Batch sizes are integers: histogram_quantile interpolates within a bucket (0.95 when every
+    batch is 1); the panel shows the exact mean, sum / count."""
+    (panel,) = [p for p in json.loads(DASHBOARD.read_text())["panels"] if p["title"] == "Batch size"]
+    exprs = [t["expr"] for t in panel["targets"]]
+    assert not any("histogram_quantile" in e or "_bucket" in e for e in exprs), exprs
+    for e in exprs:
+        assert re.fullmatch(r"sum\(rate\(xstreamvggt_batch_size_sum\{[^}]*\}\[[^]]*\]\)\)( by \(instance\))? / "
+                            r"sum\(rate\(xstreamvggt_batch_size_count\{[^}]*\}\[[^]]*\]\)\)( by \(instance\))?", e), e
+    assert "p95" not in panel["description"]
+
+
+def test_rejection_reasons_are_all_explained():
+    """The rejections panel names every reason the server counts; docs/deploy.md's alert table
+    names every reason the alert counts (alerts.yml)."""
+    from xstreamvggt_server.metrics import REJECTION_REASONS
+
+    (panel,) = [p for p in json.loads(DASHBOARD.read_text())["panels"] if p["title"].startswith("Admission rejections")]
+    words = set(re.findall(r"[a-z_]+", panel["description"]))
+    assert set(REJECTION_REASONS) <= words, set(REJECTION_REASONS) - words
+    (rule,) = [r for r in alert_rules() if r["alert"] == "XStreamVGGTAdmissionRejectionsRising"]
+    alerting = set(re.search(r'reason=~"([^"]+)"', rule["expr"]).group(1).split("|"))
+    assert "sessions" in alerting and alerting <= set(REJECTION_REASONS), alerting
+    (row,) = [line for line in (REPO / "docs" / "deploy.md").read_text().splitlines()
+              if line.startswith("| `XStreamVGGTAdmissionRejectionsRising`")]
+    documented = set(re.findall(r"`([a-z_]+)`", row))
+    assert documented == alerting, (documented, alerting)
+    dashboard_section = (REPO / "docs" / "deploy.md").read_text().split("## The dashboard", 1)[1].split("\n## ", 1)[0]
+    assert set(REJECTION_REASONS) <= set(re.findall(r"`([a-z_]+)`", dashboard_section))
 
 
 def test_gauge_ratios_never_divide_by_zero():
@@ -275,11 +335,13 @@ def test_real_prometheus_evaluates_dashboard_and_alerts(live_server, tmp_path):
     config = {
         "global": {"scrape_interval": "1s", "evaluation_interval": "1s"},
         "rule_files": [str(PROM / "alerts.yml")],
-        "scrape_configs": [{"job_name": "xstreamvggt",
-                            "static_configs": [{"targets": [f"127.0.0.1:{server.metrics_port}"]}]}],
     }
-    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(config))
     port = scaleout.free_port()
+    # as deploy/prometheus/prometheus.yml: the server's job and Prometheus' own
+    config["scrape_configs"] = [
+        {"job_name": "xstreamvggt", "static_configs": [{"targets": [f"127.0.0.1:{server.metrics_port}"]}]},
+        {"job_name": "prometheus", "static_configs": [{"targets": [f"127.0.0.1:{port}"]}]}]
+    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(config))
     log = open(tmp_path / "prometheus.log", "wb")
     proc = subprocess.Popen([exe, f"--config.file={tmp_path / 'prometheus.yml'}",
                              f"--storage.tsdb.path={tmp_path / 'data'}", f"--web.listen-address=127.0.0.1:{port}"],
@@ -319,7 +381,11 @@ def test_real_prometheus_evaluates_dashboard_and_alerts(live_server, tmp_path):
         assert value("Sessions active vs capacity", 1) == 1  # capacity = --max-sessions
         assert value("Frames per second") > 0
         assert 0 < value("p95 latency") < 30
-        assert value("Batch size") >= 1
+        assert value("Batch size") == 1 and value("Batch size", 1) == 1  # one session: every batch is 1 frame
+        assert instant('count(process_resident_memory_bytes{job="prometheus"})'), "Prometheus' own process is there"
+        for title in ("Process CPU", "Process memory (resident)"):
+            instances = {s["metric"]["instance"] for s in results[title][0]}
+            assert instances == {f"127.0.0.1:{server.metrics_port}"}, (title, instances)
         assert value("Session memory: reserved vs capacity") > 0
         memory = "Device memory: allocated, reserved, planned"
         assert 0 < value(memory) <= value(memory, 1) <= value(memory, 2)  # allocated <= reserved <= the plan

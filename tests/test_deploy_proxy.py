@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import queue
+import re
 import shutil
 import signal
 import subprocess
@@ -88,6 +89,74 @@ def test_proxy_accepts_the_rendered_config(kind, tmp_path):
            if kind == "nginx" else ["haproxy", "-c", "-f", str(conf)])
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def _render_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(PROXY / "render.py"), *args], capture_output=True, text=True, timeout=30)
+
+
+def _nginx_paths(text: str) -> dict[str, str]:
+    """The pid file, log and temp paths a rendered nginx.conf names."""
+    out = {}
+    for directive in ("pid", "error_log", "access_log", "client_body_temp_path", "proxy_temp_path"):
+        m = re.search(rf"^\s*{directive}\s+(\S+?);?(\s|$)", text, re.M)
+        assert m, directive
+        out[directive] = m.group(1)
+    return out
+
+
+def test_render_cli_defaults_to_debians_nginx_layout(tmp_path):
+    """`render.py nginx -o /etc/nginx/nginx.conf`, as docs/deploy.md says, must suit Debian's nginx
+    service: its unit waits for PIDFile=/run/nginx.pid, logs go to /var/log/nginx."""
+    out = tmp_path / "nginx.conf"
+    proc = _render_cli("nginx", "--listen", "0.0.0.0:8080", "--backend", "10.0.0.1:50051", "-o", str(out))
+    assert proc.returncode == 0 and proc.stdout == "", proc.stderr
+    paths = _nginx_paths(out.read_text())
+    assert paths == {"pid": "/run/nginx.pid", "error_log": "/var/log/nginx/error.log",
+                     "access_log": "/var/log/nginx/access.log", "client_body_temp_path": "/var/lib/nginx/client_body",
+                     "proxy_temp_path": "/var/lib/nginx/proxy"}, paths
+    unit = Path("/lib/systemd/system/nginx.service")
+    if unit.exists():  # the installed package's unit agrees
+        assert f"PIDFile={paths['pid']}" in unit.read_text().splitlines()
+    if shutil.which("nginx"):  # and so do the installed nginx's compiled-in paths
+        built = dict(re.findall(r"--([a-z-]+-path)=(\S+)", subprocess.run(
+            ["nginx", "-V"], capture_output=True, text=True, timeout=30).stderr))
+        if "pid-path" in built:
+            assert built["pid-path"] == paths["pid"]
+            assert str(Path(built["http-log-path"]).parent) == str(Path(paths["access_log"]).parent)
+            assert str(Path(built["http-client-body-temp-path"]).parent) == \
+                str(Path(paths["client_body_temp_path"]).parent)
+
+
+@pytest.mark.deploy("nginx")
+def test_render_cli_runtime_dir_and_pid_file_pass_nginx_t(tmp_path):
+    """--runtime-dir puts pid file, logs and temp files under one folder (a private nginx, as
+    scaleout.py runs it); --pid-file alone moves the pid file; nginx accepts both configs."""
+    run = tmp_path / "run"
+    run.mkdir()
+    listen = ["nginx", "--listen", "127.0.0.1:18080", "--backend", "127.0.0.1:15001"]
+    assert _render_cli(*listen, "--runtime-dir", str(run), "-o", str(run / "a.conf")).returncode == 0
+    paths = _nginx_paths((run / "a.conf").read_text())
+    assert paths["pid"] == f"{run}/nginx.pid" and paths["error_log"] == f"{run}/error.log", paths
+    assert all(p.startswith(f"{run}/") for p in paths.values()), paths
+    pid_file = tmp_path / "elsewhere" / "x.pid"
+    pid_file.parent.mkdir()  # nginx -t opens the pid file's folder too
+    assert _render_cli(*listen, "--runtime-dir", str(run), "--pid-file", str(pid_file),
+                       "-o", str(run / "b.conf")).returncode == 0
+    assert _nginx_paths((run / "b.conf").read_text())["pid"] == str(pid_file)
+    for conf in ("a.conf", "b.conf"):
+        proc = subprocess.run(["nginx", "-t", "-c", str(run / conf), "-p", str(run), "-e", str(run / "error.log")],
+                              capture_output=True, text=True, timeout=30)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+@pytest.mark.parametrize("where", ["/nonexistent/dir/x.conf", "DIR"])
+def test_render_cli_unwritable_output_is_one_line(where, tmp_path):
+    target = str(tmp_path) if where == "DIR" else where
+    proc = _render_cli("haproxy", "--listen", "0.0.0.0:8080", "--backend", "10.0.0.1:50051", "-o", target)
+    assert proc.returncode == 2 and proc.stdout == "", proc
+    assert len(proc.stderr.splitlines()) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.startswith(f"render.py: error: cannot write {target}: "), proc.stderr
 
 
 # --- live: two replicas behind the proxy ------------------------------------------------------

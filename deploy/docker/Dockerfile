@@ -69,4 +69,6 @@ HEALTHCHECK --interval=15s --timeout=5s --start-period=180s --retries=3 \
 # XSV_METRICS_PORT (one source for the server and the health probe); the arguments pick the model.
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["dumb-init", "--", "xstreamvggt", "serve"]
-CMD ["--checkpoint", "lch01/StreamVGGT"]
+# bfloat16 aggregator on the GPU: what docs/deploy.md sizes a GPU by (484 default sessions on 80 GB, 270 in
+# float32). Arguments given to `docker run IMAGE ...` replace these: pass --dtype bfloat16 (or XSV_DTYPE) again.
+CMD ["--checkpoint", "lch01/StreamVGGT", "--dtype", "bfloat16"]

@@ -7,7 +7,7 @@
    server): the server reports NOT_SERVING, refuses new sessions with UNAVAILABLE, finishes
    in-flight frames, tells its clients, and exits within its drain grace (`--drain-grace` of
    `xstreamvggt serve`); dumb-init exits with it.
-3. Wait for PID 1 to exit, at most `--timeout` seconds.
+3. Wait for PID 1 to exit, at most `--timeout` seconds; if it still runs then, say so and exit 1.
 
 The pod's terminationGracePeriodSeconds must exceed delay + drain grace + the server's shutdown
 after the grace (about 11 s: gRPC stop, thread joins); the kubelet counts the hook's time against
@@ -47,6 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     deadline = time.monotonic() + args.timeout
     while _alive(args.pid) and time.monotonic() < deadline:
         time.sleep(0.5)
+    if _alive(args.pid):
+        # the kubelet records a failed hook (FailedPreStopHook event) and goes on to stop the pod
+        print(f"prestop: process {args.pid} is still running {args.timeout:g} s after SIGTERM; not drained",
+              file=sys.stderr)
+        return 1
     return 0
 
 

@@ -54,6 +54,9 @@ spec:
           args:
             - --checkpoint
             - lch01/StreamVGGT
+            # bfloat16 aggregator (heads float32): half the weights, smaller caches; the sizing in docs/deploy.md
+            - --dtype
+            - bfloat16
             - --host
             - 0.0.0.0
             - --port

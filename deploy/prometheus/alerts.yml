@@ -106,6 +106,22 @@ groups:
             worker is stuck or the device is wedged. Check logs and device health; restart the pod
             (its sessions end and clients reconnect elsewhere).
 
+      # The snapshot store (--snapshot-store) failed a save or a restore: the server serves on, but a
+      # drain (a rollout) now ends the sessions it cannot save, and resumes from the store are refused.
+      - alert: XStreamVGGTSnapshotStoreErrors
+        expr: |
+          sum by (instance) (increase(xstreamvggt_snapshot_store_errors_total[10m])) > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.instance }}: the snapshot store failed a save or a restore"
+          description: >-
+            The server could not write a drained session to its snapshot store, or could not look
+            one up for a resume, in the last 10 minutes (xstreamvggt_snapshot_store_errors_total;
+            the snapshot_store_error log events say why). Clients of those sessions start over
+            instead of resuming. Check that the store (Redis, or the shared folder) is up and
+            reachable from every replica before the next rollout.
+
       - alert: XStreamVGGTDown
         expr: up{job=~".*xstreamvggt.*"} == 0
         for: 2m

@@ -143,6 +143,36 @@ tests:
                 full/timed-out admission queue for 10 minutes (more than 3 per minute). Clients retry on other replicas; if every replica
                 refuses, the fleet is too small.
 
+  # Snapshot store: a fails one save at minute 5 and fires until the failure leaves the 10-minute window;
+  # b's counter stays at 0.
+  - interval: 1m
+    input_series:
+      - series: 'xstreamvggt_snapshot_store_errors_total{instance="a:9100", operation="save"}'
+        values: '0x5 1x25'
+      - series: 'xstreamvggt_snapshot_store_errors_total{instance="a:9100", operation="restore"}'
+        values: '0x30'
+      - series: 'xstreamvggt_snapshot_store_errors_total{instance="b:9100", operation="save"}'
+        values: '0x30'
+    alert_rule_test:
+      - eval_time: 4m
+        alertname: XStreamVGGTSnapshotStoreErrors
+        exp_alerts: []
+      - eval_time: 8m
+        alertname: XStreamVGGTSnapshotStoreErrors
+        exp_alerts:
+          - exp_labels: {severity: warning, instance: "a:9100"}
+            exp_annotations:
+              summary: "a:9100: the snapshot store failed a save or a restore"
+              description: >-
+                The server could not write a drained session to its snapshot store, or could not look
+                one up for a resume, in the last 10 minutes (xstreamvggt_snapshot_store_errors_total;
+                the snapshot_store_error log events say why). Clients of those sessions start over
+                instead of resuming. Check that the store (Redis, or the shared folder) is up and
+                reachable from every replica before the next rollout.
+      - eval_time: 20m
+        alertname: XStreamVGGTSnapshotStoreErrors
+        exp_alerts: []
+
   # Stall: a has 2 sessions and a flat frame counter; b processes frames; c has no sessions.
   - interval: 1m
     input_series:

@@ -1,4 +1,5 @@
-# Grafana datasource provisioning: the compose stack's Prometheus. The dashboard refers to it by uid.
+# Grafana datasource provisioning: the compose stack's Prometheus. The dashboard queries its "Data source"
+# variable (type prometheus), which starts on the default datasource: this one (isDefault).
 apiVersion: 1
 datasources:
   - name: Prometheus
