@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 POLICIES = ("full", "xstream", "sliding", "random")
 KV_BITS = (2, 4, 8, 16)
+_INT_FIELDS = ("max_tokens", "pool_size", "kv_bits", "group_size", "seed")
+_BOOL_FIELDS = ("quantize_camera", "fake_quant", "value_residual", "full_precision_special")
 
 
 @dataclass(frozen=True)
@@ -44,10 +47,21 @@ class CacheConfig:
     full_precision_special: bool = False
 
     def __post_init__(self) -> None:
+        # types first: 64.5 tokens or "4" bits would otherwise pass the range checks and fail deep in a step
+        for name in _INT_FIELDS:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                raise ValueError(f"{name} must be an integer, got {value!r}")
+            if not isinstance(value, int):  # e.g. numpy.int64: stored as the plain int (json, hashing)
+                object.__setattr__(self, name, int(value))
+        for name in _BOOL_FIELDS:
+            value = getattr(self, name)
+            if not isinstance(value, bool):
+                raise ValueError(f"{name} must be True or False, got {value!r}")
         if self.policy not in POLICIES:
             raise ValueError(f"unknown cache policy {self.policy!r}; choose one of {', '.join(POLICIES)}")
         if self.kv_bits not in KV_BITS:
-            raise ValueError(f"kv_bits must be one of {KV_BITS}, got {self.kv_bits}")
+            raise ValueError(f"kv_bits must be one of {KV_BITS}, got {self.kv_bits!r}")
         if self.max_tokens < 1:
             raise ValueError(f"max_tokens must be >= 1, got {self.max_tokens}")
         if self.pool_size < 1:

@@ -23,7 +23,8 @@ The size rule (`model_input_size`, `resize_geometry`), modes as in the official 
 - ``pad``: the long side becomes ``target``, the short side keeps the aspect ratio (rounded the same
   way), and the image is padded with white (1.0) to ``target`` x ``target``, top/left getting the
   smaller half.
-- ``none``: the frame already is model input (sides multiples of the patch size).
+- ``none``: the frame already is model input: its size is kept, and a side that is not a multiple
+  of the patch size is refused (ValueError), not resized.
 
 Pixel coordinates follow the intrinsics' convention (the one `geometry.unproject_depth` uses):
 pixel (row i, column j) sits at (u, v) = (j, i), so resizing about pixel centres is the affine map
@@ -149,11 +150,14 @@ def check_target(target: int, patch_size: int = PATCH_SIZE, max_target: int = MA
 def resize_geometry(height: int, width: int, mode: str, target: int = 518,
                     patch_size: int = PATCH_SIZE) -> ResizeGeometry:
     """The size rule for a ``height`` x ``width`` image (pixels) in ``mode`` (crop, pad or none)."""
-    if mode not in INPUT_MODES:
-        raise ValueError(f"unknown preprocess mode {mode!r}; choose one of {', '.join(RESIZE_MODES)}")
+    _check_mode(mode)
     if height < 1 or width < 1:
         raise ValueError(f"empty image ({height}x{width})")
     if mode == "none":
+        if height % patch_size or width % patch_size:
+            raise ValueError(f"preprocess mode 'none' keeps the image's size, so both sides must be multiples of "
+                             f"the patch size {patch_size}; got {height}x{width} (height x width): use mode "
+                             f"'crop' or 'pad' to resize it")
         return ResizeGeometry((height, width), (height, width), (height, width), (0, 0))
     check_target(target, patch_size)
 
@@ -169,6 +173,11 @@ def resize_geometry(height: int, width: int, mode: str, target: int = 518,
                               (-((new_h - target) // 2) if new_h > target else 0, 0))
     return ResizeGeometry((height, width), (new_h, new_w), (target, target),
                           ((target - new_h) // 2, (target - new_w) // 2))
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in INPUT_MODES:
+        raise ValueError(f"unknown preprocess mode {mode!r}; choose one of {', '.join(INPUT_MODES)}")
 
 
 def model_input_size(height: int, width: int, mode: str, target: int = 518,
@@ -251,13 +260,13 @@ def _pil_rgb(img: Image.Image) -> np.ndarray:
 def to_model_input(img: Any, target: int = 518, mode: str = "crop",
                    patch_size: int = PATCH_SIZE) -> tuple[np.ndarray, PixelMapping]:
     """One image -> ``([H', W', 3] float32 in [0, 1], PixelMapping)``, H' and W' multiples of the
-    patch size (``none``: the image as it is, ``uint8 / 255`` or float unchanged).
+    patch size (``none``: the image as it is, ``uint8 / 255`` or float unchanged; its sides must
+    already be multiples of the patch size, or ValueError says so).
 
     img: anything `rgb_array` takes. 8-bit input is resized as 8-bit RGB (bit-identical to the
     official loader), 16-bit and float input in float32 (see the module docstring).
     """
-    if mode not in INPUT_MODES:
-        raise ValueError(f"unknown preprocess mode {mode!r}; choose one of {', '.join(RESIZE_MODES)}")
+    _check_mode(mode)
     if mode != "none":
         check_target(target, patch_size)
     rgb = rgb_array(img)
@@ -379,6 +388,8 @@ def read_npz_images(path: Path, key: str = "images") -> np.ndarray:
         raise
     except (OSError, ValueError, EOFError) as e:
         raise ImageReadError(f"cannot read {path}: {e}") from None
+    if images.ndim == 4 and images.shape[0] == 0:
+        raise ImageReadError(f"{path}: '{key}' holds no frames (shape {list(images.shape)})")
     if images.ndim != 4 or images.shape[1] != 3 or 0 in images.shape:
         raise ImageReadError(f"{path}: '{key}' must be [S, 3, H, W], got shape {list(images.shape)}")
     if images.dtype == np.uint8:

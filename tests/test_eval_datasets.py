@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -411,3 +412,89 @@ def test_non_finite_predicted_poses_are_a_sequence_error(tmp_path):
         run_evaluation(get_dataset("tum"), tmp_path / "data", settings_for("pose", "tum"),
                        lambda: Diverging(K, size, sky), tmp_path / "out", progress=False)
     assert not list((tmp_path / "out" / "sequences").glob("*.json"))
+
+
+def _scannet_with_finite_poses(root: Path, finite: int) -> str:
+    """The ScanNet scene with all but the first `finite` pose rows `inf` (ScanNet's "no pose")."""
+    seq, *_ = write_scannet(root)
+    posefile = root / seq / "pose_90.txt"
+    rows = posefile.read_text().splitlines()
+    posefile.write_text("\n".join(r if i < finite else " ".join(["inf"] * 16) for i, r in enumerate(rows)) + "\n")
+    return seq
+
+
+@pytest.mark.parametrize("finite,message", [(0, "no selected frame has a ground-truth pose"),
+                                            (1, r"only one selected frame \(frame 0 of 3\) has a ground-truth pose")])
+def test_pose_scene_without_two_ground_truth_poses_stops_before_the_model_loads(finite, message, tmp_path, capsys,
+                                                                                monkeypatch):
+    from xstreamvggt.weights import ModelSource
+
+    seq = _scannet_with_finite_poses(tmp_path / "data", finite)
+
+    def no_load(self, *a, **k):
+        raise AssertionError("the model was loaded before the ground truth was checked")
+
+    monkeypatch.setattr(ModelSource, "load", no_load)
+    rc = main(_tiny_eval("pose", "scannet", tmp_path / "data", tmp_path / "out"))
+    err = capsys.readouterr().err
+    assert rc == 2 and re.search(rf"^xstreamvggt eval: error: sequence {seq}: {message}", err), err
+    assert "Traceback" not in err and err.count("\n") == 1, err
+    assert not (tmp_path / "out" / "sequences").exists()
+
+
+def test_pose_scoring_checks_the_ground_truth_before_streaming(tmp_path):
+    from xstreamvggt.eval.runner import SequenceError, score_pose
+
+    _scannet_with_finite_poses(tmp_path / "data", 1)
+    seq = get_dataset("scannet").sequences(tmp_path / "data")[0]
+
+    def no_session():
+        raise AssertionError("streamed a sequence that cannot be scored")
+
+    with pytest.raises(SequenceError, match="only one selected frame"):
+        score_pose(seq, settings_for("pose", "scannet"), no_session, lambda it, **kw: it)
+
+
+def test_result_files_are_strict_json_with_null_for_missing_numbers(tmp_path):
+    """A stored record with a number that could not be computed (null) is read back and averaged
+    without it; nothing written is NaN."""
+    seq, K, size, sky = write_tum(tmp_path / "data")
+    second = "rgbd_dataset_freiburg3_sitting_static"
+    out = tmp_path / "out"
+    (out / "sequences").mkdir(parents=True)
+    (out / "sequences" / f"{second}.json").write_text(json.dumps(
+        {"sequence": second, "ate": None, "rpe_trans": None, "rpe_rot": None, "frames": 1, "scale": 1.0,
+         "seconds": 0.0, "fps": None, "peak_cache_bytes": 0}))
+    res = run_evaluation(get_dataset("tum"), tmp_path / "data", settings_for("pose", "tum"),
+                         lambda: OracleSession(K, size, sky), out, progress=False)
+    assert res["mean"]["sequences"] == 1 and res["mean"]["ate"] < 1e-5
+
+    def no_nan(name):
+        raise AssertionError(f"{name} written into JSON")
+
+    for path in (out / "results.json", out / "run.json", *(out / "sequences").glob("*.json")):
+        json.loads(path.read_text(), parse_constant=no_nan)
+
+
+def test_json_writer_turns_nan_into_null():
+    from xstreamvggt.eval.runner import json_text
+
+    assert json.loads(json_text({"ate": float("nan"), "x": [np.float32(np.inf), 1.5], "n": np.int64(3)})) == \
+        {"ate": None, "x": [None, 1.5], "n": 3}
+
+
+def test_pose_task_parser_names_itself_for_an_unknown_flag(tmp_path, capsys):
+    write_tum(tmp_path / "data")
+    with pytest.raises(SystemExit) as e:
+        main(_tiny_eval("pose", "tum", tmp_path / "data", tmp_path / "out") + ["--align", "median"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2
+    assert "xstreamvggt eval pose: error: unrecognized arguments: --align median (pose trajectories are always " \
+           "Sim(3)-aligned" in err, err
+
+
+def test_eval_does_not_call_a_weights_file_trained(tmp_path, capsys):
+    seq, *_ = write_tum(tmp_path / "data")
+    assert main(_tiny_eval("pose", "tum", tmp_path / "data", tmp_path / "out") + ["--max-frames", "2"]) == 0
+    err = capsys.readouterr().err
+    assert "building weights.safetensors on auto" in err and "trained" not in err, err

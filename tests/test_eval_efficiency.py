@@ -104,3 +104,26 @@ def test_efficiency_says_what_model_it_builds(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "eval efficiency: timing tiny: building tiny (random weights, seed 0) on auto" in err
     assert " M parameters on cpu in " in err
+
+
+@pytest.mark.parametrize("lengths,bad", [("abc", "'abc'"), ("10,x", "'x'"), ("0,5", "'0'"), (",", "none")])
+def test_bad_lengths_name_the_flag(lengths, bad, tmp_path, capsys):
+    rc = main(["eval", "efficiency", "--random-model", "tiny", "--configs", "full", "--lengths", lengths,
+               "--size", "56", "--out", str(tmp_path / "eff"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--lengths must be comma-separated positive frame counts" in err and bad in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_summary_says_higher_and_larger_when_the_bounded_cache_costs_more():
+    from xstreamvggt.eval.efficiency import summary_ratios
+
+    def run(label, peak, cache):
+        return {"label": label, "points": [{"frames": 8, "fps": 2.0, "peak_mem_bytes": peak, "cache_bytes": cache}]}
+
+    report = {"runs": [run("full", 990, 980), run("xstream", 1000, 1000), run("small", 500, 245),
+                       run("same", 991, 980)]}
+    bigger, smaller, same = summary_ratios(report)
+    assert "peak memory 1.01x higher, cache 1.02x larger" in bigger, bigger
+    assert "peak memory 1.98x lower, cache 4.00x smaller" in smaller, smaller
+    assert "peak memory about the same, cache about the same" in same, same

@@ -250,3 +250,40 @@ def test_image_module_is_torch_free():
     code = ("import sys, xstreamvggt.images, xstreamvggt_client.sources; "
             "assert 'torch' not in sys.modules, 'torch was imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_none_mode_keeps_the_size_and_refuses_sides_off_the_patch_grid():
+    img = np.zeros((50, 60, 3), np.uint8)
+    with pytest.raises(ValueError, match=r"mode 'none' keeps the image's size.*multiples of the patch size 14; "
+                                         r"got 50x60 \(height x width\).*'crop' or 'pad'"):
+        preprocess_image(img, mode="none")
+    with pytest.raises(ValueError, match="patch size 14"):
+        images.model_input_size(50, 60, "none")
+    t, mapping = preprocess_image(np.zeros((42, 56, 3), np.uint8), mode="none")
+    assert tuple(t.shape) == (3, 42, 56) and mapping.model_size == (42, 56)
+
+
+def test_unknown_mode_lists_every_mode():
+    for call in (lambda: preprocess_image(np.zeros((10, 10, 3), np.uint8), mode="stretch"),
+                 lambda: images.resize_geometry(10, 10, "stretch")):
+        with pytest.raises(ValueError, match=r"^unknown preprocess mode 'stretch'; choose one of crop, pad, none$"):
+            call()
+
+
+def test_step_refuses_a_frame_off_the_patch_grid_naming_the_patch_size(model):
+    from xstreamvggt.cache import CacheConfig
+    from xstreamvggt.session import StreamingSession
+
+    s = StreamingSession(model, CacheConfig("full", kv_bits=16))
+    try:
+        with pytest.raises(ValueError, match=r"50x60 .*multiple of 14"):
+            s.step(torch.zeros(3, 50, 60))
+    finally:
+        s.close()
+
+
+def test_an_npz_without_frames_says_so(tmp_path):
+    path = tmp_path / "empty.npz"
+    np.savez(path, images=np.zeros((0, 3, 28, 42), np.float32))
+    with pytest.raises(images.ImageReadError, match=r"'images' holds no frames \(shape \[0, 3, 28, 42\]\)"):
+        images.read_npz_images(path)

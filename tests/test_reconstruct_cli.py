@@ -303,3 +303,46 @@ def test_export_to_a_file_is_one_clear_error(tmp_path, tiny_dir, tiny_model_args
     rc = main(["reconstruct", str(tiny_dir / "inputs.npz"), *tiny_model_args, "--out", str(tmp_path / "o.npz"),
                "--export", str(tmp_path / "f")])
     assert rc == 2 and "--export" in capsys.readouterr().err
+
+
+def test_unwritable_save_session_is_refused_before_any_frame(tmp_path, tiny_dir, tiny_model_args, capsys,
+                                                            monkeypatch):
+    from xstreamvggt.session import StreamingSession
+
+    def no_step(self, frame, **kw):
+        raise AssertionError("a frame was streamed before --save-session was checked")
+
+    monkeypatch.setattr(StreamingSession, "step", no_step)
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "a_dir").mkdir()
+    cases = [(tmp_path / "nope" / "s.xsv", "does not exist"), (tmp_path / "a_file" / "s.xsv", "not a folder"),
+             (tmp_path / "a_dir", "is a folder")]
+    for target, message in cases:
+        rc = main(["reconstruct", str(tiny_dir / "inputs.npz"), *tiny_model_args, "--out", str(tmp_path / "b.npz"),
+                   "--save-session", str(target)])
+        err = capsys.readouterr().err
+        assert rc == 2 and "--save-session" in err and message in err, (target, err)
+        assert "Traceback" not in err and err.count("\n") == 1, err
+    assert not (tmp_path / "b.npz").exists()
+
+
+def test_a_late_save_session_failure_keeps_the_reconstruction(tmp_path, tiny_dir, tiny_model_args, capsys,
+                                                              monkeypatch):
+    from pathlib import Path
+
+    real_write = Path.write_bytes
+
+    def full_disk_for_sessions(self, data):
+        if self.name.startswith("s.xsv"):
+            raise OSError(28, "No space left on device")
+        return real_write(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", full_disk_for_sessions)
+    out = tmp_path / "b.npz"
+    rc = main(["reconstruct", str(tiny_dir / "inputs.npz"), *tiny_model_args, "--max-frames", "2", "--out", str(out),
+               "--save-session", str(tmp_path / "s.xsv")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--save-session" in err and "No space left" in err and str(out) in err, err
+    assert "Traceback" not in err
+    assert np.load(out)["depth"].shape[0] == 2  # the frames streamed are not lost
+    assert not (tmp_path / "s.xsv").exists() and not (tmp_path / "s.xsv.partial").exists()

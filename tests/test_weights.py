@@ -336,3 +336,58 @@ def test_model_source_loads_in_the_requested_dtype_without_track_head(tiny_dir):
     assert model_dtype(served.load("cpu")) == torch.float32
     with pytest.raises(ValueError, match="unsupported dtype"):
         served.load("cpu", dtype="int8")
+
+
+@pytest.mark.parametrize("content,kind", [
+    (b"junk\n", "KeyError"),  # `echo junk > junk.pth`: torch's legacy reader raises KeyError: 174812789
+    (b"\x80\x02.", "IndexError"),
+    (b"\x80\x02\x86", "IndexError"),
+    (b"", "empty"),
+    (b"PK\x03\x04" + bytes(64), "zip"),
+])
+def test_corrupt_pth_is_one_weights_error(tmp_path, content, kind):
+    path = tmp_path / "junk.pth"
+    path.write_bytes(content)
+    with pytest.raises(WeightsError, match=r"^cannot read checkpoint .*junk\.pth: ") as e:
+        load_state_dict(path)
+    assert "\n" not in str(e.value)
+    if kind in ("KeyError", "IndexError"):
+        assert "not a PyTorch checkpoint" in str(e.value) and kind in str(e.value)
+    if kind == "empty":
+        assert "empty or truncated" in str(e.value)
+
+
+def test_corrupt_checkpoint_on_the_command_line_is_one_line(tmp_path, tiny_dir, capsys):
+    from xstreamvggt.cli import main
+
+    junk = tmp_path / "junk.pth"
+    junk.write_text("junk\n")
+    rc = main(["reconstruct", str(tiny_dir / "inputs.npz"), "--checkpoint", str(junk),
+               "--model-config", str(tiny_dir / "config.json"), "--out", str(tmp_path / "o.npz")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot read checkpoint" in err and "Traceback" not in err, err
+    assert err.count("\n") == 1, err
+
+
+def test_refusing_a_protocol_4_pickle_prints_no_torch_warning(tmp_path):
+    import warnings
+
+    target = tmp_path / "created"
+    path = tmp_path / "evil.pth"
+    path.write_bytes(pickle.dumps({"w": _Payload(str(target))}, protocol=4))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with pytest.raises(WeightsError, match="refusing to load"):
+            load_state_dict(path)
+    assert not target.exists()
+    assert [str(w.message) for w in caught] == []
+
+
+def test_model_docs_state_the_track_head_default_of_load_model():
+    import inspect
+
+    assert inspect.signature(load_model).parameters["track_head"].default is False
+    text = " ".join((Path(__file__).parents[1] / "docs" / "model.md").read_text().split())
+    assert "from Python builds it by default" not in text
+    assert "`load_model(...)` from Python (`track_head=False`)" in text
+    assert "`load_model(..., track_head=True)`" in text

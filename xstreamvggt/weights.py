@@ -13,6 +13,7 @@ import os
 import pickle
 import re
 import socket
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,7 +62,10 @@ def load_state_dict(path: str | os.PathLike) -> dict[str, Tensor]:
             raise WeightsError(f"cannot read safetensors file {path}: {e}") from None
     else:
         try:
-            raw = torch.load(str(path), map_location="cpu", weights_only=True)
+            with warnings.catch_warnings():
+                # torch's own remark on a pickle protocol other than 2 (printed before our refusal or result)
+                warnings.filterwarnings("ignore", message=r"Detected pickle protocol", category=UserWarning)
+                raw = torch.load(str(path), map_location="cpu", weights_only=True)
         except pickle.UnpicklingError as e:
             lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
             detail = next((ln for ln in lines if "Unsupported" in ln or "GLOBAL" in ln), lines[0] if lines else "")
@@ -71,9 +75,19 @@ def load_state_dict(path: str | os.PathLike) -> dict[str, Tensor]:
                 f"build arbitrary objects; only weights_only pickles are accepted: {detail}). If it is a training "
                 f"checkpoint you trust, re-save just its state_dict (or as .safetensors) on a trusted machine"
             ) from None
-        except (RuntimeError, OSError, EOFError, ValueError) as e:
-            raise WeightsError(f"cannot read checkpoint {path}: {e}") from None
+        except EOFError:
+            raise WeightsError(f"cannot read checkpoint {path}: the file is empty or truncated") from None
+        except (RuntimeError, OSError, ValueError) as e:
+            raise WeightsError(f"cannot read checkpoint {path}: {_first_line(e)}") from None
+        except Exception as e:  # torch's legacy reader fails on junk with KeyError, IndexError, ...
+            raise WeightsError(f"cannot read checkpoint {path}: not a PyTorch checkpoint (the file is corrupt "
+                               f"or of another kind; {type(e).__name__}: {_first_line(e)})") from None
     return _unwrap(raw, path)
+
+
+def _first_line(e: BaseException) -> str:
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    return lines[0] if lines else type(e).__name__
 
 
 def _unwrap(raw: Any, path: Path) -> dict[str, Tensor]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from ..images import PATCH_SIZE, model_input_size
@@ -26,12 +27,26 @@ DEFAULT_LENGTHS = "50,100,200,300,400,500,600,700,800,900,1000"
 CACHE_DEFAULTS = cache_defaults(policy="xstream", max_tokens=2048)
 
 
+class _TaskParser(argparse.ArgumentParser):
+    """A task's parser reports arguments it does not know itself, so the message names the task
+    (`xstreamvggt eval pose: error: ...`), not the top-level program."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        parsed, extras = super().parse_known_args(args, namespace)
+        if extras:
+            hint = ""
+            if self.prog.endswith(" pose") and any(a.split("=")[0] == "--align" for a in extras):
+                hint = " (pose trajectories are always Sim(3)-aligned: there is no --align for pose)"
+            self.error(f"unrecognized arguments: {' '.join(extras)}{hint}")
+        return parsed, extras
+
+
 def register(subparsers) -> None:
     from ..eval.datasets import datasets_for
 
     top = subparsers.add_parser("eval", help="reproduce the paper's tables and efficiency curves",
                                 description=__doc__)
-    sub = top.add_subparsers(dest="eval_command", metavar="TASK")
+    sub = top.add_subparsers(dest="eval_command", metavar="TASK", parser_class=_TaskParser)
     top.set_defaults(func=lambda args: (top.print_help(), 2)[1])
 
     helps = {"depth": "video depth (Abs Rel, delta<1.25) on sintel, bonn, kitti",
@@ -99,8 +114,12 @@ def _announced_model(args, what: str):
     """load_model_from_args, saying on stderr what is built before (it can take minutes) and its size after."""
     import time
 
+    from ..weights import KNOWN_HUB_FILES
+
     source = model_source_from_args(args)
-    label = source.name if source.untrained else f"{source.name} (trained weights)"  # name says "random weights"
+    label = source.name  # a random model's name says "random weights"; a file's says nothing it cannot know
+    if source.checkpoint and source.checkpoint.partition(":")[0] in KNOWN_HUB_FILES:
+        label += " (trained weights)"  # the published checkpoints
     print(f"{what}: building {label} on {args.device}...", file=sys.stderr, flush=True)
     t0 = time.monotonic()
     model = load_model_from_args(args)
@@ -130,7 +149,14 @@ def run_task(args) -> int:
     from dataclasses import asdict
 
     from ..eval.datasets import LayoutError, get_dataset
-    from ..eval.runner import EvalSettings, SequenceError, SettingsMismatch, check_run_settings, run_evaluation
+    from ..eval.runner import (
+        EvalSettings,
+        SequenceError,
+        SettingsMismatch,
+        check_run_settings,
+        check_sequences,
+        run_evaluation,
+    )
     from ..session import StreamingSession
 
     _require_positive(args, "max_frames", "stride")
@@ -155,11 +181,12 @@ def run_task(args) -> int:
         dtype=args.dtype,
         sequences=[s for s in args.sequences.split(",") if s] if args.sequences else None,
     )
-    # Check the data and the output folder before loading a large model.
+    # Check the data (the ground truth each pending sequence needs too) and the output folder before
+    # loading a large model.
     try:
-        dataset.sequences(args.root, settings.sequences)
         check_run_settings(args.out, settings)
-    except (LayoutError, SettingsMismatch) as e:
+        check_sequences(dataset, args.root, settings, args.out)
+    except (LayoutError, SettingsMismatch, SequenceError) as e:
         raise CLIError(str(e)) from None
     model = _announced_model(args, f"eval {args.task}: evaluating {settings.model}")
     device = model.device
@@ -184,6 +211,25 @@ def run_task(args) -> int:
     return 0 if results["sequences"] else 1
 
 
+def _parse_lengths(text: str) -> list[int]:
+    """`--lengths` '50,100,200' -> sorted distinct frame counts (CLIError naming the flag)."""
+    lengths = set()
+    for item in (x.strip() for x in text.split(",")):
+        if not item:
+            continue
+        try:
+            n = int(item)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise CLIError(f"--lengths must be comma-separated positive frame counts (e.g. 50,100,200), "
+                           f"got {item!r}")
+        lengths.add(n)
+    if not lengths:
+        raise CLIError("--lengths must be comma-separated positive frame counts (e.g. 50,100,200), got none")
+    return sorted(lengths)
+
+
 def run_efficiency(args) -> int:
     from pathlib import Path
 
@@ -191,11 +237,9 @@ def run_efficiency(args) -> int:
 
     try:
         configs = parse_configs(args.configs)
-        lengths = sorted({int(x) for x in args.lengths.split(",") if x.strip()})
     except ValueError as e:
-        raise CLIError(str(e)) from None
-    if not lengths or lengths[0] < 1:
-        raise CLIError("--lengths must be positive frame counts")
+        raise CLIError(f"--configs: {e}") from None
+    lengths = _parse_lengths(args.lengths)
     _require_positive(args, "height", "memory_limit_gb")
     width = size_from_args(args)
     height = args.height or model_input_size(3, 4, "crop", width)[0]  # a 4:3 camera in crop mode

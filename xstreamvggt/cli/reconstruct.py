@@ -75,6 +75,9 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"cannot write to the output folder {out.parent}")
     if args.max_frames is not None and args.max_frames < 1:
         raise CLIError(f"--max-frames must be >= 1, got {args.max_frames}")
+    save_session = Path(args.save_session) if args.save_session else None
+    if save_session is not None:
+        _check_writable_file(save_session, "--save-session")
     export_dir = Path(args.export) if args.export else None
     if export_dir is not None and export_dir.exists() and not export_dir.is_dir():
         raise CLIError(f"--export {export_dir} exists and is not a folder")
@@ -111,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
 
         lines = ProgressLines(sequence.num_frames, label="reconstruct")
     start = time.perf_counter()
+    snapshot: bytes | None = None
     try:
         for frame in frames:
             t_step = time.perf_counter()
@@ -125,8 +129,9 @@ def run(args: argparse.Namespace) -> int:
             arrays["cache_bytes"].append(r.cache_bytes)
             arrays["images"].append(frame.image.numpy())
             names.append(frame.name)
-        if args.save_session and arrays["depth"]:
-            _save_session(session, Path(args.save_session))
+        # taken now, while the session is open; written after OUT.npz, so a failure there loses no frames
+        if save_session is not None and arrays["depth"]:
+            snapshot = session.snapshot()
     except (InputError, ValueError) as e:
         raise CLIError(str(e)) from None
     except torch.OutOfMemoryError:
@@ -153,6 +158,9 @@ def run(args: argparse.Namespace) -> int:
     except OSError as e:
         tmp.unlink(missing_ok=True)
         raise CLIError(f"cannot write {out}: {e.strerror or e}") from None
+    if snapshot is not None:
+        assert save_session is not None  # the snapshot is taken only for --save-session
+        _save_session(snapshot, save_session, written=out)
     if export_dir is not None:
         _export(export_dir, result, names, args)
     h, w = result["depth"].shape[1:3]
@@ -196,12 +204,23 @@ def _resumed_session(model, path: str, device):
         raise CLIError(f"--resume-session {path}: {e}") from None
 
 
-def _save_session(session, path: Path) -> None:
+def _check_writable_file(path: Path, flag: str) -> None:
+    """Refuse, before any frame runs, a file `flag` could not write at the end."""
+    if path.is_dir():
+        raise CLIError(f"{flag} {path} is a folder; give a file name such as {path / 'session.xsv'}")
+    if not path.parent.is_dir():
+        raise CLIError(f"{flag} {path}: the folder {path.parent} does not exist (or is not a folder)")
+    if not os.access(path.parent, os.W_OK):
+        raise CLIError(f"{flag} {path}: cannot write to the folder {path.parent}")
+
+
+def _save_session(snapshot: bytes, path: Path, written: Path) -> None:
     """Write the session's snapshot to `path` (`--save-session`), atomically."""
     tmp = path.with_name(path.name + ".partial")
     try:
-        tmp.write_bytes(session.snapshot())
+        tmp.write_bytes(snapshot)
         os.replace(tmp, path)
     except OSError as e:
         tmp.unlink(missing_ok=True)
-        raise CLIError(f"--save-session {path}: {e.strerror or e}") from None
+        raise CLIError(f"--save-session {path}: {e.strerror or e} (the reconstruction itself was written to "
+                       f"{written})") from None

@@ -222,10 +222,18 @@ def summary_ratios(report: dict) -> list[str]:
         b = next(p for p in r["points"] if p["frames"] == n)
         key = "fps_cpu" if a.get("fps_cpu") and b.get("fps_cpu") else "fps"
         lines.append(f"- at {n} frames, **{r['label']}** vs {ref['label']}: peak memory "
-                     f"{a['peak_mem_bytes'] / max(b['peak_mem_bytes'], 1):.2f}x lower, cache "
-                     f"{a['cache_bytes'] / max(b['cache_bytes'], 1):.2f}x smaller, "
+                     f"{_compare(a['peak_mem_bytes'], b['peak_mem_bytes'], 'lower', 'higher')}, cache "
+                     f"{_compare(a['cache_bytes'], b['cache_bytes'], 'smaller', 'larger')}, "
                      f"{b[key] / max(a[key], 1e-12):.2f}x the {'FPS per CPU-second' if key == 'fps_cpu' else 'FPS'}")
     return lines
+
+
+def _compare(ref: int, other: int, less: str, more: str) -> str:
+    """How `other` compares with `ref` bytes: 'N.NNx lower' or 'N.NNx higher' (always a ratio >= 1)."""
+    ref, other = max(ref, 1), max(other, 1)
+    if f"{ref / other:.2f}" == "1.00" or f"{other / ref:.2f}" == "1.00":
+        return "about the same"
+    return f"{ref / other:.2f}x {less}" if ref > other else f"{other / ref:.2f}x {more}"
 
 
 def markdown(report: dict) -> str:

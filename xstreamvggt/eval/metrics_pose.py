@@ -105,12 +105,16 @@ def pose_metrics(pred_c2w: np.ndarray, gt_c2w: np.ndarray, valid: np.ndarray | N
 
 def aggregate_pose(per_sequence: Iterable[Mapping[str, float]]) -> dict[str, float]:
     """Data-set numbers: plain mean over sequences (as the reference error logs average)."""
-    rows = [r for r in per_sequence if np.isfinite(r.get("ate", np.nan))]
+    rows = [r for r in per_sequence if _finite(r.get("ate"))]  # a record read back from JSON may hold null
     if not rows:
         return {}
     out = {k: float(np.mean([r[k] for r in rows])) for k in ("ate", "rpe_trans", "rpe_rot")}
     out["sequences"] = len(rows)
     return out
+
+
+def _finite(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and bool(np.isfinite(value))
 
 
 def _check(pred_c2w: np.ndarray, gt_c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -11,6 +11,7 @@ Output folder layout (one folder per run):
 from __future__ import annotations
 
 import json
+import math
 import re
 import sys
 import time
@@ -160,7 +161,35 @@ def score_depth(seq: EvalSequence, settings: EvalSettings, session_factory, prog
     return {**m.to_dict(), **timing}
 
 
+def check_ground_truth(seq: EvalSequence, task: str) -> None:
+    """`SequenceError` if `seq` (its frames selected) cannot be scored for want of ground-truth poses:
+    recon needs one frame with a pose, pose metrics two (an alignment and a relative motion)."""
+    if task not in ("pose", "recon"):
+        return
+    valid = np.flatnonzero(np.isfinite(seq.gt_poses()).all(axis=(1, 2)))
+    if valid.size == 0:
+        raise SequenceError(f"sequence {seq.name}: no selected frame has a ground-truth pose")
+    if task == "pose" and valid.size < 2:
+        raise SequenceError(f"sequence {seq.name}: only one selected frame (frame {int(valid[0])} of {len(seq)}) "
+                            f"has a ground-truth pose; the pose metrics need at least two")
+
+
+def check_sequences(dataset: EvalDataset, root: str | Path, settings: EvalSettings,
+                    out_dir: str | Path | None = None) -> list[EvalSequence]:
+    """The selected sequences, each checked for the ground truth its task needs (before any frame is
+    streamed or a model loaded); those already finished in `out_dir` are not checked again.
+    Raises `LayoutError` (files) or `SequenceError` (ground truth)."""
+    sequences = dataset.sequences(root, settings.sequences)
+    done = Path(out_dir) / "sequences" if out_dir is not None else None
+    for seq in sequences:
+        if done is not None and (done / f"{_safe(seq.name)}.json").is_file():
+            continue
+        check_ground_truth(select_frames(seq, dataset, settings), settings.task)
+    return sequences
+
+
 def score_pose(seq: EvalSequence, settings: EvalSettings, session_factory, progress) -> dict:
+    check_ground_truth(seq, "pose")  # before streaming: the metrics would be NaN
     extrinsics = []
     timing = stream_sequence(session_factory, seq, settings, lambda i, r, m: extrinsics.append(r.extrinsic), progress)
     bad = np.flatnonzero(~np.isfinite(np.stack(extrinsics)).all(axis=(1, 2)))
@@ -173,10 +202,9 @@ def score_pose(seq: EvalSequence, settings: EvalSettings, session_factory, progr
 
 
 def score_recon(seq: EvalSequence, settings: EvalSettings, session_factory, progress) -> dict:
+    check_ground_truth(seq, "recon")
     poses, intrinsics = seq.gt_poses(), seq.gt_intrinsics()
     valid_poses = np.asarray(np.isfinite(poses).all(axis=(1, 2)))  # [N] bool
-    if not valid_poses.any():
-        raise SequenceError(f"sequence {seq.name}: no selected frame has a ground-truth pose")
     if not valid_poses[0]:
         first = int(np.argmax(valid_poses))
         seq = seq.subset(range(first, len(seq)))
@@ -234,11 +262,11 @@ def run_evaluation(dataset: EvalDataset, root: str | Path, settings: EvalSetting
     task = settings.task
     out = Path(out_dir)
     check_run_settings(out, settings)
+    sequences = check_sequences(dataset, root, settings, out)  # every pending one, before the first frame
     (out / "sequences").mkdir(parents=True, exist_ok=True)
     wanted = settings.to_dict()
-    (out / "run.json").write_text(json.dumps(wanted, indent=2) + "\n")
+    (out / "run.json").write_text(json_text(wanted))
 
-    sequences = dataset.sequences(root, settings.sequences)
     bar = _Progress(progress)
     per_seq: dict[str, dict] = {}
     selected = set()
@@ -252,7 +280,7 @@ def run_evaluation(dataset: EvalDataset, root: str | Path, settings: EvalSetting
         seq = select_frames(seq, dataset, settings)
         metrics = {"sequence": seq.name, **SCORERS[task](seq, settings, session_factory, bar)}
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(metrics, indent=2) + "\n")
+        tmp.write_text(json_text(metrics))
         tmp.replace(path)  # atomic: an interrupted run never leaves half a result
         per_seq[seq.name] = metrics
         log(f"{seq.name}: " + ", ".join(f"{k}={v:.4g}" for k, v in metrics.items()
@@ -264,11 +292,34 @@ def run_evaluation(dataset: EvalDataset, root: str | Path, settings: EvalSetting
             record = json.loads(path.read_text())
             per_seq.setdefault(record.get("sequence", path.stem), record)
     mean = AGGREGATORS[task](per_seq.values())
-    mean["fps"] = float(np.mean([r["fps"] for r in per_seq.values()])) if per_seq else float("nan")
+    fps = [r["fps"] for r in per_seq.values() if _finite(r.get("fps"))]
+    mean["fps"] = float(np.mean(fps)) if fps else float("nan")  # null in results.json
     results = {"mean": mean, "sequences": per_seq, "settings": wanted, "label": label}
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    (out / "results.json").write_text(json_text(results))
     (out / "results.md").write_text(results_markdown(task, dataset.spec.name, label, mean, per_seq, wanted))
     return results
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def json_safe(obj: Any) -> Any:
+    """`obj` with every NaN / infinite float replaced by None (JSON has no NaN: null means "no value")."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def json_text(obj: Any) -> str:
+    """Strict JSON (never NaN) of `obj`, indented, with a final newline."""
+    return json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n"
 
 
 _HEADLINE = {"depth": ("abs_rel", "delta_1_25"), "pose": ("ate", "rpe_trans", "rpe_rot"),
