@@ -274,8 +274,14 @@ def test_a_misspelt_serve_variable_is_named_and_others_tools_variables_are_not(m
 
 
 def test_a_misspelt_serve_variable_is_a_warning_event_at_start(monkeypatch, capsys):
+    import logging
+
     import xstreamvggt_server.main
 
+    server_log = logging.getLogger("xstreamvggt.server")  # serve's JSON handler writes to capsys' stderr:
+    monkeypatch.setattr(server_log, "handlers", [])       # restored after the test, before that is closed
+    monkeypatch.setattr(server_log, "propagate", server_log.propagate)
+    monkeypatch.setattr(server_log, "level", server_log.level)
     monkeypatch.setenv("XSV_MAX_SESION", "3")
     monkeypatch.setattr(xstreamvggt_server.main, "serve", lambda cfg: 0)  # the config and the warnings only
     assert main(["serve", "--random-model", "tiny", "--port", "0", "--metrics-port", "off"]) == 0
