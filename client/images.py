@@ -397,6 +397,8 @@ def read_npz_images(path: Path, key: str = "images") -> np.ndarray:
     if not np.issubdtype(images.dtype, np.floating):
         raise ImageReadError(f"{path}: '{key}' must be uint8 or float in [0, 1], got {images.dtype}")
     if not np.isfinite(images).all() or images.min() < 0.0 or images.max() > 1.0:
-        raise ImageReadError(f"{path}: '{key}' must be finite and lie in [0, 1] "
-                             f"(got [{np.nanmin(images):.3g}, {np.nanmax(images):.3g}])")
+        finite = images[np.isfinite(images)]  # the range of what is a number (all NaN: say so, no numpy warning)
+        got = "only NaN or inf" if not finite.size else f"[{finite.min():.3g}, {finite.max():.3g}]" + (
+            ", and NaN or inf" if finite.size < images.size else "")
+        raise ImageReadError(f"{path}: '{key}' must be finite and lie in [0, 1] (got {got})")
     return images

@@ -147,6 +147,15 @@ def test_same_model_flags_same_model_source(flags, want):
     assert cfg.model == want
 
 
+def test_seed_without_random_model_is_refused_not_ignored():
+    for name, prefix in MODEL_COMMANDS.items():
+        args = parse([*prefix, "--checkpoint", "lch01/StreamVGGT", "--seed", "3"])
+        with pytest.raises(options.CLIError, match="--seed sets the weights of --random-model"):
+            options.model_source_from_args(args)
+    assert options.model_source_from_args(parse([*MODEL_COMMANDS["reconstruct"], "--random-model", "tiny"])) == \
+        ModelSource(random_preset="tiny", seed=0)  # no --seed: seed 0, as before
+
+
 def test_model_source_loads_a_seeded_random_model():
     a = ModelSource(random_preset="tiny", seed=1).load("cpu")
     b = ModelSource(random_preset="tiny", seed=1).load("cpu")

@@ -498,3 +498,21 @@ def test_eval_does_not_call_a_weights_file_trained(tmp_path, capsys):
     assert main(_tiny_eval("pose", "tum", tmp_path / "data", tmp_path / "out") + ["--max-frames", "2"]) == 0
     err = capsys.readouterr().err
     assert "building weights.safetensors on auto" in err and "trained" not in err, err
+
+
+def test_missing_official_sequences_are_a_logged_line_not_a_python_warning(tmp_path, caplog):
+    """A Sintel folder with one of the official sequences: the run goes on with it, and says what is missing
+    in one logged line (a Python UserWarning printed its source line too)."""
+    import logging
+    import warnings
+
+    from xstreamvggt.eval.datasets import get_dataset
+
+    write_sintel(tmp_path)
+    dataset = get_dataset("sintel", "depth")
+    with warnings.catch_warnings(), caplog.at_level(logging.WARNING, logger="xstreamvggt.eval"):
+        warnings.simplefilter("error")
+        names = [seq.name for seq in dataset.sequences(tmp_path)]
+    assert names == ["alley_2"]
+    lines = [r.getMessage() for r in caplog.records if r.name == "xstreamvggt.eval"]
+    assert len(lines) == 1 and lines[0].startswith("sintel: ") and "official sequence(s) missing" in lines[0]

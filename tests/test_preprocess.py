@@ -287,3 +287,38 @@ def test_an_npz_without_frames_says_so(tmp_path):
     np.savez(path, images=np.zeros((0, 3, 28, 42), np.float32))
     with pytest.raises(images.ImageReadError, match=r"'images' holds no frames \(shape \[0, 3, 28, 42\]\)"):
         images.read_npz_images(path)
+
+
+def test_an_all_nan_npz_is_refused_without_a_numpy_warning(tmp_path):
+    import warnings
+
+    path = tmp_path / "nan.npz"
+    np.savez(path, images=np.full((2, 3, 28, 42), np.nan, np.float32))
+    half = tmp_path / "half.npz"
+    frames = np.full((2, 3, 28, 42), 0.5, np.float32)
+    frames[0, 0, 0, 0] = np.nan
+    np.savez(half, images=frames)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's "All-NaN slice encountered" was printed before the error
+        with pytest.raises(images.ImageReadError, match=r"finite and lie in \[0, 1\] \(got only NaN or inf\)"):
+            images.read_npz_images(path)
+        with pytest.raises(images.ImageReadError, match=r"\(got \[0.5, 0.5\], and NaN or inf\)"):
+            images.read_npz_images(half)
+
+
+def test_a_pil_image_given_to_step_is_refused_with_a_hint_and_no_torch_warning(model):
+    import warnings
+
+    from PIL import Image
+
+    from xstreamvggt.cache import CacheConfig
+    from xstreamvggt.session import StreamingSession
+
+    s = StreamingSession(model, CacheConfig("full", kv_bits=16))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # torch's "non-writable NumPy array" warning came first
+            with pytest.raises(ValueError, match=r"got shape \[28, 42, 3\]: an \[H, W, 3\] image.*preprocess_image"):
+                s.step(Image.new("RGB", (42, 28)))
+    finally:
+        s.close()

@@ -180,9 +180,11 @@ def _frame_tensor(frame: Any) -> torch.Tensor:
         if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
             raise ValueError(f"a frame must be a [3, H, W] float array or tensor, got {type(frame).__name__}"
                              + (f" of {arr.dtype}" if isinstance(frame, np.ndarray) else ""))
-        t = torch.from_numpy(arr)
+        t = torch.from_numpy(arr if arr.flags.writeable else arr.copy())  # e.g. a PIL image's read-only buffer
     if t.ndim != 3 or t.shape[0] != 3:
-        raise ValueError(f"a frame must be [3, H, W] RGB, got shape {list(t.shape)}")
+        hint = (": an [H, W, 3] image, make it model input first (xstreamvggt.preprocess.preprocess_image)"
+                if t.ndim == 3 and t.shape[-1] == 3 else "")
+        raise ValueError(f"a frame must be [3, H, W] RGB, got shape {list(t.shape)}{hint}")
     if t.numel() == 0:
         raise ValueError(f"empty frame ({t.shape[1]}x{t.shape[2]})")
     if t.dtype == torch.uint8:

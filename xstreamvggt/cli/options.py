@@ -87,7 +87,7 @@ def add_model_options(group, add: ArgparseAdder = ADD) -> None:
     add(group, "--random-model", metavar="PRESET",
         help="an UNTRAINED model with random weights of a preset (tiny, streamvggt-1b) or config json: "
              "pipeline, speed and memory checks only")
-    add(group, "--seed", type=int, default=0, help="seed of the --random-model weights")
+    add(group, "--seed", type=int, default=None, help="seed of the --random-model weights (default 0)")
     add(group, "--device", default="auto", help="auto (CUDA when available), cpu, cuda or cuda:N")
     add(group, "--dtype", default="float32", choices=DTYPES,
         help="weights and compute dtype of the aggregator (the heads stay float32); half precision is "
@@ -98,9 +98,11 @@ def model_source_from_args(args: argparse.Namespace) -> ModelSource:
     """The validated `ModelSource` of the model flags (CLIError says which flags to change)."""
     from ..weights import ModelSource
 
+    if args.seed is not None and not args.random_model:  # it would be ignored: trained weights have no seed
+        raise CLIError("--seed sets the weights of --random-model; it has no effect on --checkpoint or --weights")
     source = ModelSource(checkpoint=args.checkpoint, model_config=args.model_config,
                          weights=Path(args.weights) if args.weights else None,
-                         random_preset=args.random_model, seed=args.seed)
+                         random_preset=args.random_model, seed=0 if args.seed is None else args.seed)
     try:
         return source.validate()
     except ValueError as e:

@@ -67,17 +67,12 @@ def run(args: argparse.Namespace) -> int:
     from ..session import StreamingSession
 
     out = Path(args.out)
-    if out.is_dir():
-        raise CLIError(f"--out {out} is a folder; give a file name such as {out / 'out.npz'}")
-    if not out.parent.is_dir():
-        raise CLIError(f"output folder does not exist (or is not a folder): {out.parent}")
-    if not os.access(out.parent, os.W_OK):
-        raise CLIError(f"cannot write to the output folder {out.parent}")
+    _check_writable_file(out, "--out", "out.npz")
     if args.max_frames is not None and args.max_frames < 1:
         raise CLIError(f"--max-frames must be >= 1, got {args.max_frames}")
     save_session = Path(args.save_session) if args.save_session else None
     if save_session is not None:
-        _check_writable_file(save_session, "--save-session")
+        _check_writable_file(save_session, "--save-session", "session.xsv")
     export_dir = Path(args.export) if args.export else None
     if export_dir is not None and export_dir.exists() and not export_dir.is_dir():
         raise CLIError(f"--export {export_dir} exists and is not a folder")
@@ -204,14 +199,14 @@ def _resumed_session(model, path: str, device):
         raise CLIError(f"--resume-session {path}: {e}") from None
 
 
-def _check_writable_file(path: Path, flag: str) -> None:
+def _check_writable_file(path: Path, flag: str, example: str) -> None:
     """Refuse, before any frame runs, a file `flag` could not write at the end."""
     if path.is_dir():
-        raise CLIError(f"{flag} {path} is a folder; give a file name such as {path / 'session.xsv'}")
+        raise CLIError(f"{flag} {path} is a folder; give a file name such as {path / example}")
     if not path.parent.is_dir():
-        raise CLIError(f"{flag} {path}: the folder {path.parent} does not exist (or is not a folder)")
+        raise CLIError(f"{flag} {path}: the output folder {path.parent} does not exist (or is not a folder)")
     if not os.access(path.parent, os.W_OK):
-        raise CLIError(f"{flag} {path}: cannot write to the folder {path.parent}")
+        raise CLIError(f"{flag} {path}: cannot write to the output folder {path.parent}")
 
 
 def _save_session(snapshot: bytes, path: Path, written: Path) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Sequence as Seq
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -126,11 +127,10 @@ class EvalDataset:
             present = [n for n in default if n in found]
             if not present:
                 raise self.layout_error(f"none of the official sequences ({', '.join(default)}) found")
-            if len(present) < len(default):
-                import warnings
-
-                warnings.warn(f"{self.spec.name}: {len(default) - len(present)} official sequence(s) missing: "
-                              f"{', '.join(n for n in default if n not in found)}", stacklevel=3)
+            if len(present) < len(default):  # a logged line, not a Python warning with its source line
+                logging.getLogger("xstreamvggt.eval").warning(
+                    "%s: %d official sequence(s) missing: %s", self.spec.name, len(default) - len(present),
+                    ", ".join(n for n in default if n not in found))
             return present
         if not found:
             raise self.layout_error("no sequences found")
