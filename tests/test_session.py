@@ -129,6 +129,10 @@ def test_frame_size_rules(model, images):
     with pytest.raises(ValueError, match="one size"):
         step_sessions(model, [StreamingSession(model), StreamingSession(model)],
                       [images[0], np.zeros((3, 56, 98), np.float32)])
+    # in a batch, the message says which session's frame it is
+    with pytest.raises(ValueError, match=r"^sessions\[1\]: frame 1 \(0-based\) is 56x98 but this session's frames "
+                                         r"are 70x98"):
+        step_sessions(model, [StreamingSession(model), s], [images[0], np.zeros((3, 56, 98), np.float32)])
 
 
 def test_session_dtype_is_the_models_weight_dtype(model, tiny_dir):

@@ -151,7 +151,7 @@ class StreamingSession:
             raise ValueError(f"frame size {size[0]}x{size[1]} is not a positive multiple of {patch}; "
                              f"use xstreamvggt.preprocess.preprocess_image first")
         if self.frame_size is not None and size != self.frame_size:
-            raise ValueError(f"frame {self.frames_seen} is {size[0]}x{size[1]} but this session's frames are "
+            raise ValueError(f"frame {self.frames_seen} (0-based) is {size[0]}x{size[1]} but this session's frames are "
                              f"{self.frame_size[0]}x{self.frame_size[1]} (all frames of a session share one size)")
         return t.to(self.device)
 
@@ -218,7 +218,12 @@ def step_sessions(model: Any, sessions: Sequence[StreamingSession], frames: Sequ
     dtypes = {s.dtype for s in sessions}
     if len(dtypes) != 1:
         raise ValueError(f"sessions of one batch must share a dtype, got {sorted(map(str, dtypes))}")
-    tensors = [s._accept(f) for s, f in zip(sessions, frames, strict=True)]
+    tensors = []
+    for i, (s, f) in enumerate(zip(sessions, frames, strict=True)):
+        try:
+            tensors.append(s._accept(f))
+        except ValueError as e:  # which of the batch's sessions: the message alone says "this session"
+            raise ValueError(f"sessions[{i}]: {e}") from None
     sizes = {tuple(t.shape[1:]) for t in tensors}
     if len(sizes) != 1:
         raise ValueError(f"frames of one batch must share one size, got {sorted(sizes)}")
