@@ -8,7 +8,8 @@
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterable, AsyncIterator, Iterable
+import contextlib
+from collections.abc import AsyncGenerator, AsyncIterable, AsyncIterator, Iterable
 from typing import Any, cast
 
 import grpc
@@ -17,13 +18,15 @@ import grpc.aio
 from xstreamvggt_client.core import ClientBase, SessionCore, sized_config
 from xstreamvggt_client.errors import (
     ProtocolError,
+    SessionEnded,
     XStreamError,
     from_rpc_error,
     is_aio_failed_write,
     resume_refused,
 )
+from xstreamvggt_client.sync_client import ABANDON_WAIT_S
 from xstreamvggt_client.v1 import reconstruction_pb2 as pb
-from xstreamvggt_client.wire import SessionConfig, SessionInfo, StreamResult
+from xstreamvggt_client.wire import SessionConfig, SessionInfo, StreamResult, frame_message
 
 
 class AsyncXStreamClient(ClientBase):
@@ -57,11 +60,13 @@ class AsyncXStreamClient(ClientBase):
             first = await ait.__anext__()
         except StopAsyncIteration:
             return
+        frame_message(first, 0, None)  # a bad first frame raises here, before a session holds server memory
         async with self.open_session(sized_config(config, first), timeout=timeout) as session:
             if session_out is not None:
                 session_out.append(session)
-            async for r in session.stream(_aprepend(first, ait)):
-                yield r
+            async with contextlib.aclosing(session.stream(_aprepend(first, ait))) as results:
+                async for r in results:  # closed with this generator: its sender stops before the session ends
+                    yield r
 
     async def close(self) -> None:
         await self._channel.close()
@@ -202,6 +207,29 @@ class AsyncSession(SessionCore):
         if self._call is not None:
             self._call.cancel()
 
+    async def _abandon(self, reader_active: bool = False) -> None:
+        """Give the session up for good (an exception in the caller's `async with` block or frame source, a
+        loop over `stream` it left): SessionClose(abandon) ends it on the server at once, where a cancel
+        would leave a resumable session detached for its resume window. See `SyncSession._abandon`."""
+        call = self._call
+        if self._cancelled or call is None or call.done():
+            return
+        self._closed = self._finished = self._cancelled = True
+        try:
+            async with asyncio.timeout(ABANDON_WAIT_S):
+                async with self._write_lock:
+                    if not self._close_sent:
+                        self._close_sent = True
+                        await call.write(pb.ClientMessage(close=pb.SessionClose(abandon=True)))
+                        await call.done_writing()
+                if not reader_active:  # read to the server's end, so that the cancel below cannot overtake it
+                    while await call.read() is not grpc.aio.EOF:
+                        pass
+        except (TimeoutError, grpc.RpcError, asyncio.InvalidStateError):
+            pass
+        if not reader_active:
+            call.cancel()
+
     async def results(self) -> AsyncIterator[StreamResult]:
         """Yield results in order until the session ends (drops go to `stats.dropped`).
 
@@ -238,6 +266,13 @@ class AsyncSession(SessionCore):
             error = self._stream_error(e)
             if error is not None:
                 raise error from None
+        except asyncio.CancelledError:
+            task = asyncio.current_task()
+            if self._cancelled and task is not None and not task.cancelling():
+                # our cancel() ended the call (grpc.aio reads then raise CancelledError): the caller's task
+                # was not cancelled, and must not take it as if it had been
+                raise SessionEnded("the session was cancelled (cancel())", grpc.StatusCode.CANCELLED) from None
+            raise
         finally:
             self._finished = True
         self._raise_if_drained()
@@ -286,7 +321,7 @@ class AsyncSession(SessionCore):
                     pass  # broke again: the reader sees it and reconnects once more
                 return True
 
-    async def stream(self, frames: Iterable[Any] | AsyncIterable[Any]) -> AsyncIterator[StreamResult]:
+    async def stream(self, frames: Iterable[Any] | AsyncIterable[Any]) -> AsyncGenerator[StreamResult, None]:
         """Send `frames` in a task, close, and yield every result."""
         failure: list[BaseException] = []
 
@@ -298,7 +333,7 @@ class AsyncSession(SessionCore):
                 return  # the session ended; results() reports why
             except Exception as e:  # e.g. a source error: end the session, re-raise to the reader
                 failure.append(e)
-                self.cancel()
+                await self._abandon(reader_active=True)
                 return
             await self.close()
 
@@ -311,13 +346,15 @@ class AsyncSession(SessionCore):
                 raise failure[0] from None
             raise
         finally:
-            if not task.done():
+            left = not task.done()  # the caller stopped reading (break, an exception)
+            if left:
                 task.cancel()
-                self.cancel()
             try:
                 await task
             except asyncio.CancelledError:
                 pass
+            if left:
+                await self._abandon()
         if failure:
             raise failure[0]
 
@@ -326,8 +363,8 @@ class AsyncSession(SessionCore):
         return self
 
     async def __aexit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None:
-            self.cancel()
+        if exc_type is not None or self._finished:  # an error, or results() ended (or was left early)
+            await self._abandon()  # nothing to do once the call is over
             return
         if not self._finished:
             await self.close()

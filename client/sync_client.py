@@ -18,9 +18,12 @@ import grpc
 from xstreamvggt_client.core import ClientBase, SessionCore, SessionStats, sized_config  # noqa: F401  (public name)
 from xstreamvggt_client.errors import ProtocolError, XStreamError, from_rpc_error, resume_refused
 from xstreamvggt_client.v1 import reconstruction_pb2 as pb
-from xstreamvggt_client.wire import SessionConfig, StreamResult
+from xstreamvggt_client.wire import SessionConfig, StreamResult, frame_message
 
 _END = object()
+# Most seconds `SyncSession._abandon` reads an abandoned call to its end before it cancels it (a server that
+# reads nothing more then keeps a resumable session for its resume window, as after a cancel).
+ABANDON_WAIT_S = 2.0
 SEND_QUEUE_FRAMES = 4  # frames buffered on the client before `send` blocks
 
 
@@ -61,9 +64,10 @@ class XStreamClient(ClientBase):
         `session_out`, if given, receives the `SyncSession` (for its info and statistics).
         """
         it = iter(frames)
-        first = next(it, None)
-        if first is None:
+        first = next(it, _END)
+        if first is _END:
             return
+        frame_message(first, 0, None)  # a bad first frame raises here, before a session holds server memory
         with self.open_session(sized_config(config, first), timeout=timeout) as session:
             if session_out is not None:
                 session_out.append(session)
@@ -87,6 +91,24 @@ def _end_requests(requests: queue.Queue) -> None:
         except queue.Empty:
             break
     requests.put(_END)
+
+
+def _read_to_end(call) -> None:
+    """Read and drop the rest of a call's messages (its end, whatever it is, is not wanted)."""
+    try:
+        for _ in call:
+            pass
+    except grpc.RpcError:
+        pass
+
+
+def _drop_queued(requests: queue.Queue) -> None:
+    """Take every message still waiting in `requests` (frames an abandoned session will not need)."""
+    while True:
+        try:
+            requests.get_nowait()
+        except queue.Empty:
+            return
 
 
 def _prepend(first, rest) -> Iterator:
@@ -191,6 +213,32 @@ class SyncSession(SessionCore):
         self._cancelled = True
         self._call.cancel()
 
+    def _abandon(self, reader_active: bool = False) -> None:
+        """Give the session up for good: the paths where the caller did not ask for a cancel (an exception
+        in its `with` block or its frame source, a loop over `stream` it left). Unlike `cancel`, a
+        resumable session is not left detached on the server for its resume window, holding a session
+        slot and its memory: SessionClose(abandon) ends it there at once, queued frames dropped.
+
+        reader_active: another thread reads `results()`, and takes the server's final status; else the rest
+        of the call is read here (at most ABANDON_WAIT_S) so that the server's end is seen before the call
+        is cancelled (a cancel that overtook the SessionClose would leave the session detached)."""
+        if self._cancelled or self._call.done():
+            return
+        self._closed = self._finished = True
+        with self._send_lock:
+            if not self._close_sent:  # else the request stream has ended: the server finishes on its own
+                _drop_queued(self._requests)
+                self._requests.put(pb.ClientMessage(close=pb.SessionClose(abandon=True)))
+                self._requests.put(_END)
+                self._close_sent = True
+        self._cancelled = True  # whatever ends the call now, no reconnect
+        if reader_active:
+            return
+        drain = threading.Thread(target=_read_to_end, args=(self._call,), name="xstreamvggt-abandon", daemon=True)
+        drain.start()
+        drain.join(ABANDON_WAIT_S)
+        self._call.cancel()
+
     # ---- reconnecting ----
     def _reconnect(self, error: grpc.RpcError) -> bool:
         """Resume the session on a new stream after `error` broke the current one (see
@@ -280,9 +328,9 @@ class SyncSession(SessionCore):
                     self.send(f)
             except XStreamError:
                 pass  # the session ended; results() reports why
-            except BaseException as e:  # a source error: abort the session and re-raise to the reader
+            except BaseException as e:  # a source error: abandon the session and re-raise to the reader
                 self._sender_error = e
-                self._call.cancel()
+                self._abandon(reader_active=True)
                 return
             self.close()
 
@@ -291,17 +339,16 @@ class SyncSession(SessionCore):
         try:
             yield from self.results()
         finally:
-            if thread.is_alive():
-                self.cancel()
+            if thread.is_alive():  # the caller stopped reading (break, an exception): nobody wants the rest
+                self._abandon()
             thread.join(timeout=5)
 
     def __enter__(self) -> SyncSession:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None or self._finished:
-            if not self._finished:
-                self.cancel()
+        if exc_type is not None or self._finished:  # an error, or results() ended (or was left early)
+            self._abandon()  # nothing to do once the call is over
             return
         self.close()
         for _ in self.results():  # finish: results the caller did not read are discarded

@@ -639,7 +639,11 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
                     if not self._accept_frame(session, msg.frame, w, h):
                         return
                 elif kind == "close":
-                    session.finish_input()
+                    if msg.close.abandon:  # given up: no results wanted, nothing kept for a resume
+                        session.end(pb.END_REASON_CANCELLED, grpc.StatusCode.CANCELLED,
+                                    "the client abandoned the session (SessionClose.abandon)")
+                    else:
+                        session.finish_input()
                     return
                 elif kind == "open":
                     session.end(pb.END_REASON_ERROR, grpc.StatusCode.FAILED_PRECONDITION,

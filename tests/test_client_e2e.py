@@ -286,3 +286,109 @@ def test_preview_renders_a_png(building_run, tmp_path):
     im = Image.open(png)
     assert im.format == "PNG" and im.size[0] > 1000 and im.size[1] > 300
     assert np.asarray(im.convert("L")).std() > 10  # not a blank canvas
+
+
+@pytest.mark.timeout(120)
+def test_errors_on_the_client_side_free_the_server_session_at_once(model):
+    """A bad first frame, a loop left early, an exception in a `with` block, a failing frame source: none
+    leaves a resumable session detached on the server for its resume window (17 bad calls locked a
+    16-session server out for 30 s). They end it there at once (SessionClose.abandon)."""
+    import time
+
+    from xstreamvggt_client import CacheRequest, SessionConfig, XStreamClient
+
+    from server_helpers import running_server, tiny_frames
+
+    frames = [np.ascontiguousarray(f.transpose(1, 2, 0)) for f in tiny_frames()]
+    cfg = SessionConfig(cache=CacheRequest(policy="xstream", max_tokens=64, kv_bits=4, group_size=16),
+                        precision="float32", resize="none", frame_size=frames[0].shape[:2])
+    with running_server(model, max_sessions=2, resume_window_s=30.0) as srv:
+
+        def settled() -> int:  # sessions the server still holds once the client's calls are over
+            deadline = time.monotonic() + 10
+            while len(srv.registry) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            return len(srv.registry)
+
+        with XStreamClient(f"127.0.0.1:{srv.port}") as client:
+            for _ in range(3):  # more than --max-sessions: a held slot would refuse the next
+                with pytest.raises(ValueError, match="RGB"):
+                    list(client.stream([np.zeros((64, 64), np.uint8)], cfg))
+            for _ in range(3):
+                for _r in client.stream(frames, cfg):
+                    break
+                assert settled() == 0
+            for _ in range(3):
+                with pytest.raises(RuntimeError, match="in the with block"):
+                    with client.open_session(cfg) as session:
+                        session.send(frames[0])
+                        raise RuntimeError("in the with block")
+                assert settled() == 0
+
+            def camera():
+                yield frames[0]
+                raise RuntimeError("camera unplugged")
+
+            for _ in range(3):
+                with pytest.raises(RuntimeError, match="camera unplugged"):
+                    list(client.stream(camera(), cfg))
+                assert settled() == 0
+            assert len(list(client.stream(frames, cfg))) == len(frames)  # the server still has room
+        assert srv.metrics.sessions_detached._value.get() == 0
+
+
+@pytest.mark.timeout(120)
+def test_asyncio_client_errors_free_the_server_session_and_raise_the_real_error(model):
+    """The asyncio client: the same paths as the blocking one end the session on the server at once, and
+    the caller gets the real error (a bare asyncio.CancelledError came out of a failing frame source, of a
+    bad first frame and of results() after cancel(), as if the caller's own task had been cancelled)."""
+    import asyncio
+    import time
+
+    from xstreamvggt_client import AsyncXStreamClient, CacheRequest, SessionConfig, SessionEnded
+
+    from server_helpers import running_server, tiny_frames
+
+    frames = [np.ascontiguousarray(f.transpose(1, 2, 0)) for f in tiny_frames()]
+    cfg = SessionConfig(cache=CacheRequest(policy="xstream", max_tokens=64, kv_bits=4, group_size=16),
+                        precision="float32", resize="none", frame_size=frames[0].shape[:2])
+
+    async def camera():
+        yield frames[0]
+        raise RuntimeError("camera unplugged")
+
+    with running_server(model, max_sessions=2, resume_window_s=30.0) as srv:
+
+        def settled() -> int:
+            deadline = time.monotonic() + 10
+            while len(srv.registry) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            return len(srv.registry)
+
+        async def main():
+            async with AsyncXStreamClient(f"127.0.0.1:{srv.port}") as client:
+                for _ in range(3):
+                    with pytest.raises(ValueError, match="RGB"):
+                        [r async for r in client.stream([np.zeros((64, 64), np.uint8)], cfg)]
+                for _ in range(3):
+                    async for _r in client.stream(frames, cfg):
+                        break
+                    assert await asyncio.to_thread(settled) == 0
+                for _ in range(3):
+                    with pytest.raises(RuntimeError, match="camera unplugged"):
+                        [r async for r in client.stream(camera(), cfg)]
+                    assert await asyncio.to_thread(settled) == 0
+                for _ in range(3):
+                    with pytest.raises(RuntimeError, match="in the with block"):
+                        async with client.open_session(cfg) as session:
+                            await session.send(frames[0])
+                            raise RuntimeError("in the with block")
+                    assert await asyncio.to_thread(settled) == 0
+                async with client.open_session(cfg) as session:
+                    await session.send(frames[0])
+                    session.cancel()
+                    with pytest.raises(SessionEnded, match="cancelled"):
+                        [r async for r in session.results()]
+                return len([r async for r in client.stream(frames, cfg)])
+
+        assert asyncio.run(main()) == len(frames)

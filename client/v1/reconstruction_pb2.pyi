@@ -200,8 +200,10 @@ class RawImage(_message.Message):
     def __init__(self, data: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ...) -> None: ...
 
 class SessionClose(_message.Message):
-    __slots__ = ()
-    def __init__(self) -> None: ...
+    __slots__ = ("abandon",)
+    ABANDON_FIELD_NUMBER: _ClassVar[int]
+    abandon: bool
+    def __init__(self, abandon: _Optional[bool] = ...) -> None: ...
 
 class ServerMessage(_message.Message):
     __slots__ = ("accepted", "result", "dropped", "status")
