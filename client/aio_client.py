@@ -127,6 +127,19 @@ async def _status_error(call) -> grpc.aio.AioRpcError:
     )
 
 
+def _open_refusal(error: grpc.RpcError) -> grpc.RpcError:
+    """The error of a failed open as the open's retry rules judge it. grpc.aio reports a write that the
+    server's end overtook as INTERNAL "Internal error from Core", its status lost (grpc/grpc#36066): the
+    server ended the stream before it read the SessionOpen, which only a refusal at the stream's start
+    does (e.g. RESOURCE_EXHAUSTED: too many streams not yet opened). It is taken as UNAVAILABLE, retried
+    per the policy, not as a final INTERNAL."""
+    if not is_aio_failed_write(error):
+        return error
+    return grpc.aio.AioRpcError(grpc.StatusCode.UNAVAILABLE, grpc.aio.Metadata(), grpc.aio.Metadata(),
+                                "the server ended the stream before it read the SessionOpen (grpc.aio lost "
+                                "its status, grpc/grpc#36066): retrying")
+
+
 class AsyncSession(SessionCore):
     """One session on the asyncio client: `await send(frame)`, `async for r in results()`, `await close()`."""
 
@@ -151,14 +164,17 @@ class AsyncSession(SessionCore):
         while True:
             call = self.client.stub.Stream(timeout=self._remaining_s(), metadata=self.client.settings.metadata())
             try:
-                await call.write(open_msg)
+                try:
+                    await call.write(open_msg)
+                except asyncio.InvalidStateError:  # the server ended the call first (a refusal): its status
+                    raise await _status_error(call) from None
                 first = await call.read()
                 if first is grpc.aio.EOF:
                     if await call.code() == grpc.StatusCode.OK:
                         raise ProtocolError("the server ended the stream without answering the open")
                     raise await _status_error(call)
             except grpc.RpcError as e:
-                await asyncio.sleep(self._retry_delay(e, retry))
+                await asyncio.sleep(self._retry_delay(_open_refusal(e), retry))
                 retry += 1
                 continue
             info = self._accept(call, first)

@@ -392,3 +392,39 @@ def test_asyncio_client_errors_free_the_server_session_and_raise_the_real_error(
                 return len([r async for r in client.stream(frames, cfg)])
 
         assert asyncio.run(main()) == len(frames)
+
+
+@pytest.mark.timeout(120)
+def test_asyncio_opens_refused_at_the_stream_start_are_retried(model):
+    """A burst of asyncio opens against --max-unopened-streams 1: the refusals (RESOURCE_EXHAUSTED before the
+    server reads the SessionOpen) that grpc.aio reports as INTERNAL "Internal error from Core" are retried,
+    not raised as a final SessionEnded."""
+    import asyncio
+
+    from xstreamvggt_client import AsyncXStreamClient, CacheRequest, RetryPolicy, SessionConfig
+
+    from server_helpers import running_server
+
+    cfg = SessionConfig(cache=CacheRequest(policy="xstream", max_tokens=64, kv_bits=4, group_size=16),
+                        precision="float32", resize="none", frame_size=(70, 98))
+    patient = RetryPolicy(max_attempts=100, initial_backoff_s=0.005, max_backoff_s=0.05)
+    with running_server(model, max_unopened_streams=1, max_sessions=64) as srv:
+
+        async def one(client) -> str:
+            try:
+                async with client.open_session(cfg):
+                    return "opened"
+            except Exception as e:  # what the caller would get
+                return f"{type(e).__name__}: {e}"
+
+        async def main():
+            outcomes = []
+            for _ in range(3):
+                async with AsyncXStreamClient(f"127.0.0.1:{srv.port}", retry=patient) as client:
+                    outcomes += await asyncio.gather(*[one(client) for _ in range(30)])
+            return outcomes
+
+        outcomes = asyncio.run(main())
+        refused = srv.metrics.admission_rejections.labels(reason="unopened")._value.get()
+    assert refused > 0  # the burst did meet the cap: the path under test ran
+    assert outcomes == ["opened"] * 90, sorted(set(outcomes))
