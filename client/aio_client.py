@@ -36,6 +36,7 @@ class AsyncXStreamClient(ClientBase):
 
     async def server_info(self, config: SessionConfig | None = None, timeout: float = 10.0) -> pb.ServerInfo:
         """`GetServerInfo`; with `config` (frame_size set), the budget such a session would reserve."""
+        self._check_open()
         req = self._server_info_request(config)
         try:
             return await self.stub.GetServerInfo(req, timeout=timeout, metadata=self.settings.metadata())
@@ -44,6 +45,7 @@ class AsyncXStreamClient(ClientBase):
 
     def open_session(self, config: SessionConfig, *, timeout: float | None = None) -> AsyncSession:
         """`async with client.open_session(config) as session:` opens (with retries) on entry."""
+        self._check_open()
         return AsyncSession(self, config, timeout)
 
     async def stream(
@@ -69,6 +71,7 @@ class AsyncXStreamClient(ClientBase):
                     yield r
 
     async def close(self) -> None:
+        self.closed = True
         await self._channel.close()
 
     async def __aenter__(self) -> AsyncXStreamClient:

@@ -75,6 +75,12 @@ class ClientBase:
         self.resume = resume or ResumePolicy()
         self._channel = self.settings.open_channel(self.grpc_module)
         self.stub = pb_grpc.ReconstructionStub(self._channel)
+        self.closed = False  # close() was called: every call raises XStreamError (not grpc's ValueError)
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise XStreamError("this client is closed (close() was called, or its `with` block ended): "
+                               "make a new client to talk to the server")
 
     @staticmethod
     def _server_info_request(config: SessionConfig | None) -> pb.GetServerInfoRequest:

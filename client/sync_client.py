@@ -38,6 +38,7 @@ class XStreamClient(ClientBase):
 
     def server_info(self, config: SessionConfig | None = None, timeout: float = 10.0) -> pb.ServerInfo:
         """`GetServerInfo`; with `config` (frame_size set), the budget such a session would reserve."""
+        self._check_open()
         req = self._server_info_request(config)
         try:
             return self.stub.GetServerInfo(req, timeout=timeout, metadata=self.settings.metadata())
@@ -49,6 +50,7 @@ class XStreamClient(ClientBase):
 
         timeout: deadline in seconds for the whole session (None = no deadline).
         """
+        self._check_open()
         return SyncSession(self, config, timeout=timeout)
 
     def stream(
@@ -74,6 +76,7 @@ class XStreamClient(ClientBase):
             yield from session.stream(_prepend(first, it))
 
     def close(self) -> None:
+        self.closed = True
         self._channel.close()
 
     def __enter__(self) -> XStreamClient:

@@ -554,3 +554,26 @@ def test_negative_settings_and_deadlines_are_refused_by_name():
     with XStreamClient("127.0.0.1:1") as client:
         with pytest.raises(ValueError, match="timeout must be > 0"):
             client.open_session(SessionConfig(frame_size=(14, 14)), timeout=-2)
+
+
+def test_a_closed_client_says_so(serve):
+    """After close(), calls raised grpc's "Cannot invoke RPC: Channel closed!" (a ValueError) and the
+    asyncio client's UsageError: neither an XStreamError."""
+    target = serve(FakeServer())
+    client = XStreamClient(target)
+    client.close()
+    for call in (client.server_info, lambda: client.open_session(SessionConfig(frame_size=(14, 14))),
+                 lambda: list(client.stream(_frames(1)))):
+        with pytest.raises(XStreamError, match="this client is closed"):
+            call()
+
+    async def main():
+        aclient = AsyncXStreamClient(target)
+        await aclient.close()
+        with pytest.raises(XStreamError, match="this client is closed"):
+            await aclient.server_info()
+        with pytest.raises(XStreamError, match="this client is closed"):
+            async with aclient.open_session(SessionConfig(frame_size=(14, 14))):
+                pass
+
+    asyncio.run(main())
