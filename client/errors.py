@@ -134,9 +134,18 @@ def from_rpc_error(error: grpc.RpcError, during: str = "", end: SessionEnd | Non
     where = f" ({during})" if during else ""
     message = f"{code.name if code else 'ERROR'}{where}: {details}"
     cls = _BY_CODE.get(code, SessionEnded) if code is not None else SessionEnded
+    if code == grpc.StatusCode.RESOURCE_EXHAUSTED and _MESSAGE_TOO_LARGE in details:
+        # gRPC's own size limit (either side), not a refusal for lack of room: a retry would fail the same way
+        return InvalidRequest(f"{message}: a frame too large for gRPC's message limit; send it encoded (JPEG/PNG) "
+                              "or smaller, or raise the limit on both sides (serve --max-message-bytes, the "
+                              "client's max_message_bytes=)", code)
     if cls is AdmissionRefused:
         return AdmissionRefused(message, code, retry_after_seconds(error))
     return cls(message, code)
+
+
+# What gRPC (core, either side) says when a message exceeds its size limit: "Sent/Received message larger than max"
+_MESSAGE_TOO_LARGE = "message larger than max"
 
 
 def resume_refused(broken: grpc.RpcError | None, refusal: grpc.RpcError) -> SessionEnded:

@@ -577,3 +577,15 @@ def test_a_closed_client_says_so(serve):
                 pass
 
     asyncio.run(main())
+
+
+def test_a_frame_over_the_grpc_message_limit_is_an_invalid_request_not_a_refusal(serve):
+    """gRPC's "Sent message larger than max" is RESOURCE_EXHAUSTED, which the SDK mapped to AdmissionRefused
+    (a retryable lack of room, with no retry hint): it is the caller's frame, and says what to do."""
+    from xstreamvggt_client import NO_RESUME, SessionConfig
+
+    target = serve(FakeServer())
+    big = np.random.default_rng(0).random((140, 140, 3), dtype=np.float32)  # 235 kB as float32 pixels
+    with XStreamClient(target, max_message_bytes=64 * 1024, resume=NO_RESUME) as client:
+        with pytest.raises(InvalidRequest, match="too large for gRPC's message limit.*--max-message-bytes"):
+            list(client.stream([big], SessionConfig(frame_size=(140, 140))))
