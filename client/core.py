@@ -177,7 +177,9 @@ class SessionCore:
         delay = resume_delay(error, self.resume_policy, attempt)
         if delay is None or (self._deadline is not None and time.monotonic() + delay > self._deadline):
             return None
-        why = f"{error.code().name}: {error.details()}" if isinstance(error, grpc.Call) else "the stream broke"
+        # grpc.aio's AioRpcError is no grpc.Call, but has code() and details() as well
+        code, details = getattr(error, "code", None), getattr(error, "details", None)
+        why = f"{code().name}: {details()}" if callable(code) and callable(details) else "the stream broke"
         log.warning("session %s: %s; reconnecting in %.1f s (attempt %d of %d)",
                     self.info.session_id if self.info else "?", why, delay, attempt + 1,
                     self.resume_policy.max_attempts)

@@ -7,6 +7,7 @@ server uses too.
 from __future__ import annotations
 
 import io
+import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -239,12 +240,18 @@ def frame_message(frame: Any, sequence_number: int, timestamp_s: float | None = 
         buf = io.BytesIO()
         frame.convert("RGB").save(buf, format="PNG")
         msg.encoded = buf.getvalue()
+    elif isinstance(frame, (str, os.PathLike)):  # a path is not a frame: say how to send a file
+        raise ValueError(f"a frame must be an image (array, PIL image, encoded bytes), got the path {str(frame)!r}: "
+                         f"read the file first (e.g. Path(...).read_bytes() for a JPEG/PNG)")
     else:
         _set_pixels(msg, np.asarray(frame))
     return pb.ClientMessage(frame=msg)
 
 
 def _set_pixels(msg: pb.Frame, a: np.ndarray) -> None:
+    if a.dtype == object:  # None, a dict, ...: np.asarray wraps anything
+        raise ValueError(f"a frame must be an image (array, PIL image, encoded bytes), got {a.item()!r:.60}"
+                         if a.ndim == 0 else "a frame array must hold numbers, got Python objects")
     if a.ndim != 3 or a.shape[2] != 3:
         raise ValueError(f"a frame array must be [H, W, 3] RGB, got shape {list(a.shape)}")
     H, W = a.shape[:2]
@@ -264,10 +271,16 @@ def frame_size_of(frame: Any) -> tuple[int, int]:
     if isinstance(frame, (bytes, bytearray, memoryview)):
         from PIL import Image
 
-        w, h = Image.open(io.BytesIO(bytes(frame))).size
+        try:
+            w, h = Image.open(io.BytesIO(bytes(frame))).size
+        except OSError:  # PIL's UnidentifiedImageError among them
+            raise ValueError(f"encoded frame bytes ({len(frame)} B) are not an image PIL can read "
+                             f"(JPEG or PNG)") from None
         return h, w
     if hasattr(frame, "save") and hasattr(frame, "mode"):
         w, h = frame.size
         return h, w
     a = np.asarray(frame)
+    if a.ndim < 2:  # not an image: frame_message says what is wrong with it
+        frame_message(frame, 0)
     return int(a.shape[0]), int(a.shape[1])

@@ -589,3 +589,20 @@ def test_a_frame_over_the_grpc_message_limit_is_an_invalid_request_not_a_refusal
     with XStreamClient(target, max_message_bytes=64 * 1024, resume=NO_RESUME) as client:
         with pytest.raises(InvalidRequest, match="too large for gRPC's message limit.*--max-message-bytes"):
             list(client.stream([big], SessionConfig(frame_size=(140, 140))))
+
+
+@pytest.mark.parametrize("frame, message", [
+    (None, "a frame must be an image .*got None"),
+    ("/data/frame0.png", "got the path '/data/frame0.png': read the file first"),
+    (b"not an image", r"encoded frame bytes \(12 B\) are not an image PIL can read"),
+    (np.zeros(5, np.float32), r"must be \[H, W, 3\] RGB"),
+])
+def test_what_is_not_a_frame_is_named_before_a_session_opens(serve, frame, message):
+    """`c.stream([None, frame])` yielded nothing; a path raised IndexError; bytes PIL cannot read raised
+    PIL.UnidentifiedImageError; none of them may open a session first."""
+    fake = FakeServer()
+    target = serve(fake)
+    with XStreamClient(target) as client:
+        with pytest.raises(ValueError, match=message):
+            list(client.stream([frame, np.zeros((14, 14, 3), np.uint8)]))
+    assert fake.opens == 0

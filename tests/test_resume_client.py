@@ -5,6 +5,7 @@ uninterrupted float32 run bit for bit."""
 from __future__ import annotations
 
 import asyncio
+import re
 
 import numpy as np
 import pytest
@@ -98,7 +99,9 @@ def test_no_resume_policy_fails_on_a_cut(server):
         proxy.close()
 
 
-def test_asyncio_sdk_resumes_after_a_cut_bit_identically(server, uninterrupted):
+def test_asyncio_sdk_resumes_after_a_cut_bit_identically(server, uninterrupted, caplog):
+    import logging
+
     proxy = TcpProxy(server.port)
 
     async def run():
@@ -111,8 +114,13 @@ def test_asyncio_sdk_resumes_after_a_cut_bit_identically(server, uninterrupted):
         return results, sessions[0]
 
     try:
-        results, s = asyncio.run(run())
+        with caplog.at_level(logging.WARNING, logger="xstreamvggt_client"):
+            results, s = asyncio.run(run())
         assert s.stats.reconnects >= 2
+        # the warnings name the status, as the blocking client's do (an AioRpcError is no grpc.Call)
+        waits = [r.getMessage() for r in caplog.records if "reconnecting in" in r.getMessage()]
+        assert waits and all("the stream broke" not in w and re.search(r": (UNAVAILABLE|INTERNAL|UNKNOWN): ", w)
+                             for w in waits), waits
         assert [r.frame_index for r in results] == list(range(N))
         assert_bit_identical(outputs(results), uninterrupted)
     finally:
