@@ -162,6 +162,8 @@ class AsyncSession(SessionCore):
 
     async def open(self) -> SessionInfo:
         """Send the open and wait for SessionAccepted, retrying refusals per the client's policy."""
+        if self._call is not None:  # a second open would open a second session on the server
+            raise XStreamError("this session is already open (`async with client.open_session(...)` opens it)")
         open_msg = self._open_message()
         retry = 0
         while True:
@@ -254,6 +256,9 @@ class AsyncSession(SessionCore):
 
         Raises SessionDrained if the server drained, or the matching XStreamError on failure.
         """
+        if self._results_read:  # a second reader would get nothing, silently
+            raise XStreamError("results() of this session were already read (a session's results are read once)")
+        self._results_read = True
         try:
             while True:
                 try:

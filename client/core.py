@@ -126,6 +126,7 @@ class SessionCore:
         self._sent_at: dict[int, float] = {}
         self._closed: bool = False
         self._finished: bool = False
+        self._results_read = False  # results() started: a second call would find the stream consumed
         # resume: the token, the frames sent and not yet answered (oldest first, at most
         # `ResumePolicy.window_frames`), and the frame_index of the next result expected
         self.resume_policy: ResumePolicy = client.resume

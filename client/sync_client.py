@@ -292,6 +292,9 @@ class SyncSession(SessionCore):
 
         Raises SessionDrained if the server drained, or the matching XStreamError on failure.
         """
+        if self._results_read:  # a second reader would get nothing, silently
+            raise XStreamError("results() of this session were already read (a session's results are read once)")
+        self._results_read = True
         try:
             while True:
                 try:

@@ -7,6 +7,7 @@ server uses too.
 from __future__ import annotations
 
 import io
+import numbers
 import os
 from dataclasses import dataclass, field
 from typing import Any
@@ -49,10 +50,29 @@ class SessionConfig:
     admission_timeout_s: float = 0.0
     label: str = ""
 
+    def _check_types(self) -> None:
+        """ValueError naming a field of the wrong type (protobuf's own errors name neither field nor value)."""
+        def integral(v: Any) -> bool:
+            return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+        if isinstance(self.outputs, str):
+            raise ValueError(f"SessionConfig.outputs is a tuple of output names, got the string {self.outputs!r} "
+                             f"(write ({self.outputs!r},))")
+        if not (isinstance(self.frame_size, (tuple, list)) and len(self.frame_size) == 2
+                and all(integral(v) for v in self.frame_size)):
+            raise ValueError(f"SessionConfig.frame_size must be (H, W) integers, got {self.frame_size!r}")
+        if not integral(self.target_size):
+            raise ValueError(f"SessionConfig.target_size must be an integer, got {self.target_size!r}")
+        if not isinstance(self.label, str):
+            raise ValueError(f"SessionConfig.label must be a string, got {self.label!r}")
+        if isinstance(self.admission_timeout_s, bool) or not isinstance(self.admission_timeout_s, numbers.Real):
+            raise ValueError(f"SessionConfig.admission_timeout_s must be a number, got {self.admission_timeout_s!r}")
+
     def to_proto(self) -> pb.SessionOpen:
         """The `SessionOpen` message (validates the names here, before anything is sent)."""
         if self.frame_size is None:
             raise ValueError("SessionConfig.frame_size (H, W) is required")
+        self._check_types()
         H, W = (int(v) for v in self.frame_size)
         for name in ("target_size", "admission_timeout_s"):
             if getattr(self, name) < 0:

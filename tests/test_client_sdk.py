@@ -606,3 +606,43 @@ def test_what_is_not_a_frame_is_named_before_a_session_opens(serve, frame, messa
         with pytest.raises(ValueError, match=message):
             list(client.stream([frame, np.zeros((14, 14, 3), np.uint8)]))
     assert fake.opens == 0
+
+
+@pytest.mark.parametrize("config, message", [
+    (SessionConfig(frame_size=(14, 14), outputs="depth"), r"outputs is a tuple of output names.*\('depth',\)"),
+    (SessionConfig(frame_size=(14, 14), target_size="518"), "target_size must be an integer, got '518'"),
+    (SessionConfig(frame_size=(14, 14), label=5), "label must be a string, got 5"),
+    (SessionConfig(frame_size=(14.0, 14)), r"frame_size must be \(H, W\) integers"),
+    (SessionConfig(frame_size=(14, 14), cache=CacheRequest(kv_bits=4.9)), "kv_bits must be an integer, got 4.9"),
+    (SessionConfig(frame_size=(14, 14), cache=CacheRequest(max_frames="9")), "max_frames must be an integer"),
+])
+def test_a_session_config_of_the_wrong_types_is_named_before_it_is_sent(config, message):
+    """`outputs="depth"` said "unknown output 'd'"; kv_bits=4.9 was sent as 4; a str target_size or an int
+    label raised protobuf's TypeError, naming neither the field nor the value."""
+    with pytest.raises(ValueError, match=message):
+        config.to_proto()
+    assert SessionConfig(frame_size=(np.int64(14), 14), outputs=("depth",)).to_proto().frame_height == 14
+
+
+def test_results_read_twice_is_an_error_not_an_empty_list(serve):
+    target = serve(FakeServer())
+    with XStreamClient(target) as client:
+        with client.open_session(SessionConfig(frame_size=(14, 14))) as session:
+            session.send(np.zeros((14, 14, 3), np.uint8))
+            session.close()
+            assert len(list(session.results())) == 1
+            with pytest.raises(XStreamError, match="already read"):
+                list(session.results())
+
+    async def main():
+        async with AsyncXStreamClient(target) as client:
+            async with client.open_session(SessionConfig(frame_size=(14, 14))) as session:
+                with pytest.raises(XStreamError, match="already open"):
+                    await session.open()
+                await session.send(np.zeros((14, 14, 3), np.uint8))
+                await session.close()
+                assert len([r async for r in session.results()]) == 1
+                with pytest.raises(XStreamError, match="already read"):
+                    [r async for r in session.results()]
+
+    asyncio.run(main())

@@ -17,6 +17,7 @@ in the client distribution; the server imports it as `xstreamvggt.wire` (a re-ex
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, fields
 from typing import Any, Generic, TypeVar, cast
 
@@ -161,7 +162,10 @@ class CacheRequest:
         return msg
 
     def _count(self, name: str) -> int:
-        value = int(getattr(self, name) or 0)
+        raw = getattr(self, name)
+        if raw is not None and (isinstance(raw, bool) or not isinstance(raw, numbers.Integral)):
+            raise ValueError(f"cache {name} must be an integer, got {raw!r}")  # int(4.9) would send 4
+        value = int(raw or 0)
         if value < 0:
             raise ValueError(f"cache {name} must be >= 0, got {value}")
         return value
