@@ -112,16 +112,21 @@ async def run_bench_async(client, *, sessions: int, frames: list, fps: float | N
     }
 
 
+# Distinct synthetic frames at most; longer runs repeat them (30 frames of 4000x4000 took 1.4 GB).
+SYNTHETIC_DISTINCT_FRAMES = 16
+
+
 def synthetic_frames(count: int, height: int, width: int, seed: int = 0) -> list[np.ndarray]:
-    """Smooth moving RGB8 patterns [H, W, 3] (cheap to make, compress like camera images)."""
+    """Smooth moving RGB8 patterns [H, W, 3] (cheap to make, compress like camera images); at most
+    SYNTHETIC_DISTINCT_FRAMES distinct arrays, repeated in order for longer runs."""
     y, x = np.mgrid[0:height, 0:width].astype(np.float32)
-    out = []
+    distinct: list[np.ndarray] = []
     rng = np.random.default_rng(seed)
     phase = rng.uniform(0, 2 * np.pi, 3)
-    for i in range(count):
+    for i in range(min(count, SYNTHETIC_DISTINCT_FRAMES)):
         chans = [0.5 + 0.5 * np.sin(x / (9 + 3 * c) + y / (13 + 2 * c) + phase[c] + 0.2 * i) for c in range(3)]
-        out.append((np.stack(chans, -1) * 255).astype(np.uint8))
-    return out
+        distinct.append((np.stack(chans, -1) * 255).astype(np.uint8))
+    return [distinct[i % len(distinct)] for i in range(count)]
 
 
 def format_report(rep: dict) -> str:

@@ -284,7 +284,14 @@ def _bench_frames(args: argparse.Namespace) -> tuple[list, str]:
             raise CLIError(f"{args.source} has {len(frames)} frames, fewer than --frames {args.frames}")
         return frames, src.kind
     h, w = frame_size_from_arg(args.frame_size)
+    if h * w > SYNTHETIC_MAX_PIXELS:  # numpy's MemoryError traceback otherwise, before any server is asked
+        raise CLIError(f"--frame-size {args.frame_size}: {h * w:,} pixels, more than a server takes by default "
+                       f"(serve --max-frame-pixels {SYNTHETIC_MAX_PIXELS:,}, i.e. 4096x4096)")
     return synthetic_frames(args.frames, h, w), "synthetic"
+
+
+# Largest synthetic frame `bench` makes: the server's default --max-frame-pixels (server/config.py).
+SYNTHETIC_MAX_PIXELS = 4096 * 4096
 
 
 def frame_size_from_arg(value: str, flag: str = "--frame-size") -> tuple[int, int]:
@@ -345,7 +352,10 @@ def run_bench(args: argparse.Namespace) -> int:
     if args.json:
         write_output_text(args.json, json.dumps(report, indent=2) + "\n", "--json")
     if not report["all_frames_once_in_order"]:
-        print(f"{args.command}: some frames did not come back exactly once and in order", file=sys.stderr)
+        failed = [e for e in report["errors"] if e]
+        why = (f"{len(failed)} of {args.sessions} session(s) failed (first: {failed[0]})" if failed
+               else "some frames did not come back exactly once and in order (dropped or out of order)")
+        print(f"{args.command}: {why}", file=sys.stderr)
         return 1
     return 0
 

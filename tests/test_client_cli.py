@@ -47,6 +47,9 @@ from conftest import EXAMPLE_BUILDING, TINY
          "--cache-frames 0 means no limit"),
         (["bench-client", "--server", "127.0.0.1:1", "--stagger", "-1"], "--stagger must be >= 0"),
         (["bench-client", "--server", "127.0.0.1:1", "--frame-size", "0x5"], "--frame-size needs positive sides"),
+        # a numpy MemoryError traceback before any server was asked
+        (["bench-client", "--server", "127.0.0.1:1", "--frame-size", "100000x100000"],
+         "--frame-size 100000x100000: 10,000,000,000 pixels, more than a server takes by default"),
     ],
 )
 def test_bad_arguments_give_one_line(args, message, tmp_path, capsys):
@@ -125,3 +128,22 @@ def test_cache_frames_defaults_to_the_source_count_where_a_full_cache_needs_it()
     assert with_frame_count(full, config("--cache", "sliding"), 9).cache.max_frames == 0
     assert with_frame_count(full, config(), None).cache.max_frames == 0  # a video: unknown
     assert with_frame_count(None, config("--cache-frames", "4"), 9).cache.max_frames == 4  # no GetServerInfo
+
+
+def test_bench_frames_repeat_a_bounded_set_of_arrays():
+    """30 frames of 4000x4000 were 30 distinct arrays (1.4 GB); a long run now repeats a few, in order."""
+    from xstreamvggt_client.bench import SYNTHETIC_DISTINCT_FRAMES, synthetic_frames
+
+    frames = synthetic_frames(SYNTHETIC_DISTINCT_FRAMES + 5, 14, 28)
+    assert len(frames) == SYNTHETIC_DISTINCT_FRAMES + 5 and frames[0].shape == (14, 28, 3)
+    assert len({id(f) for f in frames}) == SYNTHETIC_DISTINCT_FRAMES
+    assert frames[SYNTHETIC_DISTINCT_FRAMES] is frames[0] and not np.array_equal(frames[0], frames[1])
+
+
+def test_bench_failure_line_says_sessions_failed_when_they_did(capsys):
+    """It always said "some frames did not come back exactly once and in order", even for opens refused."""
+    args = ["bench-client", "--server", "127.0.0.1:1", "--retries", "1", "--sessions", "2", "--frames", "2",
+            "--cache-frames", "5", "--frame-size", "28x28"]
+    assert cli(args) == 1
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("bench-client: 2 of 2 session(s) failed (first: ServerUnavailable: UNAVAILABLE"), last
