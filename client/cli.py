@@ -385,8 +385,29 @@ def run_info(args: argparse.Namespace) -> int:
         raise CLIError(str(e)) from None
     finally:
         client.close()
-    print(json.dumps(MessageToDict(info, preserving_proto_field_name=True), indent=2))
+    print(json.dumps(_numbers_as_numbers(info, MessageToDict(info, preserving_proto_field_name=True)), indent=2))
     return 0
+
+
+# FieldDescriptor.TYPE_INT64, TYPE_UINT64, TYPE_FIXED64, TYPE_SFIXED64, TYPE_SINT64
+_INT64_TYPES = {3, 4, 6, 16, 18}
+
+
+def _numbers_as_numbers(msg, doc: dict) -> dict:
+    """`doc` (MessageToDict of `msg`) with 64-bit integers as JSON numbers: proto3's JSON mapping writes them
+    as strings ("capacity_bytes": "2147483648"), which a shell user's jq would compare as text."""
+    for field in msg.DESCRIPTOR.fields:
+        name = field.name
+        if name not in doc:
+            continue
+        repeated = field.is_repeated
+        if field.type in _INT64_TYPES:
+            doc[name] = [int(v) for v in doc[name]] if repeated else int(doc[name])
+        elif field.type == field.TYPE_MESSAGE and not field.message_type.GetOptions().map_entry:
+            values = getattr(msg, name)
+            doc[name] = ([_numbers_as_numbers(m, d) for m, d in zip(values, doc[name], strict=True)] if repeated
+                         else _numbers_as_numbers(values, doc[name]))
+    return doc
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -147,3 +147,19 @@ def test_bench_failure_line_says_sessions_failed_when_they_did(capsys):
     assert cli(args) == 1
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert last.startswith("bench-client: 2 of 2 session(s) failed (first: ServerUnavailable: UNAVAILABLE"), last
+
+
+def test_info_prints_64_bit_integers_as_json_numbers():
+    """proto3's JSON mapping writes int64 fields as strings ("capacity_bytes": "2147483648")."""
+    import json
+
+    from google.protobuf.json_format import MessageToDict
+
+    from xstreamvggt_client.cli import _numbers_as_numbers
+    from xstreamvggt_client.v1 import reconstruction_pb2 as pb
+
+    info = pb.ServerInfo(version="x", capacity_bytes=2147483648, sessions_active=3,
+                         budget=pb.Budget(total_bytes=123456789012), model=pb.ModelInfo(num_parameters=1_200_000_000))
+    doc = json.loads(json.dumps(_numbers_as_numbers(info, MessageToDict(info, preserving_proto_field_name=True))))
+    assert doc["capacity_bytes"] == 2147483648 and doc["sessions_active"] == 3 and doc["version"] == "x"
+    assert doc["budget"]["total_bytes"] == 123456789012 and doc["model"]["num_parameters"] == 1_200_000_000
