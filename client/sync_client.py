@@ -88,11 +88,7 @@ class XStreamClient(ClientBase):
 
 def _end_requests(requests: queue.Queue) -> None:
     """Let the request thread of a broken call finish (its queued frames are resent elsewhere)."""
-    while True:
-        try:
-            requests.get_nowait()
-        except queue.Empty:
-            break
+    _drop_queued(requests)
     requests.put(_END)
 
 
