@@ -15,7 +15,7 @@ from typing import Any, cast
 import grpc
 import grpc.aio
 
-from xstreamvggt_client.core import ClientBase, SessionCore, sized_config
+from xstreamvggt_client.core import ABANDON_WAIT_S, ClientBase, SessionCore, sized_config
 from xstreamvggt_client.errors import (
     ProtocolError,
     SessionEnded,
@@ -24,7 +24,6 @@ from xstreamvggt_client.errors import (
     is_aio_failed_write,
     resume_refused,
 )
-from xstreamvggt_client.sync_client import ABANDON_WAIT_S
 from xstreamvggt_client.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.wire import SessionConfig, SessionInfo, StreamResult, frame_message
 
@@ -390,7 +389,6 @@ class AsyncSession(SessionCore):
         if exc_type is not None or self._finished:  # an error, or results() ended (or was left early)
             await self._abandon()  # nothing to do once the call is over
             return
-        if not self._finished:
-            await self.close()
-            async for _ in self.results():
-                pass
+        await self.close()
+        async for _ in self.results():  # finish: results the caller did not read are discarded
+            pass

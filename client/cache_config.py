@@ -11,6 +11,11 @@ _INT_FIELDS = ("max_tokens", "pool_size", "kv_bits", "group_size", "seed")
 _BOOL_FIELDS = ("quantize_camera", "fake_quant", "value_residual", "full_precision_special")
 
 
+def is_integer(value: object) -> bool:
+    """An int (numpy's too), not a bool, float or str: for the integer fields of configs and requests."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 @dataclass(frozen=True)
 class CacheConfig:
     """How a stream's KV caches are bounded and stored.
@@ -50,7 +55,7 @@ class CacheConfig:
         # types first: 64.5 tokens or "4" bits would otherwise pass the range checks and fail deep in a step
         for name in _INT_FIELDS:
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            if not is_integer(value):
                 raise ValueError(f"{name} must be an integer, got {value!r}")
             if not isinstance(value, int):  # e.g. numpy.int64: stored as the plain int (json, hashing)
                 object.__setattr__(self, name, int(value))

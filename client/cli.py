@@ -28,7 +28,7 @@ from xstreamvggt_client.cli_options import (
     size_from_args,
     write_output_text,
 )
-from xstreamvggt_client.images import PATCH_SIZE
+from xstreamvggt_client.images import DEFAULT_MAX_FRAME_PIXELS, PATCH_SIZE
 
 STREAM_DOC = ("Stream a camera, video, image folder or .npz through a running server and write the results\n"
               "in standard 3D formats.\n\n"
@@ -284,14 +284,10 @@ def _bench_frames(args: argparse.Namespace) -> tuple[list, str]:
             raise CLIError(f"{args.source} has {len(frames)} frames, fewer than --frames {args.frames}")
         return frames, src.kind
     h, w = frame_size_from_arg(args.frame_size)
-    if h * w > SYNTHETIC_MAX_PIXELS:  # numpy's MemoryError traceback otherwise, before any server is asked
+    if h * w > DEFAULT_MAX_FRAME_PIXELS:  # numpy's MemoryError traceback otherwise, before any server is asked
         raise CLIError(f"--frame-size {args.frame_size}: {h * w:,} pixels, more than a server takes by default "
-                       f"(serve --max-frame-pixels {SYNTHETIC_MAX_PIXELS:,}, i.e. 4096x4096)")
+                       f"(serve --max-frame-pixels {DEFAULT_MAX_FRAME_PIXELS:,}, i.e. 4096x4096)")
     return synthetic_frames(args.frames, h, w), "synthetic"
-
-
-# Largest synthetic frame `bench` makes: the server's default --max-frame-pixels (server/config.py).
-SYNTHETIC_MAX_PIXELS = 4096 * 4096
 
 
 def frame_size_from_arg(value: str, flag: str = "--frame-size") -> tuple[int, int]:

@@ -46,6 +46,10 @@ from xstreamvggt_client.wire import (
 
 log = logging.getLogger("xstreamvggt_client")
 
+# Most seconds a session's `_abandon` (both clients) reads an abandoned call to its end before it cancels it
+# (a server that reads nothing more then keeps a resumable session for its resume window, as after a cancel).
+ABANDON_WAIT_S = 2.0
+
 
 class ClientBase:
     """Channel, stub and retry policy of a client; `grpc_module` is `grpc` or `grpc.aio`."""

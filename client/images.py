@@ -138,6 +138,9 @@ def max_target_size(img_size: int = 518) -> int:
 # For the official model (`ModelConfig().img_size` 518): what clients check before they send.
 MAX_TARGET_SIZE: int = max_target_size()
 
+# The largest frame (width * height, pixels) a server decodes by default (`serve --max-frame-pixels`).
+DEFAULT_MAX_FRAME_PIXELS: int = 4096 * 4096
+
 
 def check_target(target: int, patch_size: int = PATCH_SIZE, max_target: int = MAX_TARGET_SIZE,
                  name: str = "target size") -> None:

@@ -15,15 +15,18 @@ from typing import Any
 
 import grpc
 
-from xstreamvggt_client.core import ClientBase, SessionCore, SessionStats, sized_config  # noqa: F401  (public name)
+from xstreamvggt_client.core import (  # noqa: F401  (SessionStats: a public name here)
+    ABANDON_WAIT_S,
+    ClientBase,
+    SessionCore,
+    SessionStats,
+    sized_config,
+)
 from xstreamvggt_client.errors import ProtocolError, XStreamError, from_rpc_error, resume_refused
 from xstreamvggt_client.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.wire import SessionConfig, StreamResult, frame_message
 
 _END = object()
-# Most seconds `SyncSession._abandon` reads an abandoned call to its end before it cancels it (a server that
-# reads nothing more then keeps a resumable session for its resume window, as after a cancel).
-ABANDON_WAIT_S = 2.0
 SEND_QUEUE_FRAMES = 4  # frames buffered on the client before `send` blocks
 
 

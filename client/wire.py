@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from xstreamvggt_client.cache_config import is_integer
 from xstreamvggt_client.v1 import reconstruction_pb2 as pb
 from xstreamvggt_client.v1.wire import (
     BACKPRESSURE,
@@ -52,16 +53,13 @@ class SessionConfig:
 
     def _check_types(self) -> None:
         """ValueError naming a field of the wrong type (protobuf's own errors name neither field nor value)."""
-        def integral(v: Any) -> bool:
-            return isinstance(v, numbers.Integral) and not isinstance(v, bool)
-
         if isinstance(self.outputs, str):
             raise ValueError(f"SessionConfig.outputs is a tuple of output names, got the string {self.outputs!r} "
                              f"(write ({self.outputs!r},))")
         if not (isinstance(self.frame_size, (tuple, list)) and len(self.frame_size) == 2
-                and all(integral(v) for v in self.frame_size)):
+                and all(is_integer(v) for v in self.frame_size)):
             raise ValueError(f"SessionConfig.frame_size must be (H, W) integers, got {self.frame_size!r}")
-        if not integral(self.target_size):
+        if not is_integer(self.target_size):
             raise ValueError(f"SessionConfig.target_size must be an integer, got {self.target_size!r}")
         if not isinstance(self.label, str):
             raise ValueError(f"SessionConfig.label must be a string, got {self.label!r}")

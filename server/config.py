@@ -12,7 +12,7 @@ from pathlib import Path
 
 from xstreamvggt.cache.config import CacheConfig
 from xstreamvggt.compile_cache import check_cache_dir
-from xstreamvggt.images import check_target
+from xstreamvggt.images import DEFAULT_MAX_FRAME_PIXELS, check_target
 from xstreamvggt.weights import ModelSource  # ServerConfig.model (importable from here, as before)
 
 MiB = 1 << 20
@@ -111,7 +111,7 @@ class ServerConfig:
     max_full_frames: int = 512
     default_target_size: int = 518
     default_resize_mode: str = "crop"
-    max_frame_pixels: int = 4096 * 4096
+    max_frame_pixels: int = DEFAULT_MAX_FRAME_PIXELS
     max_pending_frames: int = 4  # per-session frame queue
     decode_threads: int = 0  # frames decoded at once, all sessions (decode.py); 0 = 1 on CPU, 4 on CUDA
     idle_timeout_s: float = 60.0

@@ -44,6 +44,7 @@ from .sessions import (
 )
 from .sizing import Reservation, Sizer, session_reservation
 from .status import rich_status
+from .store import open_store, store_kind
 
 if TYPE_CHECKING:
     import torch
@@ -235,14 +236,12 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         self._info_extra = info_extra or (lambda: {})
         self._sizer = sizer
         self.decode_pool = decode_pool or DecodePool(decode_reservation(cfg))
-        from .store import open_store
-
         self.store = open_store(cfg.snapshot_store) if cfg.snapshot_store else None
         if self.store is not None:
             try:
                 self.store.ping()
             except Exception as e:  # serve on: the store is needed only by drains and by resumes from it
-                event("snapshot_store_unreachable", level=logging.WARNING, store=self.store.url.split("://")[0],
+                event("snapshot_store_unreachable", level=logging.WARNING, store=store_kind(self.store),
                       error=_short_error(e), effect="drains cannot save sessions and saved sessions cannot be "
                       "restored until it answers; the server serves meanwhile")
         self._unopened = 0  # streams waiting for their SessionOpen (each holds a handler thread)
@@ -465,7 +464,7 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
             return False
         self.metrics.snapshot_bytes.inc(len(record))
         self.metrics.snapshot_latency.observe(time.monotonic() - t0)
-        event("session_saved", session_id=session.id, bytes=len(record), store=store.url.split("://")[0],
+        event("session_saved", session_id=session.id, bytes=len(record), store=store_kind(store),
               seconds=round(time.monotonic() - t0, 3))
         return True
 
@@ -474,7 +473,7 @@ class ReconstructionService(pb_grpc.ReconstructionServicer):
         assert self.store is not None
         self.metrics.snapshot_store_errors.labels(operation=operation).inc()
         event("snapshot_store_error", level=logging.ERROR, operation=operation, session_id=session_id,
-              store=self.store.url.split("://")[0], error=_short_error(error))
+              store=store_kind(self.store), error=_short_error(error))
 
     def _resume_saved(self, req: pb.SessionOpen, saved: resume.SavedSession,
                       context: grpc.ServicerContext) -> OpenedSession:

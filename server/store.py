@@ -100,6 +100,11 @@ class RedisStore:
         return bytes(value) if value is not None else None  # type: ignore[arg-type]
 
 
+def store_kind(store: SnapshotStore) -> str:
+    """The store's URL scheme ("file", "redis"), for log events (the URL may hold a password)."""
+    return store.url.split("://")[0]
+
+
 def open_store(url: str) -> SnapshotStore:
     """The store for `url` (file:///dir or redis://...); ValueError naming what is wrong with the URL (a
     Redis that does not answer is not: `ping` says that, and the server starts without it)."""

@@ -114,7 +114,8 @@ def _same_size(size: tuple | None, image: torch.Tensor, name: str) -> tuple:
 
 # ---------------------------------------------------------------- videos
 
-def _first_line(e: Exception) -> str:
+def first_line(e: BaseException) -> str:
+    """The first line of an exception's message (its type's name if it has none): one line for our errors."""
     text = str(e).strip()
     return text.splitlines()[0] if text else type(e).__name__
 
@@ -129,7 +130,7 @@ def _video(path: Path, target: int, mode: str, max_frames: int | None) -> FrameS
     try:
         props = iio.improps(path)
     except Exception as e:  # imageio raises plugin-specific errors for broken files
-        raise InputError(f"cannot read video {path}: {_first_line(e)}") from None
+        raise InputError(f"cannot read video {path}: {first_line(e)}") from None
     # frames in the file (grey or palette GIFs report [n, H, W]); ffmpeg often reports inf
     count = getattr(props, "n_images", None)
     if count is None and getattr(props, "is_batch", False) and props.shape:
@@ -153,7 +154,7 @@ def _video(path: Path, target: int, mode: str, max_frames: int | None) -> FrameS
         except InputError:
             raise
         except Exception as e:
-            raise InputError(f"cannot decode video {path}: {_first_line(e)}") from None
+            raise InputError(f"cannot decode video {path}: {first_line(e)}") from None
         if produced == 0:
             raise InputError(f"video {path} has no frames")
 

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from .config import ModelConfig
+from .io import first_line
 from .torch_support import check_torch
 
 log = logging.getLogger(__name__)
@@ -78,16 +79,11 @@ def load_state_dict(path: str | os.PathLike) -> dict[str, Tensor]:
         except EOFError:
             raise WeightsError(f"cannot read checkpoint {path}: the file is empty or truncated") from None
         except (RuntimeError, OSError, ValueError) as e:
-            raise WeightsError(f"cannot read checkpoint {path}: {_first_line(e)}") from None
+            raise WeightsError(f"cannot read checkpoint {path}: {first_line(e)}") from None
         except Exception as e:  # torch's legacy reader fails on junk with KeyError, IndexError, ...
             raise WeightsError(f"cannot read checkpoint {path}: not a PyTorch checkpoint (the file is corrupt "
-                               f"or of another kind; {type(e).__name__}: {_first_line(e)})") from None
+                               f"or of another kind; {type(e).__name__}: {first_line(e)})") from None
     return _unwrap(raw, path)
-
-
-def _first_line(e: BaseException) -> str:
-    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-    return lines[0] if lines else type(e).__name__
 
 
 def _unwrap(raw: Any, path: Path) -> dict[str, Tensor]:

@@ -17,13 +17,12 @@ in the client distribution; the server imports it as `xstreamvggt.wire` (a re-ex
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass, fields
 from typing import Any, Generic, TypeVar, cast
 
 import numpy as np
 
-from xstreamvggt_client.cache_config import CacheConfig
+from xstreamvggt_client.cache_config import CacheConfig, is_integer
 from xstreamvggt_client.v1 import reconstruction_pb2 as pb
 
 # ---------------------------------------------------------------- enum tables
@@ -163,7 +162,7 @@ class CacheRequest:
 
     def _count(self, name: str) -> int:
         raw = getattr(self, name)
-        if raw is not None and (isinstance(raw, bool) or not isinstance(raw, numbers.Integral)):
+        if raw is not None and not is_integer(raw):
             raise ValueError(f"cache {name} must be an integer, got {raw!r}")  # int(4.9) would send 4
         value = int(raw or 0)
         if value < 0:

@@ -26,6 +26,7 @@ from xstreamvggt.cli.options import (
     model_source_from_args,
     size_from_args,
 )
+from xstreamvggt.images import DEFAULT_MAX_FRAME_PIXELS
 
 # What a session gets for the cache fields its client leaves unset: the paper's XStreamVGGT setting.
 CACHE_DEFAULTS = cache_defaults(policy="xstream", max_tokens=2048, kv_bits=4)
@@ -176,7 +177,8 @@ def register(subparsers) -> None:
                help="accept the unbounded full policy (always with the client's max_frames)")
     add(g, "--max-full-frames", type=int, default=512, help="largest max_frames for the full policy")
     add_resize_options(g, allow_none=True, add=add)
-    add(g, "--max-frame-pixels", type=int, default=4096 * 4096, help="largest frame, width*height")
+    add(g, "--max-frame-pixels", type=int, default=DEFAULT_MAX_FRAME_PIXELS,
+        help="largest frame, width*height")
     add(g, "--max-pending-frames", type=int, default=4, help="frame queue per session")
     add(g, "--decode-threads", type=int, default=0,
         help="frames decoded at once, all sessions (0 = 1 on CPU, 4 on CUDA); on CPU each reserves "

@@ -105,7 +105,7 @@ def pose_metrics(pred_c2w: np.ndarray, gt_c2w: np.ndarray, valid: np.ndarray | N
 
 def aggregate_pose(per_sequence: Iterable[Mapping[str, float]]) -> dict[str, float]:
     """Data-set numbers: plain mean over sequences (as the reference error logs average)."""
-    rows = [r for r in per_sequence if _finite(r.get("ate"))]  # a record read back from JSON may hold null
+    rows = [r for r in per_sequence if finite_number(r.get("ate"))]  # a record read back from JSON may hold null
     if not rows:
         return {}
     out = {k: float(np.mean([r[k] for r in rows])) for k in ("ate", "rpe_trans", "rpe_rot")}
@@ -113,7 +113,8 @@ def aggregate_pose(per_sequence: Iterable[Mapping[str, float]]) -> dict[str, flo
     return out
 
 
-def _finite(value: object) -> bool:
+def finite_number(value: object) -> bool:
+    """A finite int or float (not a bool, not None: a metric read back from JSON may be null)."""
     return isinstance(value, (int, float)) and not isinstance(value, bool) and bool(np.isfinite(value))
 
 

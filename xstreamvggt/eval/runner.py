@@ -26,7 +26,7 @@ from ..preprocess import PixelMapping, preprocess_image
 from .datasets import EvalDataset, EvalSequence
 from .datasets.recon import NeuralRGBD
 from .metrics_depth import aggregate_depth, depth_metrics
-from .metrics_pose import aggregate_pose, as_c2w, pose_metrics
+from .metrics_pose import aggregate_pose, as_c2w, finite_number, pose_metrics
 from .metrics_recon import aggregate_recon, align_prediction, recon_metrics
 from .report import results_markdown
 from .resample import center_crop_mask, model_to_original, original_to_model_nearest
@@ -292,16 +292,12 @@ def run_evaluation(dataset: EvalDataset, root: str | Path, settings: EvalSetting
             record = json.loads(path.read_text())
             per_seq.setdefault(record.get("sequence", path.stem), record)
     mean = AGGREGATORS[task](per_seq.values())
-    fps = [r["fps"] for r in per_seq.values() if _finite(r.get("fps"))]
+    fps = [r["fps"] for r in per_seq.values() if finite_number(r.get("fps"))]
     mean["fps"] = float(np.mean(fps)) if fps else float("nan")  # null in results.json
     results = {"mean": mean, "sequences": per_seq, "settings": wanted, "label": label}
     (out / "results.json").write_text(json_text(results))
     (out / "results.md").write_text(results_markdown(task, dataset.spec.name, label, mean, per_seq, wanted))
     return results
-
-
-def _finite(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def json_safe(obj: Any) -> Any:
